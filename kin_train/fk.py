@@ -15,14 +15,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Union
 
 import pytorch_kinematics as pk
 import torch
 
 import robot
 
-Scalar = Union[float, torch.Tensor]  # a folded constant or a (N,) tensor
+Scalar = float | torch.Tensor  # a folded constant or a (N,) tensor
 
 
 # --- scalar algebra with constant folding ------------------------------------------------------

@@ -170,10 +170,10 @@ def _body() -> tuple[list[Link], list[Joint]]:
         Link("head", 0.22, Geometry("box", HEAD, xyz=(0, 0, HEAD_CENTRE)), rgba=_GREY),
     ]
     joints = [
-        Joint("abs_y", "pelvis", "abs_y_link", (0, 0, ABS_HEIGHT), (0, 1, 0), -0.3, 0.6, v, e),
-        Joint("abs_x", "abs_y_link", "abdomen", (0, 0, 0), (1, 0, 0), -0.4, 0.4, v, e),
+        Joint("abs_y", "pelvis", "abs_y_link", (0, 0, ABS_HEIGHT), (0, 1, 0), -0.4, 0.9, v, e),
+        Joint("abs_x", "abs_y_link", "abdomen", (0, 0, 0), (1, 0, 0), -0.5, 0.5, v, e),
         Joint("abs_z", "abdomen", "spine", (0, 0, SPINE_HEIGHT), (0, 0, 1), -1.2, 1.2, v, e),
-        Joint("bust_y", "spine", "bust_y_link", (0, 0, BUST_HEIGHT), (0, 1, 0), -0.3, 0.5, v, e),
+        Joint("bust_y", "spine", "bust_y_link", (0, 0, BUST_HEIGHT), (0, 1, 0), -0.4, 0.7, v, e),
         Joint("bust_x", "bust_y_link", "chest", (0, 0, 0), (1, 0, 0), -0.4, 0.4, v, e),
         Joint("spine_top", "chest", "spine_top_frame", (0, 0, SPINE_TOP_HEIGHT), fixed=True),
         Joint("head_z", "chest", "neck", (0, 0, SPINE_TOP_HEIGHT + NECK_HEIGHT), (0, 0, 1),

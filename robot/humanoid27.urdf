@@ -544,14 +544,14 @@
     <parent link="pelvis" />
     <child link="abs_y_link" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3" upper="0.6" velocity="2" effort="6" />
+    <limit lower="-0.4" upper="0.9" velocity="2" effort="6" />
   </joint>
   <joint name="abs_x" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />
     <parent link="abs_y_link" />
     <child link="abdomen" />
     <axis xyz="1 0 0" />
-    <limit lower="-0.4" upper="0.4" velocity="2" effort="6" />
+    <limit lower="-0.5" upper="0.5" velocity="2" effort="6" />
   </joint>
   <joint name="abs_z" type="revolute">
     <origin xyz="0 0 0.06" rpy="0 0 0" />
@@ -565,7 +565,7 @@
     <parent link="spine" />
     <child link="bust_y_link" />
     <axis xyz="0 1 0" />
-    <limit lower="-0.3" upper="0.5" velocity="2" effort="6" />
+    <limit lower="-0.4" upper="0.7" velocity="2" effort="6" />
   </joint>
   <joint name="bust_x" type="revolute">
     <origin xyz="0 0 0" rpy="0 0 0" />

@@ -1,0 +1,204 @@
+"""The batched multi-goal reach environment (paper §3.2, §4): N standing robots at once.
+
+The 13 upper-body joints move; legs and head hold the standing pose (double support). Actions
+are joint velocities in [-1, 1] scaled by each joint's velocity limit; the next configuration
+is q + v * dt clipped to the joint limits. Everything stays on the env's device: `step` has no
+Python loop over environments and no host round-trip.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+import robot
+from kin_train.model import KinematicModel, KinematicState
+from kin_train.observation import ACT_DIM, OBS_DIM, build_observation
+from kin_train.sampling import sample_valid
+
+
+@dataclass
+class EnvConfig:
+    """Reward (paper Eq. 8-9), limits and episode settings of the reach environment."""
+
+    num_envs: int = 256
+    """Number of environments stepped at once (N)."""
+    episode_length: int = 150
+    """Steps per episode before time-out (paper: 150)."""
+    dt: float = robot.CONTROL_DT
+    """Control period in seconds; the same under dynamics (robot.CONTROL_DT)."""
+    alpha: float = 10.0
+    """Eq. 8: per-hand reward -alpha * dist_i (dist in m) when stable and collision-free."""
+    kappa: float = 10.0
+    """Eq. 8: per-hand reward -kappa when unstable or in self-collision."""
+    lam: float = 1.0
+    """Eq. 9: bonus +lambda for hand i within tolerance of its goal."""
+    beta: float = 10.0
+    """Eq. 9: r_i = beta for both hands when both are within tolerance."""
+    tolerance: float = 0.01
+    """Reach tolerance in m (default 1 cm)."""
+    min_margin: float = 0.01
+    """Minimum ZMP stability margin in m: below it the robot counts as unstable."""
+    terminate_on_violation: bool = True
+    """End the episode on instability or self-collision (paper: yes)."""
+    auto_reset: bool = True
+    """Reset finished environments inside `step` (the terminal observation goes to info)."""
+    pool_size: int = 32768
+    """Valid configurations pre-sampled for resets (starts and goals are drawn independently)."""
+    pool_refresh_steps: int = 2000
+    """Steps between fresh draws of the reset pool, so that training sees new goals."""
+
+    def __post_init__(self) -> None:
+        checks = {
+            "num_envs": self.num_envs >= 1, "episode_length": self.episode_length >= 1,
+            "dt": self.dt > 0, "tolerance": self.tolerance > 0, "pool_size": self.pool_size >= 1,
+            "alpha": self.alpha >= 0, "kappa": self.kappa >= 0, "pool_refresh_steps":
+            self.pool_refresh_steps >= 1,
+        }
+        bad = [k for k, ok in checks.items() if not ok]
+        if bad:
+            details = ", ".join(f"{k}={getattr(self, k)!r}" for k in bad)
+            raise ValueError(f"EnvConfig: invalid {details}")
+
+
+def reward_terms(
+    dist: torch.Tensor, violation: torch.Tensor, cfg: EnvConfig
+) -> dict[str, torch.Tensor]:
+    """Named reward terms `(N,)` of Eq. 8-9 for per-hand distances `dist (N, 2)` (m) and the
+    per-env violation flag (unstable or colliding). Their sum is the reward."""
+    reached = dist < cfg.tolerance
+    both = reached.all(dim=-1)
+    v = violation[:, None]
+    zero = torch.zeros_like(dist)
+    per_hand = {
+        "reach": torch.where(v, zero, -cfg.alpha * dist),
+        "violation": torch.where(v, zero - cfg.kappa, zero),
+        "hand_bonus": cfg.lam * reached.to(dist.dtype),
+    }
+    terms = {k: torch.where(both, 0.0, x.sum(-1)) for k, x in per_hand.items()}
+    terms["success"] = both.to(dist.dtype) * (2.0 * cfg.beta)
+    return terms
+
+
+class ReachEnv:
+    """N reach environments on `device` in `dtype`.
+
+    State: q (N, 13), goals (N, 2, 3), step counter t (N,). See `reset` and `step`.
+    """
+
+    def __init__(
+        self,
+        config: EnvConfig | None = None,
+        generator: torch.Generator | None = None,
+        model: KinematicModel | None = None,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+        compile: bool = False,
+    ):
+        self.cfg = config or EnvConfig()
+        self.model = model or KinematicModel(device=device, dtype=dtype, compile=compile)
+        self.device, self.dtype = self.model.device, self.model.dtype
+        self.generator = generator or torch.Generator(self.device).manual_seed(0)
+        n = self.cfg.num_envs
+        self.num_envs = n
+        self.obs_dim, self.act_dim = OBS_DIM, ACT_DIM
+        self._steps_since_pool = 0
+        self._refill_pool()
+        tensor = dict(dtype=self.dtype, device=self.device)
+        self.q = torch.zeros(n, ACT_DIM, **tensor)
+        self.goals = torch.zeros(n, 2, 3, **tensor)
+        self.t = torch.zeros(n, dtype=torch.long, device=self.device)
+        self.episode_return = torch.zeros(n, **tensor)
+        self.obs = torch.zeros(n, OBS_DIM, **tensor)
+        self.state: KinematicState | None = None
+        self.reset()
+
+    # --- resets ---------------------------------------------------------------------------
+    def _refill_pool(self) -> None:
+        self._pool_q, self._pool_hands, self._pool_spine = sample_valid(
+            self.model, self.cfg.pool_size, self.generator, self.cfg.min_margin)
+        self._steps_since_pool = 0
+
+    def _draw(self, mask: torch.Tensor) -> None:
+        """Overwrite the masked environments with a fresh start and goal pair from the pool."""
+        n, p = self.num_envs, self.cfg.pool_size
+        i_start = torch.randint(p, (n,), generator=self.generator, device=self.device)
+        i_goal = torch.randint(p, (n,), generator=self.generator, device=self.device)
+        m1, m2 = mask[:, None], mask[:, None, None]
+        self.q = torch.where(m1, self._pool_q[i_start], self.q)
+        self.goals = torch.where(m2, self._pool_hands[i_goal], self.goals)
+        zero = torch.zeros((), dtype=self.dtype, device=self.device)
+        fresh_obs = build_observation(self._pool_q[i_start], self._pool_hands[i_start], self.goals,
+                                      zero.expand(n), zero.expand(n), self._pool_spine[i_start])
+        self.obs = torch.where(m1, fresh_obs, self.obs)
+        self.t = torch.where(mask, 0, self.t)
+        self.episode_return = torch.where(mask, 0.0, self.episode_return)
+
+    def reset(self, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """Reset the environments where `mask (N,)` is True (all when None); others are left
+        untouched. Returns the observation (N, 30)."""
+        if mask is None:
+            mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        self._draw(mask.to(self.device))
+        return self.obs
+
+    def set_state(self, q: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+        """Put all N environments at configurations `q (N, 13)` with goals `(N, 2, 3)`, t = 0.
+        Returns the observation."""
+        self.q = q.to(self.device, self.dtype).clone()
+        self.goals = goals.to(self.device, self.dtype).clone()
+        self.t.zero_()
+        self.episode_return.zero_()
+        self.state = self.model(self.q)
+        unstable = self.state.margin < self.cfg.min_margin
+        self.obs = build_observation(self.q, self.state.hands, self.goals, self.state.collided,
+                                     unstable, self.state.spine_top)
+        return self.obs
+
+    # --- stepping -------------------------------------------------------------------------
+    def integrate(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """q + v * dt with v = clip(action, -1, 1) * velocity limit, clipped to joint limits."""
+        v = action.clamp(-1.0, 1.0) * self.model.velocity_limit
+        return torch.minimum(torch.maximum(q + v * self.cfg.dt, self.model.lower), self.model.upper)
+
+    def step(self, action: torch.Tensor):
+        """Advance all N environments by one control period.
+
+        action (N, 13) in [-1, 1]. Returns obs (N, 30), reward (N,), terminated (N,) bool
+        (self-collision or instability), truncated (N,) bool (time limit) and info: reward
+        terms, `dist (N, 2)`, `reached (N, 2)`, `collided`, `unstable`, `margin`, and with
+        auto-reset `final_obs (N, 30)` (the pre-reset observation; valid where done),
+        `episode_return`, `episode_length`.
+        """
+        cfg = self.cfg
+        q = self.integrate(self.q, action.to(self.dtype))
+        state = self.model(q)
+        dist = (state.hands - self.goals).norm(dim=-1)
+        collided = state.collided
+        unstable = state.margin < cfg.min_margin
+        violation = collided | unstable
+        terms = reward_terms(dist, violation, cfg)
+        reward = sum(terms.values())
+        self.q, self.state = q, state
+        self.t = self.t + 1
+        self.episode_return = self.episode_return + reward
+        terminated = violation if cfg.terminate_on_violation else torch.zeros_like(violation)
+        truncated = (self.t >= cfg.episode_length) & ~terminated
+        obs = build_observation(q, state.hands, self.goals, collided, unstable, state.spine_top)
+        info = {**terms, "dist": dist, "reached": dist < cfg.tolerance, "collided": collided,
+                "unstable": unstable, "margin": state.margin}
+        self.obs = obs
+        if cfg.auto_reset:
+            done = terminated | truncated
+            info.update(final_obs=obs, episode_return=self.episode_return,
+                        episode_length=self.t)
+            self._steps_since_pool += 1
+            if self._steps_since_pool >= cfg.pool_refresh_steps:
+                self._refill_pool()
+            self._draw(done)
+        return self.obs, reward, terminated, truncated, info
+
+
+def config_fields() -> list[str]:
+    return [f.name for f in fields(EnvConfig)]

@@ -1,0 +1,152 @@
+"""The batched, differentiable kinematic model of the standing humanoid.
+
+For upper-body configurations `q (N, 13)` (robot.UPPER_BODY_JOINTS order, radians) one call
+gives, in the world frame: both hands, the spine top, the whole-body CoM, the quasi-static ZMP
+(paper Eq. 10 with zero momentum rates: the CoM's ground projection), the signed stability
+margin to the double-support polygon and the signed SAT penetration depth of every checked
+link-box pair. Legs and head are held at the standing pose; the pelvis is fixed in the world.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import ConvexHull
+
+import robot
+from kin_train.collision import CollisionBoxes
+from kin_train.fk import FastFK, Pose, Scalar, add, build_chain, mul, reference_link_poses
+
+
+@dataclass
+class KinematicState:
+    """World-frame kinematic quantities of N configurations."""
+
+    hands: torch.Tensor  # (N, 2, 3) left, right hand points
+    spine_top: torch.Tensor  # (N, 3) top of the spine, where both arms attach
+    com: torch.Tensor  # (N, 3) whole-body centre of mass
+    zmp: torch.Tensor  # (N, 2) quasi-static ZMP (CoM ground projection)
+    margin: torch.Tensor  # (N,) signed distance of the ZMP to the support polygon edge, + inside
+    pair_depth: torch.Tensor  # (N, P) signed SAT penetration depth per checked pair, + overlap
+
+    @property
+    def collided(self) -> torch.Tensor:
+        """(N,) bool: any checked pair overlaps."""
+        return (self.pair_depth > 0).any(dim=-1)
+
+
+def support_polygon() -> np.ndarray:
+    """Vertices `(V, 2)` (counter-clockwise, world x-y) of the convex hull of both soles in the
+    standing pose."""
+    chain = build_chain()
+    q = torch.tensor(robot.UPPER_BODY_STANDING, dtype=torch.float64).unsqueeze(0)
+    poses = reference_link_poses(chain, q)
+    hx, hy = robot.SOLE_HALF_EXTENTS
+    corners = []
+    for sole in robot.SOLE_FRAMES:
+        T = poses[sole][0].numpy()
+        for sx, sy in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)):
+            corners.append((T @ np.array([sx, sy, 0.0, 1.0]))[:2])
+    corners = np.array(corners)
+    return corners[ConvexHull(corners).vertices]  # scipy gives 2-D hulls counter-clockwise
+
+
+def polygon_margin(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
+    """Signed distance `(N,)` from `points (N, 2)` to the boundary of the convex polygon
+    `vertices (V, 2)` (counter-clockwise): positive inside, negative outside (exact Euclidean
+    distance to the polygon on both sides)."""
+    a = vertices
+    b = torch.roll(vertices, -1, dims=0)
+    edge = b - a  # (V, 2)
+    length = edge.norm(dim=-1)
+    inward = torch.stack([-edge[:, 1], edge[:, 0]], dim=-1) / length[:, None]
+    rel = points[:, None, :] - a[None]  # (N, V, 2)
+    line_dist = (rel * inward).sum(-1)  # (N, V), + inside
+    inside = line_dist.min(dim=-1).values
+    t = ((rel * edge).sum(-1) / length**2).clamp(0.0, 1.0)
+    seg_dist = (rel - t[..., None] * edge).norm(dim=-1).min(dim=-1).values
+    return torch.where(inside >= 0, inside, -seg_dist)
+
+
+class KinematicModel:
+    """The upper-body kinematic model on a device and dtype (both belong to the object).
+
+    `compile=True` wraps the fast path in `torch.compile` (worth it for large N on CPU; the
+    first call per batch size compiles).
+    """
+
+    def __init__(
+        self,
+        device: torch.device | str = "cpu",
+        dtype: torch.dtype = torch.float32,
+        compile: bool = False,
+    ):
+        self.device = torch.device(device)
+        self.dtype = dtype
+        urdf = robot.load_urdf()
+        self.chain = build_chain()  # float64 reference, CPU
+        self.fast_fk = FastFK(self.chain)
+        self.boxes = CollisionBoxes(urdf)
+        self.pairs = self.boxes.pairs
+        self.masses = {name: (float(link.inertial.mass),
+                             tuple(float(x) for x in link.inertial.origin[:3, 3]))
+                       for name, link in urdf.link_map.items()
+                       if link.inertial is not None and link.inertial.mass > 0}
+        self.total_mass = sum(m for m, _ in self.masses.values())
+        self.polygon = torch.as_tensor(support_polygon(), dtype=dtype, device=self.device)
+        tensor = dict(dtype=dtype, device=self.device)
+        self.lower = torch.as_tensor(robot.UPPER_BODY_LOWER, **tensor)
+        self.upper = torch.as_tensor(robot.UPPER_BODY_UPPER, **tensor)
+        self.velocity_limit = torch.as_tensor(robot.UPPER_BODY_VELOCITY, **tensor)
+        self._forward = torch.compile(self._forward_tensors, dynamic=False) if compile \
+            else self._forward_tensors
+
+    @property
+    def n_pairs(self) -> int:
+        return len(self.pairs)
+
+    def __call__(self, q: torch.Tensor) -> KinematicState:
+        """Kinematic state of `q (N, 13)` (the model's dtype and device)."""
+        return KinematicState(*self._forward(q))
+
+    def _com(self, poses: dict[str, Pose]) -> list[Scalar]:
+        moment: list[Scalar] = [0.0, 0.0, 0.0]
+        for name, (mass, local) in self.masses.items():
+            world = poses[name].apply(local)
+            moment = [add(moment[k], mul(world[k], mass)) for k in range(3)]
+        return [mul(m, 1.0 / self.total_mass) for m in moment]
+
+    def _forward_tensors(self, q: torch.Tensor):
+        poses = self.fast_fk(q)
+
+        def stack(xs: list[Scalar]) -> torch.Tensor:
+            return torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
+                                for x in xs], dim=-1)
+
+        hands = torch.stack([stack(poses[f].p) for f in robot.HAND_FRAMES], dim=1)
+        spine_top = stack(poses[robot.SPINE_TOP_FRAME].p)
+        com = stack(self._com(poses))
+        zmp = com[:, :2]
+        margin = polygon_margin(zmp, self.polygon)
+        depth = self.boxes.sat_depth(poses, q)
+        return hands, spine_top, com, zmp, margin, depth
+
+    # --- reference (tests) ------------------------------------------------------------------
+    def reference(self, q: torch.Tensor) -> KinematicState:
+        """The same quantities by pytorch-kinematics and python-fcl (slow; float64, CPU).
+        pair_depth here is +1 / -1 for colliding / free (fcl gives no signed depth)."""
+        q64 = q.detach().to("cpu", torch.float64)
+        poses = reference_link_poses(self.chain, q64)
+        hands = torch.stack([poses[f][:, :3, 3] for f in robot.HAND_FRAMES], dim=1)
+        spine_top = poses[robot.SPINE_TOP_FRAME][:, :3, 3]
+        moment = torch.zeros(q64.shape[0], 3, dtype=torch.float64)
+        for name, (mass, local) in self.masses.items():
+            T = poses[name]
+            moment += mass * (T[:, :3, :3] @ torch.tensor(local, dtype=torch.float64)
+                              + T[:, :3, 3])
+        com = moment / self.total_mass
+        margin = polygon_margin(com[:, :2], self.polygon.to("cpu", torch.float64))
+        depth = torch.tensor(self.boxes.fcl_collisions(q64.numpy()), dtype=torch.float64) * 2 - 1
+        return KinematicState(hands, spine_top, com, com[:, :2], margin, depth)

@@ -1,0 +1,50 @@
+"""Sampling of valid configurations and reachable goal pairs (DESIGN.md evaluation protocol).
+
+A configuration is valid when its ZMP margin is at least `min_margin` and no checked
+link-box pair overlaps. A goal pair is both hand positions of a valid configuration, so it is
+reachable by construction.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from kin_train.model import KinematicModel
+
+
+def uniform_configurations(
+    model: KinematicModel, n: int, generator: torch.Generator
+) -> torch.Tensor:
+    """`(n, 13)` configurations uniform within the joint limits (model dtype and device)."""
+    u = torch.rand(n, model.lower.shape[0], generator=generator,
+                   dtype=model.dtype, device=model.device)
+    return model.lower + (model.upper - model.lower) * u
+
+
+def sample_valid(
+    model: KinematicModel,
+    n: int,
+    generator: torch.Generator,
+    min_margin: float,
+    max_rounds: int = 100,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Rejection-sample `n` valid configurations.
+
+    Returns q (n, 13), hands (n, 2, 3) and spine_top (n, 3), world frame. Not for hot paths:
+    it synchronises with the host to count accepted samples.
+    """
+    qs, hands, spines, have = [], [], [], 0
+    for _ in range(max_rounds):
+        q = uniform_configurations(model, max(2 * (n - have), 256), generator)
+        state = model(q)
+        ok = (state.margin >= min_margin) & ~state.collided
+        qs.append(q[ok])
+        hands.append(state.hands[ok])
+        spines.append(state.spine_top[ok])
+        have += int(ok.sum())
+        if have >= n:
+            break
+    else:
+        raise RuntimeError(f"could not sample {n} valid configurations in {max_rounds} rounds: "
+                           f"is min_margin={min_margin} m too large?")
+    return torch.cat(qs)[:n], torch.cat(hands)[:n], torch.cat(spines)[:n]

@@ -1,0 +1,145 @@
+"""The kinematic model against independent references (pytorch-kinematics, python-fcl, numpy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+from kin_train.collision import sat_depth_soa
+from kin_train.model import polygon_margin
+from kin_train.sampling import sample_valid, uniform_configurations
+
+
+def _random_q(model, n, seed):
+    return uniform_configurations(model, n, torch.Generator().manual_seed(seed))
+
+
+def test_fast_path_equals_pytorch_kinematics(model64):
+    q = _random_q(model64, 200, 0)
+    fast, ref = model64(q), model64.reference(q)
+    torch.testing.assert_close(fast.hands, ref.hands, atol=1e-12, rtol=0)
+    torch.testing.assert_close(fast.spine_top, ref.spine_top, atol=1e-12, rtol=0)
+    torch.testing.assert_close(fast.com, ref.com, atol=1e-12, rtol=0)
+    torch.testing.assert_close(fast.margin, ref.margin, atol=1e-12, rtol=0)
+    assert fast.hands.shape == (200, 2, 3) and fast.zmp.shape == (200, 2)
+
+
+def test_standing_pose_values(model64):
+    q = torch.tensor(robot.UPPER_BODY_STANDING).unsqueeze(0)
+    s = model64(q)
+    assert s.spine_top[0, 2].item() == pytest.approx(0.73, abs=1e-12)
+    assert s.margin.item() > 0.01 and not s.collided.item()
+    assert s.hands[0, 0, 1] > 0 > s.hands[0, 1, 1]  # left hand on the left (+y)
+
+
+def test_float32_matches_float64(model32, model64):
+    q = _random_q(model64, 100, 1)
+    s32, s64 = model32(q.float()), model64(q)
+    torch.testing.assert_close(s32.hands.double(), s64.hands, atol=1e-5, rtol=0)
+    assert s32.hands.dtype == torch.float32
+
+
+def test_polygon_margin_against_hand_computed():
+    square = torch.tensor([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]], dtype=torch.float64)
+    pts = torch.tensor([[0.5, 0.5], [0.9, 0.5], [1.5, 0.5], [2.0, 2.0], [0.5, -0.25]],
+                       dtype=torch.float64)
+    expected = torch.tensor([0.5, 0.1, -0.5, -np.sqrt(2.0), -0.25], dtype=torch.float64)
+    torch.testing.assert_close(polygon_margin(pts, square), expected)
+
+
+def test_zmp_is_com_projection_and_margin_sign(model64):
+    q = _random_q(model64, 500, 2)
+    s = model64(q)
+    torch.testing.assert_close(s.zmp, s.com[:, :2])
+    hx = float(model64.polygon[:, 0].max())
+    outside_x = s.zmp[:, 0].abs() > hx
+    assert (s.margin[outside_x] < 0).all()
+
+
+def test_gradients_match_finite_differences(model64):
+    q = _random_q(model64, 4, 3).requires_grad_(True)
+
+    def scalar(x):
+        s = model64(x)
+        active = s.pair_depth.clamp_min(-0.05)  # keep the SAT term in play
+        return (s.hands.sum() + 3 * s.com.sum() + s.margin.sum() + s.spine_top.sum()
+                + active.sum())
+
+    assert torch.autograd.gradcheck(scalar, (q,), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def _collision_heavy_configurations(model, n, seed):
+    """Uniform configurations, half of them with the arms swung in towards the body so that
+    many forearms and upper arms meet the torso, head or each other."""
+    g = torch.Generator().manual_seed(seed)
+    q = uniform_configurations(model, n, g)
+    names = robot.UPPER_BODY_JOINTS
+    rows = torch.arange(n) % 2 == 0
+    for joint, inward in (("l_shoulder_x", model.lower), ("r_shoulder_x", model.upper)):
+        k = names.index(joint)
+        span = (model.upper[k] - model.lower[k]) * 0.3
+        near = inward[k] + torch.sign(0.5 * (model.upper[k] + model.lower[k]) - inward[k]) * span \
+            * torch.rand(n, generator=g, dtype=q.dtype)
+        q[rows, k] = near[rows]
+    return q
+
+
+def test_sat_agrees_with_python_fcl_on_10000_configurations(model64):
+    q = _collision_heavy_configurations(model64, 10_000, 4)
+    depth = model64(q).pair_depth
+    fast = (depth > 0).numpy()
+    ref = model64.boxes.fcl_collisions(q.numpy())
+    colliding = ref.any(axis=1).mean()
+    assert colliding >= 0.2, f"only {colliding:.0%} of the sample collides"
+    disagree = fast != ref
+    # Any disagreement must be a contact within 1e-6 m of touching.
+    assert np.all(np.abs(depth.numpy()[disagree]) < 1e-6), depth.numpy()[disagree]
+    assert disagree.mean() < 1e-4
+
+
+def test_sat_depth_is_penetration_depth_for_offset_boxes():
+    """Two axis-aligned unit cubes offset along x overlap by 1 - dx; rotated copies agree."""
+    one = torch.ones(())
+    zero = torch.zeros(())
+    eye = [[one, zero, zero], [zero, one, zero], [zero, zero, one]]
+    half = [torch.tensor(0.5)] * 3
+    for dx, expected in ((0.3, 0.7), (0.9, 0.1), (1.2, -0.2)):
+        cb = [torch.tensor(dx), zero, zero]
+        d = sat_depth_soa([zero] * 3, eye, half, cb, eye, half)
+        assert d.item() == pytest.approx(expected, abs=1e-5)
+
+
+def test_out_of_reach_pairs_never_collide(model64):
+    """Pairs proved out of reach are dropped from the check; python-fcl confirms they stay
+    apart on a large random sample."""
+    boxes = model64.boxes
+    assert len(boxes.pairs) + len(boxes.out_of_reach) > 0
+    q = _random_q(model64, 300, 5).numpy()
+    saved = boxes.pairs
+    try:
+        boxes.pairs = boxes.out_of_reach
+        assert not boxes.fcl_collisions(q).any()
+    finally:
+        boxes.pairs = saved
+
+
+def test_checked_pairs_rule(model64):
+    boxes = model64.boxes
+    for a, b in boxes.pairs:
+        assert a in boxes.moving or b in boxes.moving
+    checked = set(boxes.pairs) | set(boxes.out_of_reach)
+    assert ("chest", "l_upper_arm") not in checked  # adjacent through the shoulder housings
+    assert ("l_forearm", "r_forearm") in checked
+    assert ("l_thigh", "r_thigh") not in checked  # neither moves
+
+
+def test_sample_valid_is_valid_and_seeded(model64):
+    q1, hands1, _ = sample_valid(model64, 300, torch.Generator().manual_seed(7), 0.01)
+    q2, _, _ = sample_valid(model64, 300, torch.Generator().manual_seed(7), 0.01)
+    torch.testing.assert_close(q1, q2)
+    s = model64(q1)
+    assert (s.margin >= 0.01).all() and not s.collided.any()
+    torch.testing.assert_close(s.hands, hands1)
+    assert ((q1 >= model64.lower) & (q1 <= model64.upper)).all()
