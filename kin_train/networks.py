@@ -1,0 +1,142 @@
+"""Actor and critic networks: the paper's (§3.2.1, Fig. 3) and a plain MLP actor.
+
+Every actor maps observations `(N, 30)` to actions `(N, 13)` in [-1, 1] and carries its own
+observation normaliser (fixed mean/std buffers), so a checkpoint is enough to act.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+
+from kin_train.observation import ACT_DIM, OBS_DIM
+
+
+class CReLU(nn.Module):
+    """Concatenated ReLU: [relu(x), relu(-x)] (doubles the width)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.cat([torch.relu(x), torch.relu(-x)], dim=-1)
+
+
+class ObsNormalizer(nn.Module):
+    """(obs - mean) / std with fixed buffers (identity until `set`)."""
+
+    def __init__(self, dim: int = OBS_DIM):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    def set(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        self.mean.copy_(mean)
+        self.std.copy_(std.clamp_min(1e-3))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return (obs - self.mean) / self.std
+
+
+@dataclass
+class ActorSpec:
+    """What `build_actor` needs to rebuild an actor (stored in checkpoints)."""
+
+    kind: str = "paper"  # "paper" | "mlp"
+    hidden: tuple[int, ...] = (700, 400)
+    dropout: tuple[float, ...] = (0.2, 0.2)  # paper actor only
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ActorSpec:
+        return cls(kind=d["kind"], hidden=tuple(d["hidden"]), dropout=tuple(d.get("dropout", ())))
+
+
+class PaperActor(nn.Module):
+    """Paper actor: 30 -> FC 700 -> BN -> CReLU (1400) -> dropout 0.2 -> FC 400 -> BN -> CReLU
+    (800) -> dropout 0.2 -> FC 13 -> tanh."""
+
+    def __init__(self, spec: ActorSpec):
+        super().__init__()
+        h1, h2 = spec.hidden
+        d1, d2 = spec.dropout
+        self.normalizer = ObsNormalizer()
+        self.net = nn.Sequential(
+            nn.Linear(OBS_DIM, h1), nn.BatchNorm1d(h1), CReLU(), nn.Dropout(d1),
+            nn.Linear(2 * h1, h2), nn.BatchNorm1d(h2), CReLU(), nn.Dropout(d2),
+            nn.Linear(2 * h2, ACT_DIM), nn.Tanh(),
+        )
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.normalizer(obs))
+
+
+class PaperCritic(nn.Module):
+    """Paper critic: state ⊕ action (43) -> FC 700 -> BN -> CReLU (1400) -> dropout 0.3 ->
+    FC 400 -> CReLU (800) -> dropout 0.2 -> FC 1 (linear). L2 0.01 on all layers' weights is
+    applied by the trainer through `l2_penalty`."""
+
+    def __init__(self, hidden: tuple[int, int] = (700, 400), dropout=(0.3, 0.2)):
+        super().__init__()
+        h1, h2 = hidden
+        self.normalizer = ObsNormalizer()
+        self.net = nn.Sequential(
+            nn.Linear(OBS_DIM + ACT_DIM, h1), nn.BatchNorm1d(h1), CReLU(), nn.Dropout(dropout[0]),
+            nn.Linear(2 * h1, h2), CReLU(), nn.Dropout(dropout[1]),
+            nn.Linear(2 * h2, 1),
+        )
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([self.normalizer(obs), action], dim=-1)).squeeze(-1)
+
+    def l2_penalty(self) -> torch.Tensor:
+        return sum((m.weight**2).sum() for m in self.net if isinstance(m, nn.Linear))
+
+
+class MLPActor(nn.Module):
+    """Plain actor: normaliser -> (Linear -> ELU) x len(hidden) -> Linear -> tanh."""
+
+    def __init__(self, spec: ActorSpec):
+        super().__init__()
+        self.normalizer = ObsNormalizer()
+        layers: list[nn.Module] = []
+        width = OBS_DIM
+        for h in spec.hidden:
+            layers += [nn.Linear(width, h), nn.ELU()]
+            width = h
+        last = nn.Linear(width, ACT_DIM)
+        nn.init.uniform_(last.weight, -1e-3, 1e-3)  # start near zero velocity
+        nn.init.zeros_(last.bias)
+        self.net = nn.Sequential(*layers, last, nn.Tanh())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.normalizer(obs))
+
+
+class MLPCritic(nn.Module):
+    """Plain critic for the DDPG-family default: normaliser ⊕ action -> MLP -> Q."""
+
+    def __init__(self, hidden: tuple[int, ...] = (256, 256)):
+        super().__init__()
+        self.normalizer = ObsNormalizer()
+        layers: list[nn.Module] = []
+        width = OBS_DIM + ACT_DIM
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.ReLU()]
+            width = h
+        self.net = nn.Sequential(*layers, nn.Linear(width, 1))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        return self.net(torch.cat([self.normalizer(obs), action], dim=-1)).squeeze(-1)
+
+    def l2_penalty(self) -> torch.Tensor:
+        return sum((m.weight**2).sum() for m in self.net if isinstance(m, nn.Linear))
+
+
+def build_actor(spec: ActorSpec) -> nn.Module:
+    if spec.kind == "paper":
+        return PaperActor(spec)
+    if spec.kind == "mlp":
+        return MLPActor(spec)
+    raise ValueError(f"unknown actor kind {spec.kind!r} (expected 'paper' or 'mlp')")

@@ -1,0 +1,151 @@
+"""The policy contract (DESIGN.md, Checkpoint): save and load a policy that is enough to act.
+
+A policy file holds the actor weights (normaliser included), the actor spec, the training
+configuration that produced it, the observation layout version and the robot description hash.
+Loading it against another robot or layout fails with a clear message. Writes are atomic.
+This module is what `dyn_test` and evaluation import; it has no training code.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import robot
+from kin_train.networks import ActorSpec, build_actor
+from kin_train.observation import ACT_DIM, OBS_DIM, OBS_LAYOUT_VERSION
+
+POLICY_FORMAT = "humanoid-multi-ik/policy/v1"
+PACKAGE_POLICY_DIR = Path(__file__).with_name("policies")
+SHIPPED_POLICY = PACKAGE_POLICY_DIR / "default.pt"
+RUNS_DIR = Path("runs")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint or policy file is missing, corrupt or made for another robot/layout."""
+
+
+def atomic_write_bytes(path: Path | str, data: bytes) -> None:
+    """Write `data` to `path` via a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_torch_save(obj: Any, path: Path | str) -> None:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def atomic_write_json(path: Path | str, obj: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+
+
+def safe_torch_load(path: Path | str, what: str = "checkpoint") -> dict:
+    """torch.load with errors that name the file instead of a traceback from inside torch."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{what} {path} not found")
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:
+        raise CheckpointError(f"{what} {path} is truncated or corrupt ({type(exc).__name__}: "
+                              f"{str(exc)[:200]})") from exc
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{what} {path} does not hold a dictionary")
+    return obj
+
+
+def policy_payload(actor: torch.nn.Module, spec: ActorSpec, config: dict) -> dict:
+    """The policy part of a checkpoint (DESIGN.md contract)."""
+    return {
+        "format": POLICY_FORMAT,
+        "actor_spec": spec.to_dict(),
+        "actor_state": {k: v.detach().cpu().clone() for k, v in actor.state_dict().items()},
+        "config": config,
+        "obs_layout_version": OBS_LAYOUT_VERSION,
+        "obs_dim": OBS_DIM,
+        "act_dim": ACT_DIM,
+        "robot_hash": robot.description_hash(),
+    }
+
+
+def save_policy(path: Path | str, actor: torch.nn.Module, spec: ActorSpec, config: dict) -> None:
+    atomic_torch_save(policy_payload(actor, spec, config), path)
+
+
+class Policy:
+    """A loaded actor: `policy(obs (N, 30)) -> action (N, 13)` in [-1, 1], greedy (eval mode,
+    no gradients), on the device and dtype of `obs`."""
+
+    def __init__(self, actor: torch.nn.Module, spec: ActorSpec, config: dict, path: Path | None):
+        self.actor = actor.eval()
+        self.spec, self.config, self.path = spec, config, path
+
+    def to(self, device: torch.device | str, dtype: torch.dtype = torch.float32) -> Policy:
+        self.actor.to(device=device, dtype=dtype)
+        return self
+
+    @torch.no_grad()
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        p = next(self.actor.parameters())
+        return self.actor(obs.to(p.device, p.dtype)).to(obs.dtype)
+
+
+def policy_from_payload(payload: dict, path: Path | None = None) -> Policy:
+    """Validate a policy payload and build the Policy."""
+    where = f"policy {path}" if path else "policy"
+    if payload.get("format") != POLICY_FORMAT:
+        raise CheckpointError(f"{where}: not a policy file (format {payload.get('format')!r}, "
+                              f"expected {POLICY_FORMAT!r})")
+    if payload.get("obs_layout_version") != OBS_LAYOUT_VERSION:
+        raise CheckpointError(f"{where}: made for observation layout "
+                              f"v{payload.get('obs_layout_version')}, this code uses "
+                              f"v{OBS_LAYOUT_VERSION}")
+    if payload.get("robot_hash") != robot.description_hash():
+        raise CheckpointError(f"{where}: made for another robot description (hash "
+                              f"{str(payload.get('robot_hash'))[:12]}…, this robot's is "
+                              f"{robot.description_hash()[:12]}…); retrain it for this robot")
+    spec = ActorSpec.from_dict(payload["actor_spec"])
+    actor = build_actor(spec)
+    try:
+        actor.load_state_dict(payload["actor_state"])
+    except Exception as exc:
+        raise CheckpointError(f"{where}: actor weights do not fit its spec ({exc})") from exc
+    return Policy(actor, spec, payload.get("config", {}), path)
+
+
+def load_policy(path: Path | str) -> Policy:
+    """Load a policy from a policy file or from a training checkpoint (its `policy` entry)."""
+    path = Path(path)
+    obj = safe_torch_load(path, "policy")
+    payload = obj.get("policy", obj)  # a full training checkpoint nests it
+    return policy_from_payload(payload, path)
+
+
+def default_policy_path() -> Path:
+    """The shipped policy if present, else the newest `runs/*/policy.pt`."""
+    if SHIPPED_POLICY.is_file():
+        return SHIPPED_POLICY
+    runs = sorted(RUNS_DIR.glob("*/policy.pt"), key=lambda p: p.stat().st_mtime)
+    if runs:
+        return runs[-1]
+    raise CheckpointError("no policy: none is shipped at kin_train/policies/default.pt and no "
+                          "runs/*/policy.pt exists; train one with `make train`")

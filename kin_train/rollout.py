@@ -1,0 +1,132 @@
+"""Batched kinematic rollouts: the public Python entry point for running a policy.
+
+    from kin_train.rollout import rollout
+    traj = rollout("kin_train/policies/default.pt", q_start, goals, steps=150)
+    traj.hands[-1]   # (N, 2, 3) final hand positions, world frame
+
+All N pairs run at once on the kinematic model; inputs are validated here (the training hot
+path skips these checks).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import robot
+from kin_train.env import EnvConfig, ReachEnv
+from kin_train.model import KinematicModel
+from kin_train.policy import Policy, load_policy
+
+PolicyLike = Callable[[torch.Tensor], torch.Tensor] | str | Path
+
+
+@dataclass
+class Trajectory:
+    """Whole trajectories of N rollouts over T steps (index 0 is the start)."""
+
+    q: torch.Tensor  # (T+1, N, 13) rad
+    hands: torch.Tensor  # (T+1, N, 2, 3) world frame
+    goals: torch.Tensor  # (N, 2, 3)
+    margin: torch.Tensor  # (T+1, N) ZMP stability margin, m (+ inside)
+    collided: torch.Tensor  # (T+1, N) bool
+    unstable: torch.Tensor  # (T+1, N) bool: margin below the configured minimum
+    reward: torch.Tensor  # (T, N)
+    dist: torch.Tensor  # (T+1, N, 2) per-hand distance to its goal, m
+
+    @property
+    def violation(self) -> torch.Tensor:
+        """(T+1, N) bool: unstable or in self-collision at that step."""
+        return self.collided | self.unstable
+
+
+class InputError(ValueError):
+    """Bad user input (shapes, dtypes, non-finite values, joint limits)."""
+
+
+def validate_inputs(q_start, goals, where: str = "input") -> tuple[torch.Tensor, torch.Tensor]:
+    """Check `q_start (N, 13)` and `goals (N, 2, 3)`; returns float64 tensors."""
+    out = []
+    for name, x, shape in (("q_start", q_start, (13,)), ("goals", goals, (2, 3))):
+        x = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
+        if not (x.is_floating_point()):
+            raise InputError(f"{where}: {name} must be floating point, got {x.dtype}")
+        if x.ndim != 1 + len(shape) or tuple(x.shape[1:]) != shape:
+            raise InputError(f"{where}: {name} must have shape (N, {', '.join(map(str, shape))})"
+                             f", got {tuple(x.shape)}")
+        if not torch.isfinite(x).all():
+            bad = int((~torch.isfinite(x)).reshape(x.shape[0], -1).any(1).nonzero()[0, 0])
+            raise InputError(f"{where}: {name} has NaN or inf (first at row {bad})")
+        out.append(x.detach().to(torch.float64))
+    q, g = out
+    if q.shape[0] != g.shape[0]:
+        raise InputError(f"{where}: q_start has {q.shape[0]} rows but goals has {g.shape[0]}")
+    if q.shape[0] == 0:
+        raise InputError(f"{where}: no rows")
+    lo = torch.as_tensor(robot.UPPER_BODY_LOWER) - 1e-6
+    hi = torch.as_tensor(robot.UPPER_BODY_UPPER) + 1e-6
+    outside = (q < lo) | (q > hi)
+    if outside.any():
+        row, col = (int(v) for v in outside.nonzero()[0])
+        raise InputError(f"{where}: q_start row {row} joint {robot.UPPER_BODY_JOINTS[col]} = "
+                         f"{q[row, col]:.4f} rad is outside its limits "
+                         f"[{robot.UPPER_BODY_LOWER[col]:.4f}, {robot.UPPER_BODY_UPPER[col]:.4f}]")
+    return q, g
+
+
+def as_policy(policy: PolicyLike) -> Callable[[torch.Tensor], torch.Tensor]:
+    if isinstance(policy, (str, Path)):
+        return load_policy(policy)
+    if not callable(policy):
+        raise InputError("policy must be a callable observation -> action or a checkpoint path")
+    return policy
+
+
+@torch.no_grad()
+def rollout(
+    policy: PolicyLike,
+    q_start,
+    goals,
+    steps: int | None = None,
+    config: EnvConfig | None = None,
+    model: KinematicModel | None = None,
+    device: torch.device | str = "cpu",
+    dtype: torch.dtype = torch.float32,
+) -> Trajectory:
+    """Roll N start configurations `q_start (N, 13)` towards `goals (N, 2, 3)` for `steps`
+    (default: the episode length, 150) with `policy`, all at once. Episodes are not cut short
+    by violations: they are recorded so that the whole trajectory can be judged."""
+    q, g = validate_inputs(q_start, goals, "rollout")
+    act = as_policy(policy)
+    if isinstance(act, Policy):
+        act.to(device, dtype)
+    n = q.shape[0]
+    cfg = replace(config or EnvConfig(), num_envs=n, auto_reset=False,
+                  terminate_on_violation=False, pool_size=min(256, (config or EnvConfig()).pool_size))
+    steps = cfg.episode_length if steps is None else int(steps)
+    if model is None:
+        model = KinematicModel(device=device, dtype=dtype)
+    env = ReachEnv(cfg, torch.Generator(model.device).manual_seed(0), model=model)
+    obs = env.set_state(q, g)
+    state = env.state
+    qs, hands, margins, collided = [env.q], [state.hands], [state.margin], [state.collided]
+    rewards = []
+    for _ in range(steps):
+        obs, r, _, _, info = env.step(act(obs))
+        qs.append(env.q)
+        hands.append(env.state.hands)
+        margins.append(info["margin"])
+        collided.append(info["collided"])
+        rewards.append(r)
+    hands_t = torch.stack(hands)
+    margin_t = torch.stack(margins)
+    return Trajectory(
+        q=torch.stack(qs), hands=hands_t, goals=env.goals, margin=margin_t,
+        collided=torch.stack(collided), unstable=margin_t < cfg.min_margin,
+        reward=torch.stack(rewards) if rewards else torch.zeros(0, n),
+        dist=(hands_t - env.goals[None]).norm(dim=-1),
+    )
