@@ -156,6 +156,11 @@ class ReachEnv:
                                      unstable, self.state.spine_top)
         return self.obs
 
+    def detach_(self) -> None:
+        """Cut the autograd graph at the current state (truncated backpropagation)."""
+        self.q, self.goals, self.obs = self.q.detach(), self.goals.detach(), self.obs.detach()
+        self.episode_return = self.episode_return.detach()
+
     # --- stepping -------------------------------------------------------------------------
     def integrate(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """q + v * dt with v = clip(action, -1, 1) * velocity limit, clipped to joint limits."""

@@ -111,6 +111,11 @@ class KinematicModel:
         """Kinematic state of `q (N, 13)` (the model's dtype and device)."""
         return KinematicState(*self._forward(q))
 
+    def eager(self, q: torch.Tensor) -> KinematicState:
+        """The same without torch.compile: for calls of varying batch size (sampling), which
+        would otherwise recompile for every new N."""
+        return KinematicState(*self._forward_tensors(q))
+
     def _com(self, poses: dict[str, Pose]) -> list[Scalar]:
         moment: list[Scalar] = [0.0, 0.0, 0.0]
         for name, (mass, local) in self.masses.items():

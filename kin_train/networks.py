@@ -44,13 +44,15 @@ class ActorSpec:
     kind: str = "paper"  # "paper" | "mlp"
     hidden: tuple[int, ...] = (700, 400)
     dropout: tuple[float, ...] = (0.2, 0.2)  # paper actor only
+    reach_features: bool = False  # mlp only: add goal - hand errors (see ReachFeatures)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> ActorSpec:
-        return cls(kind=d["kind"], hidden=tuple(d["hidden"]), dropout=tuple(d.get("dropout", ())))
+        return cls(kind=d["kind"], hidden=tuple(d["hidden"]), dropout=tuple(d.get("dropout", ())),
+                   reach_features=bool(d.get("reach_features", False)))
 
 
 class PaperActor(nn.Module):
@@ -94,14 +96,32 @@ class PaperCritic(nn.Module):
         return sum((m.weight**2).sum() for m in self.net if isinstance(m, nn.Linear))
 
 
+class ReachFeatures(nn.Module):
+    """Extra inputs computed from the observation: the per-hand error goal - hand (6), scaled
+    by 1 / `scale` m, and its per-hand norm on a log scale (2), so that millimetre errors are
+    visible to the network next to metre-scale positions."""
+
+    def __init__(self, scale: float = 0.02):
+        super().__init__()
+        self.scale = scale
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        err = (obs[:, 19:25] - obs[:, 13:19]).reshape(-1, 2, 3)
+        norm = err.norm(dim=-1)
+        feats = [err.reshape(-1, 6) / self.scale, torch.log(norm + 1e-4) + 4.0]
+        return torch.cat(feats, dim=-1)
+
+
 class MLPActor(nn.Module):
-    """Plain actor: normaliser -> (Linear -> ELU) x len(hidden) -> Linear -> tanh."""
+    """Plain actor: normaliser (+ reach features) -> (Linear -> ELU) x len(hidden) -> Linear
+    -> tanh."""
 
     def __init__(self, spec: ActorSpec):
         super().__init__()
         self.normalizer = ObsNormalizer()
+        self.features = ReachFeatures() if spec.reach_features else None
         layers: list[nn.Module] = []
-        width = OBS_DIM
+        width = OBS_DIM + (8 if self.features is not None else 0)
         for h in spec.hidden:
             layers += [nn.Linear(width, h), nn.ELU()]
             width = h
@@ -111,7 +131,10 @@ class MLPActor(nn.Module):
         self.net = nn.Sequential(*layers, last, nn.Tanh())
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return self.net(self.normalizer(obs))
+        x = self.normalizer(obs)
+        if self.features is not None:
+            x = torch.cat([x, self.features(obs)], dim=-1)
+        return self.net(x)
 
 
 class MLPCritic(nn.Module):

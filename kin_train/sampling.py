@@ -36,7 +36,8 @@ def sample_valid(
     qs, hands, spines, have = [], [], [], 0
     for _ in range(max_rounds):
         q = uniform_configurations(model, max(2 * (n - have), 256), generator)
-        state = model(q)
+        with torch.no_grad():
+            state = model.eager(q)
         ok = (state.margin >= min_margin) & ~state.collided
         qs.append(q[ok])
         hands.append(state.hands[ok])
@@ -48,3 +49,20 @@ def sample_valid(
         raise RuntimeError(f"could not sample {n} valid configurations in {max_rounds} rounds: "
                            f"is min_margin={min_margin} m too large?")
     return torch.cat(qs)[:n], torch.cat(hands)[:n], torch.cat(spines)[:n]
+
+
+def observation_statistics(
+    model: KinematicModel, generator: torch.Generator, min_margin: float, n: int = 8192
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Mean and std `(30,)` of observations of valid configurations with independent valid
+    goal pairs (the distribution resets draw from). Flags keep mean 0, std 1."""
+    from kin_train.observation import OBS_SLICES, build_observation
+
+    q, hands, spine = sample_valid(model, n, generator, min_margin)
+    _, goals, _ = sample_valid(model, n, generator, min_margin)
+    zero = torch.zeros(n, dtype=model.dtype, device=model.device)
+    obs = build_observation(q, hands, goals, zero, zero, spine)
+    mean, std = obs.mean(0), obs.std(0)
+    for flag in ("collided", "unstable"):
+        mean[OBS_SLICES[flag]], std[OBS_SLICES[flag]] = 0.0, 1.0
+    return mean, std

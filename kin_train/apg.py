@@ -1,0 +1,145 @@
+"""Analytic policy gradient (APG) through short differentiable rollouts of the kinematic model.
+
+The whole step — integration, FK, CoM/ZMP margin, box penetration depth — is differentiable, so
+the actor is trained by backpropagating a smooth surrogate of the task through `horizon` steps
+of N environments at once (truncated backpropagation through time; the state carries over
+between windows). The surrogate per step and environment is
+
+    mean_i sqrt(d_i^2 + eps^2)                          reach, both hands
+    + w_s * relu(min_margin + buffer_s - margin)        stability hinge (ZMP margin, m)
+    + w_c * sum_pairs relu(depth + buffer_c)            self-collision hinge (SAT depth, m)
+    + w_a * mean(a^2)                                   smoothness
+
+Stability and self-collision stay hard constraints at evaluation: they are judged by the env's
+flags, as in the paper's reward; the hinges ask for a little clearance beyond them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+from kin_train.config import TrainConfig, to_dict
+from kin_train.env import ReachEnv
+from kin_train.model import KinematicModel
+from kin_train.networks import ActorSpec, build_actor
+from kin_train.policy import policy_payload
+from kin_train.sampling import observation_statistics
+
+
+class EpisodeTracker:
+    """Collects finished episodes from the env's info (one host sync per env step)."""
+
+    def __init__(self) -> None:
+        self.episodes = 0
+
+    def collect(self, info: dict, terminated: torch.Tensor, truncated: torch.Tensor) -> list[dict]:
+        done = terminated | truncated
+        idx = done.nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            return []
+        dist = info["dist"][idx].detach().cpu().double()
+        ret = info["episode_return"][idx].detach().cpu().double()
+        length = info["episode_length"][idx].cpu()
+        term = terminated[idx].cpu()
+        collided = info["collided"][idx].cpu()
+        reached = (info["reached"][idx].all(-1) & ~terminated[idx]).cpu()
+        out = []
+        for k in range(idx.numel()):
+            self.episodes += 1
+            out.append({
+                "episode": self.episodes, "avg_reward": float(ret[k] / length[k]),
+                "return": float(ret[k]), "length": int(length[k]),
+                "err_left_mm": float(dist[k, 0] * 1e3), "err_right_mm": float(dist[k, 1] * 1e3),
+                "terminated": bool(term[k]), "collided": bool(collided[k]),
+                "success": bool(reached[k]),
+            })
+        return out
+
+
+class APGTrainer:
+    """APG on a `ReachEnv` of `cfg.env.num_envs` environments."""
+
+    def __init__(self, cfg: TrainConfig):
+        self.cfg = cfg
+        a = cfg.apg
+        device = torch.device(cfg.device)
+        self.generator = torch.Generator(device).manual_seed(cfg.seed)
+        self.model = KinematicModel(device=device, dtype=torch.float32, compile=a.compile)
+        self.env = ReachEnv(cfg.env, self.generator, model=self.model)
+        self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=True)
+        self.actor = build_actor(self.spec).to(device)
+        mean, std = observation_statistics(self.model, self.generator, cfg.env.min_margin)
+        self.actor.normalizer.set(mean, std)
+        self.opt = torch.optim.Adam(self.actor.parameters(), lr=a.lr)
+        self.updates = 0
+        self.env_steps = 0
+        self.tracker = EpisodeTracker()
+        self.progress = 0.0  # fraction of the run done, set by the loop (drives the lr schedule)
+
+    def _lr(self) -> float:
+        a = self.cfg.apg
+        return a.lr_final + 0.5 * (a.lr - a.lr_final) * (1 + math.cos(math.pi * min(self.progress, 1.0)))
+
+    def iterate(self) -> tuple[list[dict], dict[str, float]]:
+        """One update: roll `horizon` steps with gradients, backpropagate, step Adam."""
+        a, env = self.cfg.apg, self.env
+        for group in self.opt.param_groups:
+            group["lr"] = self._lr()
+        obs = env.obs
+        total = torch.zeros((), device=env.device)
+        terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "action": 0.0}
+        records: list[dict] = []
+        for _ in range(a.horizon):
+            action = self.actor(obs)
+            obs, _, terminated, truncated, info = env.step(action)
+            st = env.state
+            reach = torch.sqrt(info["dist"] ** 2 + a.reach_eps**2).mean(-1)
+            stab = torch.relu(self.cfg.env.min_margin + a.stability_buffer - st.margin)
+            coll = torch.relu(st.pair_depth + a.collision_buffer).sum(-1)
+            act = (action**2).mean(-1)
+            total = total + (reach + a.w_stability * stab + a.w_collision * coll
+                             + a.w_action * act).mean()
+            for k, v in (("reach", reach), ("stability", stab), ("collision", coll), ("action", act)):
+                terms[k] += float(v.detach().mean()) / a.horizon
+            records += self.tracker.collect(info, terminated, truncated)
+        loss = total / a.horizon
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), a.grad_clip)
+        self.opt.step()
+        env.detach_()
+        self.updates += 1
+        self.env_steps += a.horizon * env.num_envs
+        return records, {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
+                         "lr": self._lr(), **terms}
+
+    # --- checkpoints ----------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        env = self.env
+        return {
+            "actor": self.actor.state_dict(), "opt": self.opt.state_dict(),
+            "updates": self.updates, "env_steps": self.env_steps,
+            "episodes": self.tracker.episodes, "progress": self.progress,
+            "generator": self.generator.get_state(),
+            "env": {"q": env.q, "goals": env.goals, "t": env.t, "obs": env.obs,
+                    "episode_return": env.episode_return,
+                    "pool": (env._pool_q, env._pool_hands, env._pool_spine),
+                    "steps_since_pool": env._steps_since_pool},
+        }
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.actor.load_state_dict(sd["actor"])
+        self.opt.load_state_dict(sd["opt"])
+        self.updates, self.env_steps = sd["updates"], sd["env_steps"]
+        self.tracker.episodes, self.progress = sd["episodes"], sd["progress"]
+        self.generator.set_state(sd["generator"])
+        e, env = sd["env"], self.env
+        env.q, env.goals, env.t, env.obs = e["q"], e["goals"], e["t"], e["obs"]
+        env.episode_return = e["episode_return"]
+        env._pool_q, env._pool_hands, env._pool_spine = e["pool"]
+        env._steps_since_pool = e["steps_since_pool"]
+
+    def policy(self) -> dict:
+        return policy_payload(self.actor, self.spec, to_dict(self.cfg))

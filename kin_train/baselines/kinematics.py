@@ -1,0 +1,184 @@
+"""First-order kinematics for the Jacobian solvers, batched over N configurations.
+
+`Linearizer` turns the kinematic model into what a constrained IK step needs at `q (N, 13)`:
+
+- the augmented hand Jacobian `J (N, 6, 13)` (left hand rows 0-2, right 3-5) and the CoM
+  Jacobian, both analytic from the fast FK poses: for revolute joint i with world axis a_i
+  through p_i, a point x downstream of it moves as a_i x (x - p_i); the CoM column is
+  (m_i / M) a_i x (c_i - p_i) with m_i, c_i the mass and CoM of the subtree below joint i;
+- the gradient of the ZMP stability margin `(N, 13)`: the polygon-distance gradient in the
+  ground plane (autograd on `polygon_margin` alone) times the CoM Jacobian's x-y rows;
+- for the `k` checked link-box pairs closest to contact in each row, their signed SAT depth
+  and its gradient `(N, k, 13)` (autograd through FK and the SAT of those pairs only, one
+  backward pass for all rows and pairs at once).
+
+Everything stays on the model's device and dtype; there is no Python loop over rows.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+import robot
+from kin_train.collision import sat_depth_soa
+from kin_train.fk import Pose, Scalar
+from kin_train.model import KinematicModel, KinematicState, polygon_margin
+
+
+@dataclass
+class Linearization:
+    """First-order model of hands and constraints at `q (N, 13)`."""
+
+    J_hands: torch.Tensor  # (N, 6, 13) d(left xyz, right xyz)/dq
+    margin_grad: torch.Tensor  # (N, 13) d margin / dq
+    pair_index: torch.Tensor  # (N, k) long: the k pairs closest to contact, per row
+    pair_depth: torch.Tensor  # (N, k) their signed SAT depth (> 0 overlapping)
+    pair_grad: torch.Tensor  # (N, k, 13) d depth / dq
+
+
+def _full(x: Scalar, like: torch.Tensor) -> torch.Tensor:
+    return x if isinstance(x, torch.Tensor) else like.new_full(like.shape[:1], x)
+
+
+def _stack3(xs: list[Scalar], like: torch.Tensor) -> torch.Tensor:
+    return torch.stack([_full(x, like) for x in xs], dim=-1)
+
+
+class Linearizer:
+    """Analytic Jacobians and constraint gradients of a `KinematicModel`."""
+
+    def __init__(self, model: KinematicModel):
+        self.model = model
+        steps = model.fast_fk.steps
+        children: dict[str, list[str]] = {}
+        for st in steps:
+            children.setdefault(st.parent, []).append(st.child)
+
+        def below(frame: str) -> set[str]:
+            out, stack = {frame}, [frame]
+            while stack:
+                for c in children.get(stack.pop(), []):
+                    out.add(c)
+                    stack.append(c)
+            return out
+
+        joint_steps = sorted((st for st in steps if st.upper_index >= 0),
+                             key=lambda st: st.upper_index)
+        if [st.upper_index for st in joint_steps] != list(range(len(robot.UPPER_BODY_JOINTS))):
+            raise RuntimeError("the FK chain does not move every upper-body joint exactly once")
+        #: per upper joint: (child frame, principal axis index, sign)
+        self.joints = [(st.child, st.axis, st.sign) for st in joint_steps]
+        subtree = [below(st.child) for st in joint_steps]
+        tensor = dict(dtype=model.dtype, device=model.device)
+        self.hand_mask = torch.tensor(
+            [[1.0 if h in sub else 0.0 for sub in subtree] for h in robot.HAND_FRAMES], **tensor
+        )  # (2, 13)
+        self.mass_links = list(model.masses)
+        masses = torch.tensor([model.masses[n][0] for n in self.mass_links], **tensor)
+        # D[i, l] = mass of link l when it lies below joint i, else 0.
+        self.mass_below = torch.stack([
+            masses * torch.tensor([1.0 if n in sub else 0.0 for n in self.mass_links], **tensor)
+            for sub in subtree])  # (13, L)
+        self.total_mass = float(model.total_mass)
+        # Collision boxes, as in CollisionBoxes.sat_depth.
+        boxes = model.boxes
+        self.box_names = list(boxes.boxes)
+        index = {n: k for k, n in enumerate(self.box_names)}
+        self.pair_a = torch.tensor([index[a] for a, _ in model.pairs], device=model.device)
+        self.pair_b = torch.tensor([index[b] for _, b in model.pairs], device=model.device)
+        self.box_half = torch.tensor([boxes.boxes[n].half for n in self.box_names], **tensor)
+
+    # --- hands and CoM ------------------------------------------------------------------
+    def joint_frames(self, poses: dict[str, Pose], like: torch.Tensor):
+        """World axes `a (N, 13, 3)` and origins `p (N, 13, 3)` of the upper-body joints."""
+        axes, origins = [], []
+        for child, axis, sign in self.joints:
+            pose = poses[child]
+            axes.append(_stack3([x * sign for x in pose.column(axis)], like))
+            origins.append(_stack3(pose.p, like))
+        return torch.stack(axes, dim=1), torch.stack(origins, dim=1)
+
+    def hands_and_jacobians(self, q: torch.Tensor):
+        """Hands `(N, 2, 3)`, hand Jacobian `(N, 6, 13)`, CoM `(N, 3)`, CoM Jacobian
+        `(N, 3, 13)` at `q (N, 13)` (no autograd)."""
+        with torch.no_grad():
+            poses = self.model.fast_fk(q)
+            a, p = self.joint_frames(poses, q)
+            hands = torch.stack([_stack3(poses[f].p, q) for f in robot.HAND_FRAMES], dim=1)
+            lever = hands[:, :, None, :] - p[:, None, :, :]  # (N, 2, 13, 3)
+            Jh = torch.linalg.cross(a[:, None].expand_as(lever), lever, dim=-1)
+            Jh = Jh * self.hand_mask[None, :, :, None]
+            J_hands = Jh.permute(0, 1, 3, 2).reshape(q.shape[0], 6, q.shape[1])
+            centres = torch.stack([_stack3(poses[n].apply(self.model.masses[n][1]), q)
+                                   for n in self.mass_links], dim=1)  # (N, L, 3)
+            moment = torch.einsum("il,nlk->nik", self.mass_below, centres)  # (N, 13, 3)
+            m_below = self.mass_below.sum(-1)  # (13,)
+            Jc = torch.linalg.cross(a, moment - m_below[None, :, None] * p, dim=-1)
+            J_com = (Jc / self.total_mass).transpose(1, 2)  # (N, 3, 13)
+            com = (centres * self.mass_below.new_tensor(
+                [self.model.masses[n][0] for n in self.mass_links])[None, :, None]).sum(1) \
+                / self.total_mass
+        return hands, J_hands, com, J_com
+
+    def margin_gradient(self, com: torch.Tensor, J_com: torch.Tensor) -> torch.Tensor:
+        """d margin / dq `(N, 13)` from the CoM and its Jacobian."""
+        with torch.enable_grad():
+            zmp = com[:, :2].detach().requires_grad_(True)
+            (g,) = torch.autograd.grad(polygon_margin(zmp, self.model.polygon).sum(), zmp)
+        return torch.einsum("nk,nkj->nj", g, J_com[:, :2, :])
+
+    # --- collision pairs -----------------------------------------------------------------
+    def selected_pair_depth(self, q: torch.Tensor, pair_index: torch.Tensor) -> torch.Tensor:
+        """Signed SAT depth `(N, k)` of the pairs `pair_index (N, k)` (differentiable)."""
+        poses = self.model.fast_fk(q)
+        comps: list[list[torch.Tensor]] = [[] for _ in range(12)]
+        for name in self.box_names:
+            pose = poses[name]
+            values = pose.apply(self.model.boxes.boxes[name].centre) + \
+                [x for row in pose.R for x in row]
+            for k, x in enumerate(values):
+                comps[k].append(_full(x, q))
+        box = [torch.stack(c, dim=-1) for c in comps]  # 12 x (N, K)
+        ia, ib = self.pair_a[pair_index], self.pair_b[pair_index]  # (N, k)
+        a = [c.gather(1, ia) for c in box]
+        b = [c.gather(1, ib) for c in box]
+        ha, hb = self.box_half[ia].unbind(-1), self.box_half[ib].unbind(-1)
+        Ra = [a[3:6], a[6:9], a[9:12]]
+        Rb = [b[3:6], b[6:9], b[9:12]]
+        return sat_depth_soa(a[:3], Ra, ha, b[:3], Rb, hb)
+
+    def pair_gradients(self, q: torch.Tensor, pair_index: torch.Tensor):
+        """Depth `(N, k)` and gradient `(N, k, 13)` of the pairs `pair_index (N, k)`: one FK
+        of N * k rows, one backward pass."""
+        n, k = pair_index.shape
+        if n == 0 or k == 0:
+            return q.new_zeros(n, k), q.new_zeros(n, k, q.shape[1])
+        with torch.enable_grad():
+            rep = q.detach()[:, None, :].expand(n, k, q.shape[1]).reshape(n * k, -1)
+            rep = rep.clone().requires_grad_(True)
+            depth = self.selected_pair_depth(rep, pair_index.reshape(n * k, 1))[:, 0]
+            (g,) = torch.autograd.grad(depth.sum(), rep)
+        return depth.detach().reshape(n, k), g.reshape(n, k, -1)
+
+    def linearize(self, q: torch.Tensor, state: KinematicState, k_pairs: int = 3,
+                  activation: float = 0.02) -> Linearization:
+        """Everything a constrained step needs at `q`, given its `state = model(q)`.
+
+        The `k_pairs` pairs with the largest depth in each row are returned; gradients are
+        computed only for rows where at least one pair is within `activation` m of contact
+        (others get zero gradients and their depth, which makes the constraint inactive).
+        """
+        hands, J_hands, com, J_com = self.hands_and_jacobians(q)
+        margin_grad = self.margin_gradient(com, J_com)
+        k = min(k_pairs, state.pair_depth.shape[1])
+        depth_k, index_k = state.pair_depth.topk(k, dim=1)
+        grad_k = q.new_zeros(q.shape[0], k, q.shape[1])
+        near = (depth_k[:, 0] > -activation).nonzero().squeeze(-1)
+        if near.numel():
+            d_near, g_near = self.pair_gradients(q[near], index_k[near])
+            grad_k[near] = g_near
+            depth_k = depth_k.clone()
+            depth_k[near] = d_near
+        return Linearization(J_hands, margin_grad, index_k, depth_k, grad_k)

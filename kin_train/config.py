@@ -1,0 +1,211 @@
+"""Training configuration: typed dataclasses with a docstring per field, and presets as data.
+
+Presets:
+- `default`: the analytic policy gradient trainer (`apg`) through short differentiable
+  rollouts of the batched kinematic model, the setting `make train` runs.
+- `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
+  actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
+- `paper`: DDPG exactly as the paper describes it (§3.2, Algorithm 1).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field, fields, is_dataclass
+from typing import Any
+
+from kin_train.env import EnvConfig
+
+
+@dataclass
+class DDPGConfig:
+    """DDPG-family settings (paper values unless a preset overrides them)."""
+
+    actor: str = "paper"
+    """Actor network: 'paper' (700-400 CReLU, BN, dropout) or 'mlp'."""
+    actor_hidden: tuple[int, ...] = (700, 400)
+    """Hidden layer widths of the actor."""
+    critic: str = "paper"
+    """Critic network: 'paper' (700-400 CReLU, BN, dropout 0.3/0.2) or 'mlp'."""
+    critic_hidden: tuple[int, ...] = (700, 400)
+    """Hidden layer widths of the critic."""
+    optimizer: str = "rmsprop"
+    """'rmsprop' (paper) or 'adam'."""
+    actor_lr: float = 1e-4
+    """Actor learning rate (paper 1e-4)."""
+    critic_lr: float = 1e-4
+    """Critic learning rate (paper 1e-4)."""
+    critic_l2: float = 0.01
+    """L2 coefficient on all critic weights, added to the critic loss (paper 0.01)."""
+    gamma: float = 0.99
+    """Discount factor (the paper does not state it; 0.99 is DDPG's)."""
+    buffer_size: int = 50_000
+    """Replay buffer capacity in transitions (paper 50,000)."""
+    batch_size: int = 64
+    """Minibatch size (paper 64)."""
+    warmup_steps: int = 64
+    """Transitions collected before the first update (Algorithm 1: R.size() > batch size)."""
+    updates_per_step: float = 1.0
+    """Gradient updates per vectorised env step (update-to-data ratio x num_envs)."""
+    tau: float = 0.0
+    """Soft target update rate; 0 selects the paper's hard copies below."""
+    actor_target_every: int = 1000
+    """Hard copy of the actor into its target every this many updates (paper 1000)."""
+    critic_target_every: int = 1100
+    """Hard copy of the critic into its target every this many updates (paper 1100)."""
+    twin_critics: bool = False
+    """TD3: two critics, the target uses their minimum."""
+    target_noise: float = 0.0
+    """TD3 target policy smoothing: std of the noise added to target actions (0 = off)."""
+    target_noise_clip: float = 0.5
+    """Clip of the target smoothing noise."""
+    policy_delay: int = 1
+    """Actor (and soft target) update every this many critic updates (TD3: 2)."""
+    noise_std: float = 0.3
+    """Initial std of the Gaussian exploration noise on actions in [-1, 1]."""
+    noise_decay: float = 0.9995
+    """Per-episode multiplicative decay of the exploration std (paper: 'decaying')."""
+    noise_min: float = 0.02
+    """Floor of the exploration std."""
+    obs_norm: bool = False
+    """Normalise observations with statistics of valid configurations (fixed at start)."""
+    her_ratio: float = 0.0
+    """Fraction of sampled transitions relabelled with future achieved hands as goals."""
+    her_horizon: int = 20
+    """Hindsight goals are taken up to this many steps ahead in the same episode."""
+
+
+@dataclass
+class APGConfig:
+    """Analytic policy gradient through differentiable rollouts of the kinematic model."""
+
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden layer widths of the MLP actor."""
+    lr: float = 1e-3
+    """Adam learning rate (cosine-decayed to lr_final over the run)."""
+    lr_final: float = 5e-5
+    """Learning rate at the end of the run."""
+    horizon: int = 16
+    """Steps of truncated backpropagation through the rollout per update."""
+    grad_clip: float = 1.0
+    """Global gradient-norm clip."""
+    reach_eps: float = 1e-3
+    """Smoothing of the distance loss sqrt(d^2 + eps^2) (m): keeps a unit pull near goals."""
+    w_stability: float = 20.0
+    """Weight of the stability hinge relu(min_margin + stability_buffer - margin) (per m)."""
+    stability_buffer: float = 0.005
+    """Extra ZMP margin (m) the smooth penalty asks for beyond the hard minimum."""
+    w_collision: float = 20.0
+    """Weight of the collision hinge relu(depth + collision_buffer) summed over pairs (per m)."""
+    collision_buffer: float = 0.005
+    """Clearance (m) the smooth collision penalty asks for between checked boxes."""
+    w_action: float = 1e-3
+    """Weight of the squared action (smoothness)."""
+    compile: bool = True
+    """torch.compile the kinematic model (faster on CPU after a one-off compile)."""
+
+
+@dataclass
+class TrainConfig:
+    """A training run: algorithm, budget, environment and algorithm settings."""
+
+    algo: str = "apg"
+    """'apg' (analytic policy gradient) or 'ddpg' (DDPG family, see `ddpg`)."""
+    seed: int = 0
+    """Seed of every random generator of the run."""
+    device: str = "cpu"
+    """Torch device."""
+    time_budget_s: float = 1500.0
+    """Wall-clock budget of the training loop in s (0 = no limit)."""
+    max_episodes: int = 0
+    """Stop after this many finished episodes (0 = no limit)."""
+    max_updates: int = 0
+    """Stop after this many gradient updates (0 = no limit)."""
+    checkpoint_every: int = 500
+    """Write a full resumable checkpoint every this many updates (and at the end)."""
+    threads: int = 2
+    """torch intra-op threads."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    ddpg: DDPGConfig = field(default_factory=DDPGConfig)
+    apg: APGConfig = field(default_factory=APGConfig)
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {
+        "algo": "apg",
+        "time_budget_s": 1500.0,
+        "env": {"num_envs": 1024},
+    },
+    "td3": {
+        "algo": "ddpg",
+        "time_budget_s": 1500.0,
+        "checkpoint_every": 5000,
+        "env": {"num_envs": 128},
+        "ddpg": {
+            "actor": "mlp", "actor_hidden": (256, 256), "critic": "mlp",
+            "critic_hidden": (256, 256), "optimizer": "adam", "actor_lr": 3e-4,
+            "critic_lr": 3e-4, "critic_l2": 0.0, "buffer_size": 1_000_000, "batch_size": 256,
+            "warmup_steps": 5000, "updates_per_step": 1.0, "tau": 0.005, "twin_critics": True,
+            "target_noise": 0.2, "policy_delay": 2, "noise_std": 0.2, "noise_decay": 1.0,
+            "noise_min": 0.2, "obs_norm": True, "her_ratio": 0.5,
+        },
+    },
+    "paper": {
+        "algo": "ddpg",
+        "time_budget_s": 0.0,
+        "max_episodes": 10_000,
+        "checkpoint_every": 5000,
+        "env": {"num_envs": 1},
+        "ddpg": {},
+    },
+}
+
+
+def _apply(obj: Any, overrides: dict[str, Any], where: str = "") -> None:
+    names = {f.name for f in fields(obj)}
+    for key, value in overrides.items():
+        if key not in names:
+            raise ValueError(f"unknown config field {where}{key!r}")
+        current = getattr(obj, key)
+        if is_dataclass(current):
+            _apply(current, value, f"{where}{key}.")
+        else:
+            setattr(obj, key, value)
+
+
+def make_config(preset: str = "default", overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """The preset's TrainConfig with dotted-path overrides applied (e.g. {'env': {...}})."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    cfg = TrainConfig()
+    _apply(cfg, copy.deepcopy(PRESETS[preset]))
+    if overrides:
+        _apply(cfg, overrides)
+    cfg.env.__post_init__()
+    return cfg
+
+
+def to_dict(obj: Any) -> dict[str, Any]:
+    out = {}
+    for f in fields(obj):
+        v = getattr(obj, f.name)
+        out[f.name] = to_dict(v) if is_dataclass(v) else (list(v) if isinstance(v, tuple) else v)
+    return out
+
+
+def from_dict(d: dict[str, Any]) -> TrainConfig:
+    cfg = TrainConfig()
+
+    def fill(obj, values):
+        for f in fields(obj):
+            if f.name not in values:
+                continue
+            cur = getattr(obj, f.name)
+            if is_dataclass(cur):
+                fill(cur, values[f.name])
+            else:
+                v = values[f.name]
+                setattr(obj, f.name, tuple(v) if isinstance(cur, tuple) else v)
+
+    fill(cfg, d)
+    return cfg

@@ -1,0 +1,280 @@
+"""Training CLI: `python -m kin_train.train --preset default` (what `make train` runs).
+
+Every config field is a flag (`--help` lists them all), e.g.
+
+    python -m kin_train.train --preset paper --run-dir runs/paper
+    python -m kin_train.train --preset default --env.num_envs 512 --apg.lr 3e-4
+    python -m kin_train.train --resume runs/paper          # continue a killed run
+
+A run directory holds `config.json`, `checkpoint.pt` (everything needed to resume, written
+atomically every `checkpoint_every` updates and at the end), `replay.pt` (DDPG), `policy.pt`
+(the policy alone, DESIGN.md contract), `episodes.csv`, `updates.csv` and the paper's
+Fig. 4 and Fig. 5 as `fig4_reward.png`, `fig5_error.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import platform
+import sys
+import time
+from dataclasses import fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from kin_train.config import PRESETS, TrainConfig, from_dict, make_config, to_dict
+from kin_train.policy import (
+    CheckpointError,
+    atomic_torch_save,
+    atomic_write_json,
+    safe_torch_load,
+)
+
+EPISODE_FIELDS = ["episode", "env_steps", "updates", "wall_s", "avg_reward", "return", "length",
+                  "err_left_mm", "err_right_mm", "terminated", "collided", "success"]
+
+
+def make_trainer(cfg: TrainConfig):
+    if cfg.algo == "apg":
+        from kin_train.apg import APGTrainer
+
+        return APGTrainer(cfg)
+    if cfg.algo == "ddpg":
+        from kin_train.ddpg import DDPGTrainer
+
+        return DDPGTrainer(cfg)
+    raise ValueError(f"unknown algo {cfg.algo!r} (expected 'apg' or 'ddpg')")
+
+
+# --- CLI ------------------------------------------------------------------------------------
+def _field_docs(cls) -> dict[str, str]:
+    """Field docstrings (the string literal after each field in the class body)."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    docs, body = {}, tree.body[0].body
+    for a, b in zip(body, body[1:], strict=False):
+        if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+            docs[a.target.id] = " ".join(str(b.value.value).split())
+    return docs
+
+
+def _add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = "") -> None:
+    docs = _field_docs(type(obj))
+    for f in fields(obj):
+        value = getattr(obj, f.name)
+        name = f"{prefix}{f.name}"
+        if is_dataclass(value):
+            _add_config_flags(parser, value, f"{name}.")
+            continue
+        help_text = f"{docs.get(f.name, '')} (default preset value: {value!r})"
+        if isinstance(value, bool):
+            parser.add_argument(f"--{name}", type=lambda s: s.lower() in ("1", "true", "yes"),
+                                default=None, metavar="BOOL", help=help_text)
+        elif isinstance(value, tuple):
+            parser.add_argument(f"--{name}", type=int, nargs="+", default=None, help=help_text)
+        else:
+            parser.add_argument(f"--{name}", type=type(value), default=None, help=help_text)
+
+
+def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in vars(args).items():
+        if value is None or key in ("preset", "run_dir", "resume", "quiet"):
+            continue
+        parts = key.split(".")
+        node = out
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+        node[parts[-1]] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="python -m kin_train.train",
+        description="Train a multi-goal IK policy on the batched kinematic model.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--preset", default="default", choices=sorted(PRESETS),
+                        help="configuration preset; flags below override its fields")
+    parser.add_argument("--run-dir", type=Path, default=None,
+                        help="output folder (default runs/<preset>-<timestamp>)")
+    parser.add_argument("--resume", type=Path, default=None,
+                        help="continue the run in this folder from its checkpoint")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_config_flags(parser, TrainConfig())
+    return parser
+
+
+# --- logging --------------------------------------------------------------------------------
+class CsvLog:
+    """Append-only CSV that survives crashes (flushed per write); on resume it is cut back to
+    the rows the checkpoint knows about."""
+
+    def __init__(self, path: Path, header: list[str], keep_rows: int | None = None):
+        self.path, self.header = path, header
+        if keep_rows is not None and path.exists():
+            with open(path, newline="") as f:
+                rows = list(csv.reader(f))[1:keep_rows + 1]
+            with open(path, "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(header)
+                w.writerows(rows)
+        elif not path.exists() or keep_rows is None:
+            with open(path, "w", newline="") as f:
+                csv.writer(f).writerow(header)
+        self.file = open(path, "a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=header, extrasaction="ignore")
+
+    def write(self, rows: list[dict]) -> None:
+        if rows:
+            self.writer.writerows(rows)
+            self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+
+def machine_description() -> str:
+    return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
+           f"torch {torch.__version__}, {platform.system()}"
+
+
+# --- the loop -------------------------------------------------------------------------------
+def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = False) -> dict:
+    """Run (or resume) training into `run_dir`; returns a summary dict."""
+    torch.set_num_threads(cfg.threads)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = run_dir / "checkpoint.pt"
+    trainer = make_trainer(cfg)
+    elapsed0 = 0.0
+    n_update_rows = None
+    if resume:
+        sd = safe_torch_load(ckpt_path, "checkpoint")
+        try:
+            trainer.load_state_dict(sd["trainer"])
+        except Exception as exc:
+            raise CheckpointError(f"checkpoint {ckpt_path} does not match this run's trainer "
+                                  f"({type(exc).__name__}: {exc})") from exc
+        elapsed0 = sd["elapsed_s"]
+        n_update_rows = sd.get("update_rows", 0)
+    else:
+        atomic_write_json(run_dir / "config.json", to_dict(cfg))
+    episodes = CsvLog(run_dir / "episodes.csv", EPISODE_FIELDS,
+                      keep_rows=trainer.tracker.episodes if resume else None)
+    update_fields = ["updates", "env_steps", "wall_s"]
+    updates_log: CsvLog | None = None
+    update_rows = n_update_rows or 0
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=cfg.time_budget_s or None, disable=quiet, unit="s", dynamic_ncols=True,
+               bar_format="{l_bar}{bar}| {n:.0f}/{total_fmt}s {postfix}", file=sys.stderr)
+    start = time.time()
+    last_ckpt = trainer.updates
+    recent: list[dict] = []
+
+    def elapsed() -> float:
+        return elapsed0 + time.time() - start
+
+    def save() -> None:
+        atomic_torch_save({"trainer": trainer.state_dict(), "config": to_dict(cfg),
+                           "elapsed_s": elapsed(), "update_rows": update_rows,
+                           "policy": trainer.policy()}, ckpt_path)
+        if hasattr(trainer, "save_replay"):
+            trainer.save_replay(run_dir / "replay.pt")
+
+    def finished() -> bool:
+        return bool((cfg.time_budget_s and elapsed() >= cfg.time_budget_s)
+                    or (cfg.max_episodes and trainer.tracker.episodes >= cfg.max_episodes)
+                    or (cfg.max_updates and trainer.updates >= cfg.max_updates))
+
+    steps_at, time_at = trainer.env_steps, time.time()
+    while not finished():
+        if cfg.time_budget_s:
+            trainer.progress = elapsed() / cfg.time_budget_s
+        elif cfg.max_episodes:
+            trainer.progress = trainer.tracker.episodes / cfg.max_episodes
+        elif cfg.max_updates:
+            trainer.progress = trainer.updates / cfg.max_updates
+        records, stats = trainer.iterate()
+        now = elapsed()
+        for r in records:
+            r.update(env_steps=trainer.env_steps, updates=trainer.updates, wall_s=round(now, 2))
+        episodes.write(records)
+        recent = (recent + records)[-1000:]
+        if stats:
+            if updates_log is None:
+                update_fields += sorted(stats)
+                updates_log = CsvLog(run_dir / "updates.csv", update_fields,
+                                     keep_rows=update_rows if resume else None)
+            if trainer.updates % 10 == 0:
+                updates_log.write([{"updates": trainer.updates, "env_steps": trainer.env_steps,
+                                    "wall_s": round(now, 2), **stats}])
+                update_rows += 1
+        if trainer.updates - last_ckpt >= cfg.checkpoint_every:
+            save()
+            last_ckpt = trainer.updates
+        if time.time() - time_at > 2.0 and not quiet:
+            rate = (trainer.env_steps - steps_at) / (time.time() - time_at)
+            steps_at, time_at = trainer.env_steps, time.time()
+            succ = sum(r["success"] for r in recent) / max(len(recent), 1)
+            err = sorted(max(r["err_left_mm"], r["err_right_mm"]) for r in recent)
+            med = err[len(err) // 2] if err else float("nan")
+            bar.n = min(now, cfg.time_budget_s) if cfg.time_budget_s else now
+            bar.set_postfix_str(f"ep {trainer.tracker.episodes} upd {trainer.updates} "
+                                f"{rate:,.0f} steps/s success {succ:.1%} median err {med:.1f} mm")
+    bar.close()
+    save()
+    atomic_torch_save(trainer.policy(), run_dir / "policy.pt")
+    episodes.close()
+    if updates_log:
+        updates_log.close()
+    summary = {"run_dir": str(run_dir), "episodes": trainer.tracker.episodes,
+               "updates": trainer.updates, "env_steps": trainer.env_steps,
+               "wall_clock_s": round(elapsed(), 1), "machine": machine_description(),
+               "command": " ".join(sys.argv)}
+    atomic_write_json(run_dir / "summary.json", summary)
+    try:
+        from kin_train.plots import plot_run
+
+        plot_run(run_dir)
+    except Exception as exc:  # a plotting problem must not lose a finished run
+        print(f"warning: plotting failed: {exc}", file=sys.stderr)
+    return summary
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        if args.resume:
+            cfg_path = args.resume / "config.json"
+            if not cfg_path.is_file():
+                raise CheckpointError(f"{cfg_path} not found: is {args.resume} a run folder?")
+            cfg = from_dict(json.loads(cfg_path.read_text()))
+            run_dir, resume = args.resume, True
+        else:
+            cfg = make_config(args.preset, _overrides(args))
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            run_dir, resume = args.run_dir or Path("runs") / f"{args.preset}-{stamp}", False
+            if (run_dir / "checkpoint.pt").exists():
+                raise CheckpointError(f"{run_dir} already holds a run: use --resume {run_dir} "
+                                      "or another --run-dir")
+        summary = train(cfg, run_dir, resume=resume, quiet=args.quiet)
+    except (CheckpointError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
