@@ -1,0 +1,151 @@
+"""Contact-derived quantities of one MuJoCo state: centre of pressure, self-contacts, falls.
+
+All functions read `mujoco.MjModel` / `mujoco.MjData` after a step or `mj_forward` (so that
+the contact list and the constraint forces belong together) and use `dyn_test.scene.SceneIndex`
+for the addresses. World frame as everywhere (robot/__init__.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+import torch
+from scipy.spatial import ConvexHull
+
+import robot
+from dyn_test.scene import SceneIndex
+from kin_train.model import polygon_margin
+
+
+@dataclass
+class FootForces:
+    """Ground reaction on the soles: total normal force (N) and the moments that give the
+    centre of pressure, `cop = moment_xy / normal`."""
+
+    normal: float  # N, sum of the vertical contact-force components on both feet
+    moment_xy: np.ndarray  # (2,) sum of fz * (x, y) over the foot contacts, N m
+
+    @property
+    def cop(self) -> np.ndarray:
+        """(2,) centre of pressure, world x-y; NaN when the feet carry no load."""
+        if self.normal <= 1e-9:
+            return np.full(2, np.nan)
+        return self.moment_xy / self.normal
+
+
+def foot_forces(model: mujoco.MjModel, data: mujoco.MjData, idx: SceneIndex) -> FootForces:
+    """Sum the floor-foot contact forces (mj_contactForce) of the current contact list.
+
+    The floor is the plane z = 0, so each contact force acts at its contact point on the
+    ground and the CoP of the vertical components is the ZMP of the ground reaction."""
+    ncon = data.ncon
+    normal, moment = 0.0, np.zeros(2)
+    if ncon == 0:
+        return FootForces(normal, moment)
+    geom = data.contact.geom[:ncon]
+    floor = idx.floor_geom
+    on_floor = (geom[:, 0] == floor) | (geom[:, 1] == floor)
+    other = np.where(geom[:, 0] == floor, geom[:, 1], geom[:, 0])
+    foot = on_floor & np.isin(other, idx.foot_geoms)
+    force6 = np.zeros(6)
+    for i in np.flatnonzero(foot):
+        c = data.contact[i]
+        if c.efc_address < 0:  # excluded from the solver (e.g. beyond margin)
+            continue
+        mujoco.mj_contactForce(model, data, int(i), force6)
+        world = c.frame.reshape(3, 3).T @ force6[:3]  # contact frame rows: normal, t1, t2
+        fz = abs(world[2])
+        normal += fz
+        moment += fz * c.pos[:2]
+    return FootForces(normal, moment)
+
+
+def sole_corners(data: mujoco.MjData, idx: SceneIndex) -> np.ndarray:
+    """(8, 2) world x-y corners of both sole rectangles at their current poses."""
+    hx, hy = robot.SOLE_HALF_EXTENTS
+    local = np.array([[-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0], [-hx, hy, 0.0]])
+    out = []
+    for s in idx.sole_sites:
+        R = data.site_xmat[s].reshape(3, 3)
+        out.append(local @ R.T + data.site_xpos[s])
+    return np.concatenate(out)[:, :2]
+
+
+def support_polygon(data: mujoco.MjData, idx: SceneIndex) -> np.ndarray:
+    """(V, 2) counter-clockwise convex hull of both soles where they are now (equal to the
+    kinematic model's `polygon` while the feet stay where they stood)."""
+    corners = sole_corners(data, idx)
+    return corners[ConvexHull(corners).vertices]
+
+
+def cop_margin(cop: np.ndarray, polygon: np.ndarray) -> float:
+    """Signed distance (m) of the CoP to the support polygon's boundary, + inside; -inf when
+    there is no CoP (no load on the feet). Same function as the kinematic model's ZMP margin."""
+    if not np.all(np.isfinite(cop)):
+        return -np.inf
+    m = polygon_margin(torch.as_tensor(cop, dtype=torch.float64)[None],
+                       torch.as_tensor(polygon, dtype=torch.float64))
+    return float(m[0])
+
+
+@dataclass(frozen=True)
+class ContactSets:
+    """Geom-pair lookup for classifying contacts, built once per model."""
+
+    checked: np.ndarray  # (ngeom, ngeom) bool: robot geom pairs of the kinematic checked pairs
+    robot: np.ndarray  # (ngeom,) bool: colliding robot geoms
+    foot: np.ndarray  # (ngeom,) bool: geoms of the two feet
+    floor: int
+
+    @classmethod
+    def build(cls, model: mujoco.MjModel, idx: SceneIndex,
+              checked_pairs: list[tuple[str, str]]) -> ContactSets:
+        body_of = {model.body(model.geom_bodyid[g]).name: [] for g in idx.robot_geoms}
+        for g in idx.robot_geoms:
+            body_of[model.body(model.geom_bodyid[g]).name].append(g)
+        checked = np.zeros((model.ngeom, model.ngeom), dtype=bool)
+        for a, b in checked_pairs:
+            for ga in body_of.get(a, []):
+                for gb in body_of.get(b, []):
+                    checked[ga, gb] = checked[gb, ga] = True
+        is_robot = np.zeros(model.ngeom, dtype=bool)
+        is_robot[idx.robot_geoms] = True
+        is_foot = np.zeros(model.ngeom, dtype=bool)
+        is_foot[idx.foot_geoms] = True
+        return cls(checked, is_robot, is_foot, idx.floor_geom)
+
+
+@dataclass
+class ContactSummary:
+    """Classification of the current contact list."""
+
+    checked_depth: float  # deepest penetration (m, >= 0) among checked self-collision pairs; 0
+    checked_pairs: list[tuple[int, int]]  # geom pairs of those contacts
+    other_self: int  # self-contacts between robot geoms outside the checked pairs
+    non_sole_floor: int  # contacts between the floor and a robot geom other than a foot
+
+    @property
+    def collided(self) -> bool:
+        return bool(self.checked_pairs)
+
+
+def classify_contacts(data: mujoco.MjData, sets: ContactSets) -> ContactSummary:
+    """Self-collisions among the checked pairs (penetrating contacts, dist < 0), other
+    self-contacts, and floor contacts of robot geoms other than the feet."""
+    ncon = data.ncon
+    if ncon == 0:
+        return ContactSummary(0.0, [], 0, 0)
+    geom = data.contact.geom[:ncon]
+    dist = data.contact.dist[:ncon]
+    g1, g2 = geom[:, 0], geom[:, 1]
+    penetrating = dist < 0.0
+    self_contact = sets.robot[g1] & sets.robot[g2] & penetrating
+    checked = self_contact & sets.checked[g1, g2]
+    floor_hit = ((g1 == sets.floor) & sets.robot[g2] & ~sets.foot[g2]) | (
+        (g2 == sets.floor) & sets.robot[g1] & ~sets.foot[g1])
+    pairs = [(int(a), int(b)) for a, b in geom[checked]]
+    depth = float(-dist[checked].min()) if pairs else 0.0
+    return ContactSummary(depth, pairs, int((self_contact & ~checked).sum()),
+                          int((floor_hit & penetrating).sum()))
