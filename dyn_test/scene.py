@@ -246,6 +246,9 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
     spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
                      builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
                      rgb1=[0.82, 0.84, 0.86], rgb2=[0.7, 0.72, 0.75])
+    spec.add_texture(name="sky", type=mujoco.mjtTexture.mjTEXTURE_SKYBOX,
+                     builtin=mujoco.mjtBuiltin.mjBUILTIN_GRADIENT, width=128, height=128,
+                     rgb1=[0.92, 0.94, 0.97], rgb2=[0.55, 0.62, 0.72])
     spec.add_material(name="grid", texrepeat=[8, 8],
                       textures=["", "grid", "", "", "", "", "", "", "", ""])
     world.add_geom(name=FLOOR, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.05],

@@ -1,0 +1,210 @@
+"""The dynamic reach environment: standing, self-collision, falls, observation, determinism."""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+import torch
+
+import robot
+from dyn_test.env import DynConfig, make_environment
+from dyn_test.episode import run_episode
+from dyn_test.scripted import JointTargetPolicy, ZeroPolicy
+from kin_train.env import EnvConfig, ReachEnv
+from kin_train.observation import OBS_DIM
+
+J = list(robot.UPPER_BODY_JOINTS)
+GOALS = np.array([[0.10, 0.15, 0.50], [0.10, -0.15, 0.50]])
+
+
+def _q(**angles) -> np.ndarray:
+    q = robot.UPPER_BODY_STANDING.copy()
+    for name, value in angles.items():
+        q[J.index(name)] = value
+    return q
+
+
+def test_zero_velocity_keeps_the_robot_standing_for_5_s(dyn_env):
+    env, task = dyn_env
+    steps = int(round(5.0 / robot.CONTROL_DT))
+    r = run_episode(env, task, ZeroPolicy(), robot.UPPER_BODY_STANDING, GOALS, steps=steps)
+    assert r.steps == steps and not r.fell and not r.diverged
+    assert not r.unstable.any() and not r.collided.any()
+    assert r.cop_margin.min() > 0.05  # the CoP stays near the middle of the feet
+    assert np.all(r.base_height > 0.43) and r.base_tilt.max() < 0.01
+    assert r.slip.max() < 1e-3
+    assert np.abs(r.hands - r.hands[0]).max() < 1e-3  # the pose is held
+    legs = [env.physics.model.ptr.joint(n).qposadr[0] for n in robot.LEG_JOINTS + robot.HEAD_JOINTS]
+    held = np.array([robot.STANDING_POSE[n] for n in robot.LEG_JOINTS + robot.HEAD_JOINTS])
+    assert np.abs(r.qpos[:, legs] - held).max() < 0.01
+
+
+def test_forearm_driven_into_the_torso_is_a_self_collision(dyn_env):
+    env, task = dyn_env
+    target = _q(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)
+    r = run_episode(env, task, JointTargetPolicy(target, speed=0.3), robot.UPPER_BODY_STANDING,
+                    GOALS, steps=40)
+    assert not r.collided[0]  # the start is free
+    assert r.collided.any() and not r.fell
+    torso = {"pelvis", "abdomen", "spine", "chest"}
+    assert any((a in torso) != (b in torso) and {a, b} & {"l_forearm", "l_upper_arm"}
+               for a, b in r.collision_pairs), r.collision_pairs
+    assert r.collision_depth.max() > 0
+    assert not r.success and "self-collision" in r.failure
+
+
+def test_torso_leaning_far_forward_is_a_fall_or_instability(dyn_env):
+    env, task = dyn_env
+    target = _q(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
+    r = run_episode(env, task, JointTargetPolicy(target, speed=1.0), robot.UPPER_BODY_STANDING,
+                    GOALS, steps=60)
+    assert not r.unstable[0]
+    assert r.fell or r.unstable.any()
+    assert r.cop_margin.min() < EnvConfig().min_margin
+    assert not r.success
+
+
+def test_fall_is_detected_and_ends_the_episode(dyn_env):
+    """A hard, fast lean past the toes topples the robot: reported as a fall."""
+    env, task = dyn_env
+    target = _q(abs_y=0.9, bust_y=0.7, l_shoulder_y=-3.0, r_shoulder_y=-3.0)
+    r = run_episode(env, task, JointTargetPolicy(target, speed=1.0, gain=1.0),
+                    robot.UPPER_BODY_STANDING, GOALS, steps=80)
+    assert r.fell and r.fall_step is not None and r.steps == r.fall_step < 80
+    assert r.failure == "fell"
+
+
+def test_observation_equals_the_kinematic_envs_at_the_same_state(dyn_env, model64):
+    """After settling, the MuJoCo observation equals kin_train's env set to the measured joint
+    angles: same layout and code path; hands and spine agree up to the stance's sag."""
+    env, task = dyn_env
+    q0 = _q(abs_y=0.2, l_shoulder_y=-0.8, r_shoulder_x=-0.6, r_elbow_y=-1.0)
+    task.set_episode(q0, GOALS)
+    obs = env.reset().observation["observation"]
+    assert obs.shape == (OBS_DIM,)
+    kin = ReachEnv(EnvConfig(num_envs=1, pool_size=8), model=model64)
+    q_meas = torch.as_tensor(obs[:13])[None]
+    ref = kin.set_state(q_meas, torch.as_tensor(GOALS)[None])[0].numpy()
+    np.testing.assert_array_equal(obs[:13], ref[:13])
+    np.testing.assert_allclose(obs[13:19], ref[13:19], atol=2e-3)  # hands
+    np.testing.assert_array_equal(obs[19:25], ref[19:25])  # goals
+    assert obs[25] == ref[25] == 0.0 and obs[26] == ref[26] == 0.0  # flags
+    np.testing.assert_allclose(obs[27:30], ref[27:30], atol=2e-3)  # spine top
+    # the hands in the observation are MuJoCo's hand sites (to rounding)
+    d = env.physics.data.ptr
+    m = env.physics.model.ptr
+    hands = d.site_xpos[[m.site(f).id for f in robot.HAND_FRAMES]].reshape(6)
+    np.testing.assert_allclose(obs[13:19], hands, atol=1e-12)
+
+
+def test_stability_flag_agrees_with_the_kinematic_env_near_the_edge(dyn_env, model64):
+    """A lean whose quasi-static ZMP is inside the polygon but closer than min_margin to its
+    edge stands, and both environments flag it unstable."""
+    env, task = dyn_env
+    q0 = _q(abs_y=0.75, bust_y=0.3, l_shoulder_y=-1.5, r_shoulder_y=-1.5)
+    margin = float(model64(torch.as_tensor(q0)[None]).margin[0])
+    assert 0.0 < margin < EnvConfig().min_margin
+    r = run_episode(env, task, ZeroPolicy(), q0, GOALS, steps=10)
+    assert not r.fell
+    assert r.unstable.all()
+    kin = ReachEnv(EnvConfig(num_envs=1, pool_size=8), model=model64)
+    ref = kin.set_state(torch.as_tensor(r.q[-1])[None], torch.as_tensor(GOALS)[None])[0]
+    assert ref[26] == 1.0
+
+
+def test_cop_equals_momentum_balance(dyn_env):
+    """The period-mean CoP from foot contact forces equals the one from the robot's momentum
+    balance (ground moment = dL/dt + gravity moment), an independent computation."""
+    from dyn_test.env import SubstepMonitor
+
+    env, task = dyn_env
+    m = env.physics.model.ptr
+    d = env.physics.data.ptr
+    root = m.body(robot.BASE_LINK).id
+    M = m.body_subtreemass[root]
+    g = -m.opt.gravity[2]
+
+    class Recording(SubstepMonitor):  # also records the CoM at every substep
+        def reset(self):
+            super().reset()
+            self.coms = []
+
+        def __call__(self, data):
+            super().__call__(data)
+            self.coms.append(data.subtree_com[root].copy())
+
+    def momentum():
+        mujoco.mj_subtreeVel(m, d)
+        c, v = d.subtree_com[root].copy(), d.subtree_linvel[root].copy()
+        return M * v, d.subtree_angmom[root] + np.cross(c, M * v)
+
+    original = env.physics.monitor
+    recording = Recording(original.model, original.idx, original.sets)
+    target = _q(abs_y=0.5, abs_x=0.3, l_shoulder_y=-1.2, r_shoulder_y=-0.6)
+    policy = JointTargetPolicy(target, speed=0.5)
+    task.set_episode(robot.UPPER_BODY_STANDING, GOALS)
+    env.physics.monitor = recording
+    try:
+        ts = env.reset()
+        moved = 0.0
+        for _ in range(12):
+            P0, L0 = momentum()
+            ts = env.step(policy(torch.as_tensor(ts.observation["observation"])[None])[0].numpy())
+            P1, L1 = momentum()
+            T = m.opt.timestep * len(recording.coms)
+            fz = (P1[2] - P0[2]) / T + M * g
+            gravity = np.mean([np.cross(c, [0.0, 0.0, -M * g]) for c in recording.coms], axis=0)
+            tau = (L1 - L0) / T - gravity  # moment of the ground forces about the origin
+            cop_momentum = np.array([-tau[1], tau[0]]) / fz
+            np.testing.assert_allclose(task.record.cop, cop_momentum, atol=5e-4)
+            moved = max(moved, np.linalg.norm(task.record.cop - recording.coms[-1][:2]))
+    finally:
+        env.physics.monitor = original
+    assert moved > 5e-3  # the motion was dynamic: the CoP left the CoM's projection
+
+
+def test_same_seed_same_episode_and_seed_matters(kin_pairs):
+    cfg = DynConfig(start_noise=0.02)
+    q0, policy = _q(l_shoulder_y=-0.5), JointTargetPolicy(_q(l_shoulder_y=-1.0), speed=0.5)
+
+    def run(seed):
+        env, task = make_environment(cfg, seed=seed, pairs=kin_pairs)
+        return run_episode(env, task, policy, q0, GOALS, steps=20)
+
+    a, b, c = run(3), run(3), run(4)
+    np.testing.assert_array_equal(a.qpos, b.qpos)
+    np.testing.assert_array_equal(a.cop, b.cop)
+    assert not np.array_equal(a.qpos, c.qpos)
+
+
+def test_diverging_simulation_is_a_failed_episode_not_a_crash(dyn_env):
+    env, task = dyn_env
+    d = env.physics.data.ptr
+
+    def exploding(obs):
+        d.qvel[:] = 1e12  # a blown-up state, as a diverging simulation produces
+        return torch.zeros(1, 13)
+
+    r = run_episode(env, task, exploding, robot.UPPER_BODY_STANDING, GOALS, steps=5)
+    assert r.diverged and not r.success and r.failure == "diverged"
+    assert r.divergence
+
+    r = run_episode(env, task, lambda obs: torch.full((1, 13), float("nan")),
+                    robot.UPPER_BODY_STANDING, GOALS, steps=5)
+    assert r.diverged and not r.success
+    # the environment is usable again afterwards
+    r = run_episode(env, task, ZeroPolicy(), robot.UPPER_BODY_STANDING, GOALS, steps=3)
+    assert r.completed and not r.fell
+
+
+def test_velocity_controller_integrates_like_the_kinematic_env(dyn_env, model64):
+    env, task = dyn_env
+    kin = ReachEnv(EnvConfig(num_envs=1, pool_size=8), model=model64, dtype=torch.float64)
+    rng = np.random.default_rng(0)
+    q = robot.UPPER_BODY_STANDING.copy()
+    for _ in range(5):
+        a = rng.uniform(-1.5, 1.5, 13)
+        ours = task.integrate(q, a)
+        theirs = kin.integrate(torch.as_tensor(q)[None], torch.as_tensor(a)[None])[0].numpy()
+        np.testing.assert_allclose(ours, theirs, atol=1e-12)
+        q = ours
