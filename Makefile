@@ -40,7 +40,7 @@ eval: install
 	$(PY) -m kin_train.evaluate_all $(if $(RUN),--run-dir $(RUN),)
 
 transfer-test: install
-	$(PY) -m dyn_test.transfer --goals runs/transfer_goals.npz --out runs/transfer/transfer --episodes 100
+	$(PY) -m dyn_test.transfer --goals runs/transfer_goals.npz --generate-goals --out runs/transfer/transfer --episodes 100 $(TRANSFER_ARGS)
 
 clean:
 	rm -rf $(VENV)

@@ -54,6 +54,8 @@ def _parser() -> argparse.ArgumentParser:
                         "100, seed --goal-seed) with kin_train.goals")
     p.add_argument("--goal-seed", type=int, default=TRANSFER_GOAL_SEED,
                    help=f"seed for --generate-goals (default {TRANSFER_GOAL_SEED})")
+    p.add_argument("--steps", type=int, default=None,
+                   help="control steps per episode (default: the env's episode length, 150)")
     p.add_argument("--seed", type=int, default=0, help="seed of the dynamic episodes")
     p.add_argument("--accel-limit", type=float, default=None,
                    help="profile acceleration (rad/s^2) of the velocity-level controller "
@@ -137,7 +139,10 @@ def run(args) -> dict:
     policy, label = _load_policy(args)
     if args.accel_limit is not None and args.accel_limit <= 0:
         raise UsageError(f"--accel-limit must be positive, got {args.accel_limit}")
-    cfg = DynConfig(accel_limit=args.accel_limit)
+    if args.steps is not None and args.steps < 1:
+        raise UsageError(f"--steps must be at least 1, got {args.steps}")
+    cfg = DynConfig(accel_limit=args.accel_limit,
+                    **({} if args.steps is None else {"episode_length": args.steps}))
     n = len(q_start)
 
     t0 = time.perf_counter()
