@@ -24,7 +24,7 @@ import torch
 import robot
 from kin_train.collision import sat_depth_soa
 from kin_train.fk import Pose, Scalar
-from kin_train.model import KinematicModel, KinematicState, polygon_margin
+from kin_train.model import KinematicModel, polygon_margin
 
 
 @dataclass
@@ -162,9 +162,10 @@ class Linearizer:
             (g,) = torch.autograd.grad(depth.sum(), rep)
         return depth.detach().reshape(n, k), g.reshape(n, k, -1)
 
-    def linearize(self, q: torch.Tensor, state: KinematicState, k_pairs: int = 3,
+    def linearize(self, q: torch.Tensor, pair_depth: torch.Tensor, k_pairs: int = 3,
                   activation: float = 0.02) -> Linearization:
-        """Everything a constrained step needs at `q`, given its `state = model(q)`.
+        """Everything a constrained step needs at `q`, given `pair_depth = model(q).pair_depth`
+        `(N, P)`.
 
         The `k_pairs` pairs with the largest depth in each row are returned; gradients are
         computed only for rows where at least one pair is within `activation` m of contact
@@ -172,8 +173,8 @@ class Linearizer:
         """
         hands, J_hands, com, J_com = self.hands_and_jacobians(q)
         margin_grad = self.margin_gradient(com, J_com)
-        k = min(k_pairs, state.pair_depth.shape[1])
-        depth_k, index_k = state.pair_depth.topk(k, dim=1)
+        k = min(k_pairs, pair_depth.shape[1])
+        depth_k, index_k = pair_depth.topk(k, dim=1)
         grad_k = q.new_zeros(q.shape[0], k, q.shape[1])
         near = (depth_k[:, 0] > -activation).nonzero().squeeze(-1)
         if near.numel():

@@ -1,0 +1,36 @@
+"""What every IK solver returns, and small helpers they share."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+
+@dataclass
+class SolveResult:
+    """The whole iteration path of a solver on N goal pairs.
+
+    Every iteration counts as one trajectory step; a row that has stopped (converged,
+    stalled or out of iterations) keeps its last configuration for the remaining steps.
+    """
+
+    q_path: torch.Tensor  # (T+1, N, 13) rad; index 0 is the start configuration
+    iterations: torch.Tensor  # (N,) long: iterations this row actually ran
+    solve_time_s: float  # wall time of the whole solve (all rows)
+    batched: bool  # True: all rows solved at once; time per pair = solve_time_s / N
+    time_per_pair_s: torch.Tensor | None = None  # (N,) when solved pair by pair
+    info: dict = field(default_factory=dict)  # solver parameters and counters (JSON-able)
+
+    @property
+    def q_final(self) -> torch.Tensor:
+        return self.q_path[-1]
+
+
+def stack_path(path: list[torch.Tensor]) -> torch.Tensor:
+    """List of (N, 13) configurations -> (T+1, N, 13) float64 on the CPU."""
+    return torch.stack([p.detach().to("cpu", torch.float64) for p in path])
+
+
+def clip_to_limits(q: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor) -> torch.Tensor:
+    return torch.minimum(torch.maximum(q, lower), upper)
