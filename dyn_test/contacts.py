@@ -35,31 +35,33 @@ class FootForces:
         return self.moment_xy / self.normal
 
 
-def foot_forces(model: mujoco.MjModel, data: mujoco.MjData, idx: SceneIndex) -> FootForces:
+def foot_forces(model: mujoco.MjModel, data: mujoco.MjData, idx: SceneIndex,
+                is_foot: np.ndarray | None = None) -> FootForces:
     """Sum the floor-foot contact forces (mj_contactForce) of the current contact list.
 
     The floor is the plane z = 0, so each contact force acts at its contact point on the
-    ground and the CoP of the vertical components is the ZMP of the ground reaction."""
+    ground and the CoP of the vertical components is the ZMP of the ground reaction.
+    `is_foot (ngeom,)` bool is an optional precomputed lookup of the foot geoms."""
     ncon = data.ncon
-    normal, moment = 0.0, np.zeros(2)
     if ncon == 0:
-        return FootForces(normal, moment)
-    geom = data.contact.geom[:ncon]
+        return FootForces(0.0, np.zeros(2))
+    if is_foot is None:
+        is_foot = np.zeros(model.ngeom, dtype=bool)
+        is_foot[idx.foot_geoms] = True
+    contact = data.contact
+    geom = contact.geom[:ncon]
     floor = idx.floor_geom
-    on_floor = (geom[:, 0] == floor) | (geom[:, 1] == floor)
     other = np.where(geom[:, 0] == floor, geom[:, 1], geom[:, 0])
-    foot = on_floor & np.isin(other, idx.foot_geoms)
-    force6 = np.zeros(6)
-    for i in np.flatnonzero(foot):
-        c = data.contact[i]
-        if c.efc_address < 0:  # excluded from the solver (e.g. beyond margin)
-            continue
-        mujoco.mj_contactForce(model, data, int(i), force6)
-        world = c.frame.reshape(3, 3).T @ force6[:3]  # contact frame rows: normal, t1, t2
-        fz = abs(world[2])
-        normal += fz
-        moment += fz * c.pos[:2]
-    return FootForces(normal, moment)
+    rows = np.flatnonzero(((geom[:, 0] == floor) | (geom[:, 1] == floor)) & is_foot[other]
+                          & (contact.efc_address[:ncon] >= 0))
+    if rows.size == 0:
+        return FootForces(0.0, np.zeros(2))
+    local = np.zeros((rows.size, 6))
+    for k, i in enumerate(rows):
+        mujoco.mj_contactForce(model, data, int(i), local[k])
+    frame = contact.frame[rows].reshape(-1, 3, 3)  # rows: normal, tangent 1, tangent 2 (world)
+    fz = np.abs(np.einsum("ka,ka->k", frame[:, :, 2], local[:, :3]))
+    return FootForces(float(fz.sum()), fz @ contact.pos[rows, :2])
 
 
 def sole_corners(data: mujoco.MjData, idx: SceneIndex) -> np.ndarray:

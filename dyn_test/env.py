@@ -129,7 +129,7 @@ class SubstepMonitor:
         self.non_sole_floor = 0
 
     def __call__(self, data: mujoco.MjData) -> None:
-        ff = foot_forces(self.model, data, self.idx)
+        ff = foot_forces(self.model, data, self.idx, self.sets.foot)
         self.normal += ff.normal
         self.moment += ff.moment_xy
         cs = classify_contacts(data, self.sets)
