@@ -22,40 +22,11 @@ import torch
 
 from kin_train.config import TrainConfig, to_dict
 from kin_train.env import ReachEnv
+from kin_train.episodes import EpisodeTracker
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, build_actor
 from kin_train.policy import policy_payload
 from kin_train.sampling import observation_statistics
-
-
-class EpisodeTracker:
-    """Collects finished episodes from the env's info (one host sync per env step)."""
-
-    def __init__(self) -> None:
-        self.episodes = 0
-
-    def collect(self, info: dict, terminated: torch.Tensor, truncated: torch.Tensor) -> list[dict]:
-        done = terminated | truncated
-        idx = done.nonzero().squeeze(-1)
-        if idx.numel() == 0:
-            return []
-        dist = info["dist"][idx].detach().cpu().double()
-        ret = info["episode_return"][idx].detach().cpu().double()
-        length = info["episode_length"][idx].cpu()
-        term = terminated[idx].cpu()
-        collided = info["collided"][idx].cpu()
-        reached = (info["reached"][idx].all(-1) & ~terminated[idx]).cpu()
-        out = []
-        for k in range(idx.numel()):
-            self.episodes += 1
-            out.append({
-                "episode": self.episodes, "avg_reward": float(ret[k] / length[k]),
-                "return": float(ret[k]), "length": int(length[k]),
-                "err_left_mm": float(dist[k, 0] * 1e3), "err_right_mm": float(dist[k, 1] * 1e3),
-                "terminated": bool(term[k]), "collided": bool(collided[k]),
-                "success": bool(reached[k]),
-            })
-        return out
 
 
 class APGTrainer:
@@ -66,9 +37,13 @@ class APGTrainer:
         a = cfg.apg
         device = torch.device(cfg.device)
         self.generator = torch.Generator(device).manual_seed(cfg.seed)
+        # Dropout draws from torch's global generator: seed it from the run, save it in
+        # checkpoints (everything else uses self.generator).
+        torch.manual_seed(cfg.seed)
         self.model = KinematicModel(device=device, dtype=torch.float32, compile=a.compile)
         self.env = ReachEnv(cfg.env, self.generator, model=self.model)
-        self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=True)
+        self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
+                              dls_features=a.dls_features)
         self.actor = build_actor(self.spec).to(device)
         mean, std = observation_statistics(self.model, self.generator, cfg.env.min_margin)
         self.actor.normalizer.set(mean, std)
@@ -122,7 +97,7 @@ class APGTrainer:
             "actor": self.actor.state_dict(), "opt": self.opt.state_dict(),
             "updates": self.updates, "env_steps": self.env_steps,
             "episodes": self.tracker.episodes, "progress": self.progress,
-            "generator": self.generator.get_state(),
+            "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
             "env": {"q": env.q, "goals": env.goals, "t": env.t, "obs": env.obs,
                     "episode_return": env.episode_return,
                     "pool": (env._pool_q, env._pool_hands, env._pool_spine),
@@ -135,6 +110,7 @@ class APGTrainer:
         self.updates, self.env_steps = sd["updates"], sd["env_steps"]
         self.tracker.episodes, self.progress = sd["episodes"], sd["progress"]
         self.generator.set_state(sd["generator"])
+        torch.set_rng_state(sd["torch_rng"])
         e, env = sd["env"], self.env
         env.q, env.goals, env.t, env.obs = e["q"], e["goals"], e["t"], e["obs"]
         env.episode_return = e["episode_return"]

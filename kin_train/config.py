@@ -81,6 +81,10 @@ class APGConfig:
 
     hidden: tuple[int, ...] = (256, 256, 256)
     """Hidden layer widths of the MLP actor."""
+    reach_features: bool = True
+    """Actor input: add the scaled goal - hand errors and their log norms (ReachFeatures)."""
+    dls_features: bool = False
+    """Actor input: add the damped-least-squares joint step towards the goals (DLSFeatures)."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to lr_final over the run)."""
     lr_final: float = 5e-5

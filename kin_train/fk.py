@@ -200,6 +200,35 @@ class FastFK:
         return poses
 
 
+    def point_jacobian(self, poses: dict[str, Pose], frame: str) -> torch.Tensor:
+        """Jacobian `(N, 3, 13)` of the world position of `frame`'s origin w.r.t. the 13
+        upper-body joints: column k is axis_k x (p - o_k) for an ancestor joint k, else 0."""
+        target = poses[frame].p
+        ancestors = self._ancestor_steps(frame)
+        ref = next(x for x in target if isinstance(x, torch.Tensor))
+        cols = [torch.zeros_like(ref).unsqueeze(-1).expand(-1, 3)] * len(robot.UPPER_BODY_JOINTS)
+        for st in ancestors:
+            child = poses[st.child]
+            axis = [mul(x, st.sign) for x in child.column(st.axis)]
+            r = [sub(target[i], child.p[i]) for i in range(3)]
+            cross = [sub(mul(axis[1], r[2]), mul(axis[2], r[1])),
+                     sub(mul(axis[2], r[0]), mul(axis[0], r[2])),
+                     sub(mul(axis[0], r[1]), mul(axis[1], r[0]))]
+            cols[st.upper_index] = torch.stack(
+                [c if isinstance(c, torch.Tensor) else torch.full_like(ref, c) for c in cross], -1)
+        return torch.stack(cols, dim=-1)
+
+    def _ancestor_steps(self, frame: str) -> list[_JointStep]:
+        by_child = {st.child: st for st in self.steps}
+        out, link = [], frame
+        while link in by_child:
+            st = by_child[link]
+            if st.upper_index >= 0:
+                out.append(st)
+            link = st.parent
+        return out
+
+
 def full_configuration(q_upper: torch.Tensor, names: list[str]) -> torch.Tensor:
     """(N, 13) upper-body angles -> (N, 27) in the joint order `names` (e.g. a
     pytorch-kinematics chain's), the other joints at the standing pose."""

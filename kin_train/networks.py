@@ -45,6 +45,7 @@ class ActorSpec:
     hidden: tuple[int, ...] = (700, 400)
     dropout: tuple[float, ...] = (0.2, 0.2)  # paper actor only
     reach_features: bool = False  # mlp only: add goal - hand errors (see ReachFeatures)
+    dls_features: bool = False  # mlp only: add the damped-least-squares hint (DLSFeatures)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -52,7 +53,8 @@ class ActorSpec:
     @classmethod
     def from_dict(cls, d: dict) -> ActorSpec:
         return cls(kind=d["kind"], hidden=tuple(d["hidden"]), dropout=tuple(d.get("dropout", ())),
-                   reach_features=bool(d.get("reach_features", False)))
+                   reach_features=bool(d.get("reach_features", False)),
+                   dls_features=bool(d.get("dls_features", False)))
 
 
 class PaperActor(nn.Module):
@@ -112,6 +114,36 @@ class ReachFeatures(nn.Module):
         return torch.cat(feats, dim=-1)
 
 
+class DLSFeatures(nn.Module):
+    """Kinematic hint computed from the observation: the damped-least-squares joint step that
+    would move both hands towards their goals, dq = J^T (J J^T + damping^2 I)^-1 e, with J the
+    (6, 13) hand Jacobian at the observed joint angles (fast FK of the same robot) and e the
+    observed goal - hand errors, expressed as the action that takes that step in one control
+    period (dq / (velocity limit * dt)), clipped to [-clip, clip]. Differentiable."""
+
+    def __init__(self, damping: float = 0.02, clip: float = 3.0):
+        super().__init__()
+        import robot
+        from kin_train.fk import FastFK, build_chain
+
+        self.fk = FastFK(build_chain())
+        self.damping, self.clip = damping, clip
+        scale = torch.as_tensor(robot.UPPER_BODY_VELOCITY * robot.CONTROL_DT, dtype=torch.float32)
+        self.register_buffer("step_scale", scale, persistent=False)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        import robot
+
+        q = obs[:, :13]
+        poses = self.fk(q)
+        J = torch.cat([self.fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)
+        err = obs[:, 19:25] - obs[:, 13:19]  # (N, 6) goal - hand
+        A = J @ J.transpose(1, 2) + self.damping**2 * torch.eye(6, dtype=obs.dtype,
+                                                                 device=obs.device)
+        dq = (J.transpose(1, 2) @ torch.linalg.solve(A, err.unsqueeze(-1))).squeeze(-1)
+        return (dq / self.step_scale.to(obs.dtype)).clamp(-self.clip, self.clip)
+
+
 class MLPActor(nn.Module):
     """Plain actor: normaliser (+ reach features) -> (Linear -> ELU) x len(hidden) -> Linear
     -> tanh."""
@@ -120,8 +152,9 @@ class MLPActor(nn.Module):
         super().__init__()
         self.normalizer = ObsNormalizer()
         self.features = ReachFeatures() if spec.reach_features else None
+        self.dls = DLSFeatures() if spec.dls_features else None
         layers: list[nn.Module] = []
-        width = OBS_DIM + (8 if self.features is not None else 0)
+        width = OBS_DIM + (8 if self.features is not None else 0) + (13 if self.dls else 0)
         for h in spec.hidden:
             layers += [nn.Linear(width, h), nn.ELU()]
             width = h
@@ -134,6 +167,8 @@ class MLPActor(nn.Module):
         x = self.normalizer(obs)
         if self.features is not None:
             x = torch.cat([x, self.features(obs)], dim=-1)
+        if self.dls is not None:
+            x = torch.cat([x, self.dls(obs)], dim=-1)
         return self.net(x)
 
 

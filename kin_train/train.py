@@ -6,8 +6,8 @@ Every config field is a flag (`--help` lists them all), e.g.
     python -m kin_train.train --preset default --env.num_envs 512 --apg.lr 3e-4
     python -m kin_train.train --resume runs/paper          # continue a killed run
 
-A run directory holds `config.json`, `checkpoint.pt` (everything needed to resume, written
-atomically every `checkpoint_every` updates and at the end), `replay.pt` (DDPG), `policy.pt`
+A run directory holds `config.json`, `checkpoint.pt` (everything needed to resume, replay buffer
+included, written atomically every `checkpoint_every` updates and at the end), `policy.pt`
 (the policy alone, DESIGN.md contract), `episodes.csv`, `updates.csv` and the paper's
 Fig. 4 and Fig. 5 as `fig4_reward.png`, `fig5_error.png`.
 """
@@ -188,8 +188,6 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
         atomic_torch_save({"trainer": trainer.state_dict(), "config": to_dict(cfg),
                            "elapsed_s": elapsed(), "update_rows": update_rows,
                            "policy": trainer.policy()}, ckpt_path)
-        if hasattr(trainer, "save_replay"):
-            trainer.save_replay(run_dir / "replay.pt")
 
     def finished() -> bool:
         return bool((cfg.time_budget_s and elapsed() >= cfg.time_budget_s)
@@ -260,6 +258,10 @@ def main(argv: list[str] | None = None) -> int:
             if not cfg_path.is_file():
                 raise CheckpointError(f"{cfg_path} not found: is {args.resume} a run folder?")
             cfg = from_dict(json.loads(cfg_path.read_text()))
+            # flags given with --resume override the stored configuration (e.g. a budget)
+            from kin_train.config import _apply
+
+            _apply(cfg, _overrides(args))
             run_dir, resume = args.resume, True
         else:
             cfg = make_config(args.preset, _overrides(args))

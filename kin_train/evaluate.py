@@ -1,0 +1,347 @@
+"""Evaluate a solver on a goal file (DESIGN.md, Evaluation protocol).
+
+    python -m kin_train.evaluate --goals runs/eval_goals.npz --out runs/eval/policy
+    python -m kin_train.evaluate --goals runs/eval_goals.npz --out runs/eval/mink --solver mink
+
+Writes PREFIX.npz (q_final, hands_final, success, dist_final, the per-step violation /
+unstable / collided flags of every trajectory, steps_to_reach, iterations, ...) and
+PREFIX.json (the metrics of `kin_train.metrics` plus the solver's settings), both atomically,
+and prints a table. Without --checkpoint the policy is `default_policy_path()`.
+
+Solvers (--solver): see `SOLVERS`. Every solver starts from the file's `q_start` and is judged
+on its whole path (control steps or iterations) by the same float64 kinematic model, except
+`refine-near-goal`, which stands in for a policy's final states when no trained policy exists:
+it starts from each pair's goal configuration perturbed by joint noise (re-drawn until valid).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import robot
+from kin_train.env import EnvConfig
+from kin_train.goals import GOAL_SEED_OFFSET, load_goal_file
+from kin_train.metrics import compute_metrics, evaluate_path, per_pair_arrays
+from kin_train.model import KinematicModel
+from kin_train.policy import (
+    CheckpointError,
+    atomic_write_bytes,
+    atomic_write_json,
+    default_policy_path,
+    load_policy,
+)
+from kin_train.rollout import InputError
+
+#: name -> description (the table's legend).
+SOLVERS: dict[str, str] = {
+    "policy": "learned policy, batched kinematic rollout (150 control steps)",
+    "policy+refine": "learned policy, then kin_train.refine on its final configurations",
+    "dls": "(a) damped least squares on the 6x13 hand Jacobian, clipped to joint limits; "
+           "stability and collision ignored",
+    "constrained": "(b) constrained IK: batched QP with linearised ZMP-margin and box-depth "
+                   "constraints, line search that rejects violating steps",
+    "mink": "(c) mink differential IK (daqp): hand, CoM and posture tasks; joint, velocity and "
+            "collision-avoidance limits; one pair at a time",
+    "refine-near-goal": "kin_train.refine from goal configuration + N(0, sigma^2) joint noise "
+                        "(valid draws): a stand-in for a policy's final states",
+    "refine-start": "kin_train.refine alone from q_start (its short iteration budget)",
+}
+POLICY_SOLVERS = ("policy", "policy+refine")
+NEAR_GOAL_SIGMA = 0.03  # rad
+
+
+class EvaluationError(RuntimeError):
+    """An evaluation cannot run (e.g. no goal configurations for refine-near-goal)."""
+
+
+@dataclass
+class Evaluation:
+    """One solver on one goal file: metrics (JSON), per-pair arrays (npz) and settings."""
+
+    solver: str
+    metrics: dict
+    arrays: dict[str, np.ndarray]
+    info: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        return {"solver": self.solver, "description": SOLVERS.get(self.solver, ""),
+                "metrics": self.metrics, "info": self.info}
+
+
+# --- goal configurations (for refine-near-goal) ---------------------------------------------
+def goal_configurations(path: Path | str, model: KinematicModel | None = None) -> np.ndarray:
+    """The joint configurations whose hands are the goals of a goal file `(N, 13)`.
+
+    Goal files store only hand positions; the configurations are regenerated from the file's
+    seed by the procedure of `kin_train.goals.generate_goal_set` and checked against the file
+    (start configurations and goals must match to 1e-9). Raises EvaluationError otherwise.
+    """
+    from kin_train.sampling import sample_valid
+
+    path = Path(path)
+    q_start, goals = load_goal_file(path)
+    with np.load(path, allow_pickle=False) as f:
+        if "q_goal" in f.files:
+            q_goal = np.asarray(f["q_goal"], dtype=np.float64)
+            if q_goal.shape != q_start.shape or not np.isfinite(q_goal).all():
+                raise EvaluationError(f"goal file {path}: q_goal must be finite, shaped like "
+                                      f"q_start {q_start.shape}, got {q_goal.shape}")
+            return q_goal
+        if "seed" not in f.files:
+            raise EvaluationError(f"goal file {path} has no seed: cannot rebuild its goal "
+                                  "configurations")
+        seed = int(f["seed"])
+    model = model or KinematicModel(dtype=torch.float64)
+    g = torch.Generator().manual_seed(GOAL_SEED_OFFSET + seed)
+    n = q_start.shape[0]
+    q_s, _, _ = sample_valid(model, n, g, EnvConfig().min_margin)
+    q_g, hands, _ = sample_valid(model, n, g, EnvConfig().min_margin)
+    if not (np.allclose(q_s.double().numpy(), q_start, atol=1e-9)
+            and np.allclose(hands.double().numpy(), goals, atol=1e-9)):
+        raise EvaluationError(f"goal file {path} does not reproduce from its seed {seed} with "
+                              "the default minimum margin: cannot rebuild its goal configurations")
+    return q_g.double().numpy()
+
+
+# --- running solvers ------------------------------------------------------------------------
+def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: torch.Tensor,
+           iterations: torch.Tensor, solve_time_s: float, time_per_pair_s=None,
+           info: dict | None = None) -> Evaluation:
+    states = evaluate_path(model64, q_path, goals, iterations)
+    metrics = compute_metrics(states, solve_time_s, iterations.numpy(),
+                              None if time_per_pair_s is None else np.asarray(time_per_pair_s))
+    arrays = per_pair_arrays(states)
+    arrays["iterations"] = iterations.numpy()
+    arrays["goals"] = goals.double().numpy()
+    if time_per_pair_s is not None:
+        arrays["time_per_pair_s"] = np.asarray(time_per_pair_s, dtype=np.float64)
+    return Evaluation(solver, metrics, arrays, info or {})
+
+
+def _policy_rollout(checkpoint, q_start, goals, steps):
+    from kin_train.rollout import rollout
+
+    path = Path(checkpoint) if checkpoint is not None else default_policy_path()
+    policy = load_policy(path)
+    model32 = KinematicModel(dtype=torch.float32)
+    t0 = time.perf_counter()
+    traj = rollout(policy, q_start, goals, steps=steps, model=model32)
+    elapsed = time.perf_counter() - t0
+    q_path = traj.q.detach().cpu().double()
+    return q_path, elapsed, {"checkpoint": str(path), "steps": int(q_path.shape[0] - 1)}
+
+
+def run_solver(
+    solver: str,
+    q_start: np.ndarray | torch.Tensor,
+    goals: np.ndarray | torch.Tensor,
+    checkpoint: Path | str | None = None,
+    steps: int | None = None,
+    goal_configs: np.ndarray | None = None,
+    sigma: float = NEAR_GOAL_SIGMA,
+    seed: int = 0,
+    model64: KinematicModel | None = None,
+) -> Evaluation:
+    """Run `solver` (a key of SOLVERS) on all pairs and judge it.
+
+    Raises CheckpointError for a bad or missing policy, InputError for bad inputs and
+    EvaluationError when the solver cannot run on this file."""
+    from kin_train.refine import perturbed_valid, refine
+
+    if solver not in SOLVERS:
+        raise InputError(f"unknown solver {solver!r}; choose from {', '.join(SOLVERS)}")
+    model64 = model64 or KinematicModel(dtype=torch.float64)
+    q0 = torch.as_tensor(np.asarray(q_start), dtype=torch.float64)
+    g = torch.as_tensor(np.asarray(goals), dtype=torch.float64)
+    n = q0.shape[0]
+
+    if solver in POLICY_SOLVERS:
+        q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps)
+        iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
+        if solver == "policy+refine":
+            _, rinfo = refine(q_path[-1], g, model64, record_path=True)
+            q_path = torch.cat([q_path, rinfo["path"][1:]])
+            iterations = iterations + rinfo["iterations"]
+            info |= {"policy_time_s": elapsed, "refine_time_s": rinfo["time_s"],
+                     "refine": rinfo["config"],
+                     "refine_invalid_start": int(rinfo["invalid_start"].sum())}
+            elapsed += rinfo["time_s"]
+        return _judge(solver, model64, q_path, g, iterations, elapsed, info=info)
+
+    if solver == "dls":
+        from kin_train.baselines.dls import solve_dls
+
+        r = solve_dls(q0, g, model64)
+    elif solver == "constrained":
+        from kin_train.baselines.constrained import solve_constrained
+
+        r = solve_constrained(q0, g, model64)
+    elif solver == "mink":
+        try:
+            from kin_train.baselines.mink_ik import solve_mink
+        except ImportError as exc:  # pragma: no cover - mink is a project dependency
+            raise EvaluationError(f"the mink baseline needs mujoco and mink ({exc})") from exc
+        r = solve_mink(q0, g, model64)
+    elif solver == "refine-start":
+        _, rinfo = refine(q0, g, model64, record_path=True)
+        return _judge(solver, model64, rinfo["path"], g, rinfo["iterations"], rinfo["time_s"],
+                      info={"refine": rinfo["config"]})
+    else:  # refine-near-goal
+        if goal_configs is None:
+            raise EvaluationError("refine-near-goal needs the goal configurations of the file")
+        qg = torch.as_tensor(np.asarray(goal_configs), dtype=torch.float64)
+        gen = torch.Generator().manual_seed(seed)
+        start = perturbed_valid(qg, sigma, model64, gen, EnvConfig().min_margin)
+        start_err = (model64(start).hands - g).norm(dim=-1).amax(-1)
+        _, rinfo = refine(start, g, model64, record_path=True)
+        return _judge(solver, model64, rinfo["path"], g, rinfo["iterations"], rinfo["time_s"],
+                      info={"refine": rinfo["config"], "sigma_rad": sigma, "seed": seed,
+                            "start_error_mm_median": float(start_err.median()) * 1e3,
+                            "start_error_mm_p95": float(start_err.quantile(0.95)) * 1e3,
+                            "start_within_1cm": float((start_err < 0.01).double().mean())})
+    return _judge(solver, model64, r.q_path, g, r.iterations, r.solve_time_s,
+                  r.time_per_pair_s, info=r.info)
+
+
+# --- results files --------------------------------------------------------------------------
+def save_evaluation(prefix: Path | str, ev: Evaluation, extra: dict | None = None) -> None:
+    """PREFIX.npz (per-pair arrays) and PREFIX.json (summary), both written atomically."""
+    prefix = Path(prefix)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **ev.arrays)
+    atomic_write_bytes(prefix.with_name(prefix.name + ".npz"), buffer.getvalue())
+    atomic_write_json(prefix.with_name(prefix.name + ".json"),
+                      _jsonable({**ev.summary(), **(extra or {})}))
+
+
+def load_evaluation(prefix: Path | str) -> tuple[dict, dict[str, np.ndarray]]:
+    """(summary, arrays) written by `save_evaluation`."""
+    prefix = Path(prefix)
+    summary = json.loads(prefix.with_name(prefix.name + ".json").read_text())
+    with np.load(prefix.with_name(prefix.name + ".npz"), allow_pickle=False) as f:
+        arrays = {k: f[k] for k in f.files}
+    return summary, arrays
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.generic,)):
+        return x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+# --- the table ------------------------------------------------------------------------------
+def _f(x, fmt: str) -> str:
+    return "–" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, fmt)
+
+
+TABLE_HEADER = (
+    "| solver | success 1 cm | 2 cm | 1 mm | left err mm (mean / med / p95) | right err mm "
+    "(mean / med / p95) | any violation on path (unstable / collision) | violation at end "
+    "| min ZMP margin mm | steps to reach (median) | iterations (mean) | ms / pair |"
+)
+
+
+def table_row(solver: str, m: dict) -> str:
+    el, er = m["error_mm"]["left"], m["error_mm"]["right"]
+    vp, ve = m["violation_path"], m["violation_end"]
+    it = m.get("iterations", {}).get("mean")
+    timing = f"{_f(m['time_per_pair_ms'], '.2f')}" + (" (seq.)" if m["timing"] == "sequential"
+                                                       else " (batch)")
+    return (f"| {solver} | {m['success_rate_1cm']:.1%} | {m['success_rate_2cm']:.1%} | "
+            f"{m['success_rate_1mm']:.1%} | {_f(el['mean'], '.2f')} / {_f(el['median'], '.3f')}"
+            f" / {_f(el['p95'], '.2f')} | {_f(er['mean'], '.2f')} / {_f(er['median'], '.3f')} /"
+            f" {_f(er['p95'], '.2f')} | {vp['any']:.1%} ({vp['unstable']:.1%} / "
+            f"{vp['collision']:.1%}) | {ve['any']:.1%} | {_f(m['min_margin_mm'], '.2f')} | "
+            f"{_f(m['steps_to_reach']['median'], '.0f')} | {_f(it, '.1f')} | {timing} |")
+
+
+def format_table(rows: list[tuple[str, dict]]) -> str:
+    """Markdown table of (solver, metrics) rows."""
+    sep = "|" + "|".join("---" for _ in range(TABLE_HEADER.count("|") - 1)) + "|"
+    return "\n".join([TABLE_HEADER, sep, *(table_row(s, m) for s, m in rows)])
+
+
+def machine_info() -> dict:
+    import os
+    import platform
+
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "load_average": list(load) if load else None, "platform": platform.platform(),
+            "torch": torch.__version__, "robot_hash": robot.description_hash()}
+
+
+# --- CLI ------------------------------------------------------------------------------------
+def positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from exc
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {value}")
+    return value
+
+
+def load_pairs(goals: Path, limit: int | None) -> tuple[np.ndarray, np.ndarray]:
+    q_start, g = load_goal_file(goals)
+    if limit is not None:
+        q_start, g = q_start[:limit], g[:limit]
+    return q_start, g
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description="Evaluate a solver (default: the learned policy) on a goal file.",
+        epilog="solvers: " + "; ".join(f"{k}: {v}" for k, v in SOLVERS.items()))
+    parser.add_argument("--goals", type=Path, required=True, help="goal file (.npz)")
+    parser.add_argument("--out", type=Path, required=True,
+                        help="output prefix: writes PREFIX.npz and PREFIX.json")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="policy or training checkpoint (default: default_policy_path())")
+    parser.add_argument("--solver", default="policy", choices=list(SOLVERS),
+                        help="which solver to evaluate (default: policy)")
+    parser.add_argument("--steps", type=positive_int, default=None,
+                        help="policy rollout steps (default: the episode length, 150)")
+    parser.add_argument("--limit", type=positive_int, default=None,
+                        help="evaluate only the first N pairs")
+    parser.add_argument("--sigma", type=float, default=NEAR_GOAL_SIGMA,
+                        help="joint noise (rad) of refine-near-goal's starts")
+    parser.add_argument("--seed", type=int, default=0, help="seed of refine-near-goal's noise")
+    args = parser.parse_args(argv)
+    try:
+        q_start, goals = load_pairs(args.goals, args.limit)
+        model64 = KinematicModel(dtype=torch.float64)
+        goal_configs = None
+        if args.solver == "refine-near-goal":
+            goal_configs = goal_configurations(args.goals, model64)[:len(q_start)]
+        ev = run_solver(args.solver, q_start, goals, checkpoint=args.checkpoint,
+                        steps=args.steps, goal_configs=goal_configs, sigma=args.sigma,
+                        seed=args.seed, model64=model64)
+        save_evaluation(args.out, ev, {"goal_file": str(args.goals), "limit": args.limit,
+                                       "machine": machine_info()})
+    except (InputError, CheckpointError, EvaluationError, robot.RobotDescriptionError,
+            OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(format_table([(ev.solver, ev.metrics)]))
+    print(f"\nwrote {args.out}.npz and {args.out}.json")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,149 @@
+"""`make eval`: the default policy and every baseline on the default evaluation set.
+
+    python -m kin_train.evaluate_all                       # all solvers, runs/eval
+    python -m kin_train.evaluate_all --solvers dls,constrained --limit 200 --run-dir runs/e1
+
+For each solver it writes RUN_DIR/<solver>.npz and .json (see `kin_train.evaluate`), then
+RUN_DIR/results.md (the markdown table, with the command, goal file and machine) and
+RUN_DIR/results.json (every summary), all atomically, and prints the table. When no policy
+exists yet (none shipped, no runs/*/policy.pt) the policy rows are skipped with a note; a
+policy that exists but cannot be loaded (corrupt, another robot or observation layout) is an
+error (exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+import robot
+from kin_train.evaluate import (
+    POLICY_SOLVERS,
+    SOLVERS,
+    EvaluationError,
+    format_table,
+    goal_configurations,
+    load_pairs,
+    machine_info,
+    positive_int,
+    run_solver,
+    save_evaluation,
+)
+from kin_train.goals import DEFAULT_EVAL_PATH, default_eval_set
+from kin_train.model import KinematicModel
+from kin_train.policy import CheckpointError, atomic_write_bytes, atomic_write_json, default_policy_path
+from kin_train.rollout import InputError
+
+DEFAULT_RUN_DIR = Path("runs/eval")
+DEFAULT_SOLVERS = ("policy", "policy+refine", "dls", "constrained", "mink", "refine-near-goal",
+                   "refine-start")
+
+
+def _solver_list(text: str) -> list[str]:
+    names = [s.strip() for s in text.split(",") if s.strip()]
+    unknown = [s for s in names if s not in SOLVERS]
+    if unknown or not names:
+        raise argparse.ArgumentTypeError(
+            f"unknown solver(s) {unknown or text!r}; choose from {', '.join(SOLVERS)}")
+    return names
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Evaluate the default policy and every "
+                                     "baseline on the default evaluation set.")
+    parser.add_argument("--run-dir", type=Path, default=DEFAULT_RUN_DIR,
+                        help=f"where results go (default {DEFAULT_RUN_DIR})")
+    parser.add_argument("--goals", type=Path, default=None,
+                        help=f"goal file (default {DEFAULT_EVAL_PATH}, generated if missing)")
+    parser.add_argument("--solvers", type=_solver_list, default=list(DEFAULT_SOLVERS),
+                        help="comma-separated solvers (default: " + ",".join(DEFAULT_SOLVERS)
+                        + ")")
+    parser.add_argument("--limit", type=positive_int, default=None,
+                        help="evaluate only the first N pairs")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="policy to evaluate (default: default_policy_path())")
+    parser.add_argument("--steps", type=positive_int, default=None,
+                        help="policy rollout steps (default: the episode length)")
+    args = parser.parse_args(argv)
+    command = "python -m kin_train.evaluate_all " + " ".join(sys.argv[1:] if argv is None
+                                                               else argv)
+    notes: list[str] = []
+    try:
+        goals_path = args.goals if args.goals is not None else default_eval_set()
+        q_start, goals = load_pairs(goals_path, args.limit)
+        solvers = list(args.solvers)
+        if args.checkpoint is None and any(s in POLICY_SOLVERS for s in solvers):
+            try:
+                default_policy_path()
+            except CheckpointError as exc:
+                notes.append(f"{exc}: skipped the policy rows")
+                print(f"note: {exc}: skipping the policy rows", file=sys.stderr)
+                solvers = [s for s in solvers if s not in POLICY_SOLVERS]
+        model64 = KinematicModel(dtype=torch.float64)
+        goal_configs = None
+        if "refine-near-goal" in solvers:
+            try:
+                goal_configs = goal_configurations(goals_path, model64)[:len(q_start)]
+            except EvaluationError as exc:
+                notes.append(f"{exc}: skipped refine-near-goal")
+                print(f"note: {exc}: skipping refine-near-goal", file=sys.stderr)
+                solvers.remove("refine-near-goal")
+        rows, summaries = [], []
+        started = machine_info()
+        for solver in solvers:
+            t0 = time.perf_counter()
+            ev = run_solver(solver, q_start, goals, checkpoint=args.checkpoint,
+                            steps=args.steps, goal_configs=goal_configs, model64=model64)
+            wall = time.perf_counter() - t0
+            name = solver.replace("+", "_")
+            extra = {"goal_file": str(goals_path), "limit": args.limit, "wall_time_s": wall}
+            save_evaluation(args.run_dir / name, ev, extra)
+            rows.append((solver, ev.metrics))
+            summaries.append({**ev.summary(), **extra})
+            print(f"{solver}: success {ev.metrics['success_rate']:.1%}, "
+                  f"{ev.metrics['time_per_pair_ms']:.2f} ms/pair ({wall:.1f} s with judging)",
+                  file=sys.stderr)
+        finished = machine_info()
+        table = format_table(rows)
+        md = [
+            f"# Evaluation on {goals_path} ({len(q_start)} pairs)", "",
+            f"Command: `{command}`", "",
+            table, "",
+            "Success: both hands within the tolerance at the end and no step of the trajectory "
+            "unstable (ZMP margin below "
+            "0.01 m) or in self-collision. Every solver iteration counts as a trajectory step. "
+            "Times are wall-clock per goal pair: batch = the whole batch's time / N, seq. = "
+            "the mean of per-pair times.", "",
+            *(f"- **{s}**: {SOLVERS[s]}" for s, _ in rows), "",
+            f"Machine: {finished['cpu_count']} CPUs, torch {finished['torch']} with "
+            f"{finished['torch_threads']} threads; load average at start "
+            f"{_load(started)}, at end {_load(finished)}.",
+            *(f"\nNote: {n}" for n in notes),
+        ]
+        atomic_write_bytes(args.run_dir / "results.md", ("\n".join(md) + "\n").encode())
+        atomic_write_json(args.run_dir / "results.json",
+                          {"command": command, "goal_file": str(goals_path),
+                           "n_pairs": len(q_start), "notes": notes, "results": summaries,
+                           "machine": {"start": started, "end": finished}})
+    except (InputError, CheckpointError, EvaluationError, robot.RobotDescriptionError,
+            OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(table)
+    for n in notes:
+        print(f"\nnote: {n}")
+    print(f"\nwrote {args.run_dir}/results.md and results.json")
+    return 0
+
+
+def _load(info: dict) -> str:
+    load = info.get("load_average")
+    return "n/a" if not load else f"{load[0]:.2f}"
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,111 @@
+"""The paper's training figures for a run directory.
+
+    python -m kin_train.plots runs/<name>        # writes fig4_reward.png, fig5_error.png
+
+Fig. 4: average reward per episode vs episode, with a 95% confidence band (mean ± 1.96
+standard errors over a sliding window of episodes). Fig. 5: left (red) and right (blue) hand
+final error vs episode (sliding-window mean).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+import numpy as np
+
+
+def _read_episodes(run_dir: Path) -> dict[str, np.ndarray]:
+    path = run_dir / "episodes.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} not found: is {run_dir} a training run folder?")
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{path} has no finished episodes yet")
+    cols = {}
+    for key in ("episode", "avg_reward", "err_left_mm", "err_right_mm", "wall_s"):
+        cols[key] = np.array([float(r[key]) for r in rows])
+    cols["success"] = np.array([r["success"] == "True" for r in rows], dtype=float)
+    return cols
+
+
+def window_stats(x: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Sliding-window mean and standard error (trailing window, shorter at the start)."""
+    c1 = np.cumsum(np.insert(x, 0, 0.0))
+    c2 = np.cumsum(np.insert(x * x, 0, 0.0))
+    idx = np.arange(1, len(x) + 1)
+    lo = np.maximum(idx - window, 0)
+    n = idx - lo
+    mean = (c1[idx] - c1[lo]) / n
+    var = np.maximum((c2[idx] - c2[lo]) / n - mean**2, 0.0)
+    return mean, np.sqrt(var / np.maximum(n - 1, 1))
+
+
+def plot_run(run_dir: Path | str, window: int | None = None) -> list[Path]:
+    """Write Fig. 4 and Fig. 5 for the run; returns the PNG paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    run_dir = Path(run_dir)
+    ep = _read_episodes(run_dir)
+    n = len(ep["episode"])
+    window = window or max(10, n // 100)
+    x = ep["episode"]
+    out = []
+
+    mean, se = window_stats(ep["avg_reward"], window)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(x, mean, color="C0", lw=1.5, label=f"average reward ({window}-episode window)")
+    ax.fill_between(x, mean - 1.96 * se, mean + 1.96 * se, color="C0", alpha=0.25,
+                    label="95% confidence interval")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("average reward per step")
+    ax.set_title(f"Fig. 4 — average reward ({run_dir.name})")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right")
+    fig.tight_layout()
+    out.append(run_dir / "fig4_reward.png")
+    fig.savefig(out[-1], dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, color, label in (("err_left_mm", "red", "left hand"),
+                              ("err_right_mm", "blue", "right hand")):
+        m, _ = window_stats(ep[key], window)
+        ax.plot(x, m, color=color, lw=1.5, label=f"{label} (mean)")
+        stride = max(1, n // 400)
+        med = np.array([np.median(ep[key][max(0, i - window):i + 1]) for i in range(0, n, stride)])
+        ax.plot(x[::stride], med, color=color, lw=1, ls="--", label=f"{label} (median)")
+    ax.set_yscale("log")
+    ax.axhline(10.0, color="k", lw=0.8, ls=":", label="1 cm tolerance")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("final error (mm)")
+    ax.set_title(f"Fig. 5 — final hand errors ({run_dir.name})")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    out.append(run_dir / "fig5_error.png")
+    fig.savefig(out[-1], dpi=120)
+    plt.close(fig)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Plot the paper's Fig. 4-5 for a run folder.")
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--window", type=int, default=None, help="episodes per window")
+    args = parser.parse_args(argv)
+    try:
+        for p in plot_run(args.run_dir, args.window):
+            print(f"wrote {p}")
+    except (FileNotFoundError, ValueError) as exc:
+        parser.exit(2, f"error: {exc}\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,235 @@
+"""DDPG / APG trainers: the paper's networks, updates, targets, checkpoints and the CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from kin_train.config import make_config
+from kin_train.networks import ActorSpec, CReLU, PaperActor, PaperCritic
+from kin_train.policy import CheckpointError, load_policy
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def _count(module: torch.nn.Module) -> int:
+    return sum(p.numel() for p in module.parameters())
+
+
+def test_paper_network_parameter_counts():
+    # actor: 30 -> 700 (BN) -> CReLU 1400 -> 400 (BN) -> CReLU 800 -> 13
+    actor = 30 * 700 + 700 + 2 * 700 + 1400 * 400 + 400 + 2 * 400 + 800 * 13 + 13
+    # critic: 43 -> 700 (BN) -> CReLU 1400 -> 400 -> CReLU 800 -> 1
+    critic = 43 * 700 + 700 + 2 * 700 + 1400 * 400 + 400 + 800 * 1 + 1
+    assert _count(PaperActor(ActorSpec())) == actor
+    assert _count(PaperCritic()) == critic
+
+
+def test_crelu_doubles_width_and_keeps_information():
+    x = torch.randn(5, 7)
+    y = CReLU()(x)
+    assert y.shape == (5, 14)
+    torch.testing.assert_close(y[:, :7] - y[:, 7:], x)
+
+
+def test_paper_modes():
+    actor = PaperActor(ActorSpec()).eval()
+    obs = torch.randn(8, 30)
+    torch.testing.assert_close(actor(obs), actor(obs))  # eval: no dropout, BN running stats
+    actor.train()
+    assert not torch.equal(actor(obs), actor(obs))  # train: dropout active
+
+
+def _small_ddpg(**ddpg):
+    base = {"actor_target_every": 10, "critic_target_every": 11, "warmup_steps": 64,
+            "actor_hidden": (64, 32), "critic_hidden": (64, 32)}
+    base.update(ddpg)
+    return make_config("paper", {"env": {"num_envs": 4, "pool_size": 512}, "ddpg": base})
+
+
+def test_paper_preset_values():
+    cfg = make_config("paper")
+    d = cfg.ddpg
+    assert (d.optimizer, d.actor_lr, d.critic_lr, d.buffer_size, d.batch_size) == \
+        ("rmsprop", 1e-4, 1e-4, 50_000, 64)
+    assert (d.actor_target_every, d.critic_target_every, d.tau) == (1000, 1100, 0.0)
+    assert cfg.max_episodes == 10_000 and cfg.env.episode_length == 150
+    assert d.critic_l2 == 0.01 and d.actor == d.critic == "paper"
+
+
+def test_update_changes_actor_and_critic_and_targets_copy_on_schedule():
+    from kin_train.ddpg import DDPGTrainer
+
+    tr = DDPGTrainer(_small_ddpg())
+    while tr.buffer.size < 64:
+        tr.iterate()
+    actor0 = [p.clone() for p in tr.actor.parameters()]
+    critic0 = [p.clone() for p in tr.critics.parameters()]
+    target0 = [p.clone() for p in tr.actor_target.parameters()]
+    tr.update()
+    assert any(not torch.equal(a, b) for a, b in zip(actor0, tr.actor.parameters()))
+    assert any(not torch.equal(a, b) for a, b in zip(critic0, tr.critics.parameters()))
+    copies_a, copies_c = [], []
+    for _ in range(30):
+        before_a = [p.clone() for p in tr.actor_target.parameters()]
+        before_c = [p.clone() for p in tr.critic_targets.parameters()]
+        tr.update()
+        if any(not torch.equal(a, b) for a, b in zip(before_a, tr.actor_target.parameters())):
+            copies_a.append(tr.updates)
+            for p, q in zip(tr.actor.parameters(), tr.actor_target.parameters()):
+                torch.testing.assert_close(p, q, rtol=0, atol=0)
+        if any(not torch.equal(a, b) for a, b in zip(before_c, tr.critic_targets.parameters())):
+            copies_c.append(tr.updates)
+    assert copies_a == [10, 20, 30] and copies_c == [11, 22]
+    assert all(torch.equal(a, b) for a, b in zip(target0, target0))
+
+
+def test_td3_switches_run():
+    from kin_train.ddpg import DDPGTrainer
+
+    cfg = make_config("td3", {"env": {"num_envs": 8, "pool_size": 512},
+                              "ddpg": {"warmup_steps": 64, "batch_size": 64, "buffer_size": 4096}})
+    tr = DDPGTrainer(cfg)
+    for _ in range(20):
+        _, stats = tr.iterate()
+    assert len(tr.critics) == 2 and "critic_loss" in stats
+
+
+def test_her_relabels_with_future_hands():
+    from kin_train.replay import ReplayBuffer
+
+    buf = ReplayBuffer(64, 2, 30, 13)
+    for t in range(10):
+        obs = torch.zeros(2, 30)
+        nxt = torch.zeros(2, 30)
+        nxt[:, 13:19] = t  # hands at step t
+        buf.add(obs, torch.zeros(2, 13), torch.zeros(2), nxt, torch.zeros(2, dtype=torch.bool),
+                torch.tensor([0, 1]))
+    o, _, r, n, _ = buf.sample(256, torch.Generator().manual_seed(0), her_ratio=1.0,
+                               her_horizon=3)
+    # relabelled goals are hands from the same env 0..2 steps later
+    goal_step = n[:, 19]
+    hand_step = n[:, 13]
+    assert ((goal_step - hand_step >= 0) & (goal_step - hand_step <= 2)).all()
+    zero = goal_step == hand_step
+    assert (r[zero] > 0).all()  # both hands at the goal: the success reward
+
+
+def test_checkpoint_round_trip_same_actions_and_same_continuation(tmp_path):
+    from kin_train.ddpg import DDPGTrainer
+    from kin_train.policy import atomic_torch_save, safe_torch_load
+
+    cfg = _small_ddpg()
+    tr = DDPGTrainer(cfg)
+    for _ in range(30):
+        tr.iterate()
+    atomic_torch_save(tr.state_dict(), tmp_path / "ck.pt")
+    a_next = [tr.iterate()[1] for _ in range(5)]
+    params_a = [p.clone() for p in tr.actor.parameters()]
+
+    tr2 = DDPGTrainer(cfg)
+    tr2.load_state_dict(safe_torch_load(tmp_path / "ck.pt"))
+    b_next = [tr2.iterate()[1] for _ in range(5)]
+    assert a_next == b_next
+    for p, q in zip(params_a, tr2.actor.parameters()):
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+    obs = torch.randn(6, 30)
+    torch.testing.assert_close(tr.act(obs, explore=False), tr2.act(obs, explore=False))
+
+
+def test_apg_update_and_round_trip(tmp_path):
+    from kin_train.apg import APGTrainer
+    from kin_train.policy import atomic_torch_save, safe_torch_load
+
+    cfg = make_config("default", {"env": {"num_envs": 16, "pool_size": 512},
+                                  "apg": {"horizon": 4, "compile": False, "hidden": (32, 32)}})
+    tr = APGTrainer(cfg)
+    before = [p.clone() for p in tr.actor.parameters()]
+    _, stats = tr.iterate()
+    assert any(not torch.equal(a, b) for a, b in zip(before, tr.actor.parameters()))
+    assert stats["loss"] > 0 and stats["reach"] > 0
+    atomic_torch_save(tr.state_dict(), tmp_path / "ck.pt")
+    s1 = [tr.iterate()[1]["loss"] for _ in range(3)]
+    tr2 = APGTrainer(cfg)
+    tr2.load_state_dict(safe_torch_load(tmp_path / "ck.pt"))
+    assert s1 == [tr2.iterate()[1]["loss"] for _ in range(3)]
+
+
+def _cli(*args, **kw):
+    return subprocess.run([sys.executable, "-m", "kin_train.train", *args], cwd=REPO,
+                          capture_output=True, text=True, timeout=300, **kw)
+
+
+TINY = ["--preset", "paper", "--env.num_envs", "4", "--env.episode_length", "10",
+        "--env.pool_size", "512", "--ddpg.actor_hidden", "32", "16", "--ddpg.critic_hidden",
+        "32", "16", "--ddpg.warmup_steps", "64", "--quiet"]
+
+
+def test_cli_end_to_end_writes_checkpoint_csv_and_plots(tmp_path):
+    run = tmp_path / "run"
+    res = _cli(*TINY, "--max_episodes", "12", "--run-dir", str(run))
+    assert res.returncode == 0, res.stderr
+    for name in ("checkpoint.pt", "policy.pt", "episodes.csv", "config.json",
+                 "fig4_reward.png", "fig5_error.png", "summary.json"):
+        assert (run / name).is_file(), name
+    policy = load_policy(run / "policy.pt")
+    assert policy(torch.zeros(2, 30)).shape == (2, 13)
+    assert json.loads((run / "summary.json").read_text())["episodes"] >= 12
+    assert _cli(*TINY, "--max_episodes", "12", "--run-dir", str(run)).returncode != 0
+
+
+def test_help_lists_every_config_field():
+    from dataclasses import fields
+
+    from kin_train.config import APGConfig, DDPGConfig, EnvConfig, TrainConfig
+
+    out = _cli("--help").stdout
+    for prefix, cls in (("", TrainConfig), ("env.", EnvConfig), ("ddpg.", DDPGConfig),
+                        ("apg.", APGConfig)):
+        for f in fields(cls):
+            if f.name in ("env", "ddpg", "apg"):
+                continue
+            assert f"--{prefix}{f.name}" in out, f.name
+
+
+def test_kill_and_resume(tmp_path):
+    run = tmp_path / "run"
+    args = [*TINY, "--max_episodes", "100000", "--checkpoint_every", "20", "--run-dir", str(run)]
+    proc = subprocess.Popen([sys.executable, "-m", "kin_train.train", *args], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (run / "checkpoint.pt").exists():
+        time.sleep(0.5)
+    time.sleep(3)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    updates_at_kill = ck["trainer"]["updates"]
+    assert updates_at_kill >= 20
+    res = _cli("--resume", str(run), "--max_updates", str(updates_at_kill + 30), "--quiet")
+    assert res.returncode == 0, res.stderr
+    after = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert after["trainer"]["updates"] >= updates_at_kill + 30
+    rows = (run / "episodes.csv").read_text().strip().splitlines()[1:]
+    episodes = [int(r.split(",")[0]) for r in rows]
+    assert episodes == list(range(1, len(episodes) + 1))  # no duplicates after the resume
+
+
+def test_corrupt_checkpoint_names_the_file(tmp_path):
+    run = tmp_path / "run"
+    assert _cli(*TINY, "--max_episodes", "4", "--run-dir", str(run)).returncode == 0
+    data = (run / "checkpoint.pt").read_bytes()
+    (run / "checkpoint.pt").write_bytes(data[: len(data) // 2])
+    res = _cli("--resume", str(run), "--quiet")
+    assert res.returncode != 0
+    assert "checkpoint.pt" in res.stderr and "Traceback" not in res.stderr
+    with pytest.raises(CheckpointError, match="checkpoint.pt"):
+        load_policy(run / "checkpoint.pt")
