@@ -43,7 +43,7 @@ class APGTrainer:
         self.model = KinematicModel(device=device, dtype=torch.float32, compile=a.compile)
         self.env = ReachEnv(cfg.env, self.generator, model=self.model)
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
-                              dls_features=a.dls_features)
+                              dls_features=a.dls_features, dls_residual=a.dls_residual)
         self.actor = build_actor(self.spec).to(device)
         mean, std = observation_statistics(self.model, self.generator, cfg.env.min_margin)
         self.actor.normalizer.set(mean, std)

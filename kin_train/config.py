@@ -85,6 +85,8 @@ class APGConfig:
     """Actor input: add the scaled goal - hand errors and their log norms (ReachFeatures)."""
     dls_features: bool = False
     """Actor input: add the damped-least-squares joint step towards the goals (DLSFeatures)."""
+    dls_residual: bool = False
+    """Residual actor: action = tanh(network + DLS step) (implies the DLS input)."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to lr_final over the run)."""
     lr_final: float = 5e-5

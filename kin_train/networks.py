@@ -46,6 +46,7 @@ class ActorSpec:
     dropout: tuple[float, ...] = (0.2, 0.2)  # paper actor only
     reach_features: bool = False  # mlp only: add goal - hand errors (see ReachFeatures)
     dls_features: bool = False  # mlp only: add the damped-least-squares hint (DLSFeatures)
+    dls_residual: bool = False  # mlp only: action = tanh(net + DLS hint), a residual policy
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -54,7 +55,8 @@ class ActorSpec:
     def from_dict(cls, d: dict) -> ActorSpec:
         return cls(kind=d["kind"], hidden=tuple(d["hidden"]), dropout=tuple(d.get("dropout", ())),
                    reach_features=bool(d.get("reach_features", False)),
-                   dls_features=bool(d.get("dls_features", False)))
+                   dls_features=bool(d.get("dls_features", False)),
+                   dls_residual=bool(d.get("dls_residual", False)))
 
 
 class PaperActor(nn.Module):
@@ -145,14 +147,17 @@ class DLSFeatures(nn.Module):
 
 
 class MLPActor(nn.Module):
-    """Plain actor: normaliser (+ reach features) -> (Linear -> ELU) x len(hidden) -> Linear
-    -> tanh."""
+    """Plain actor: normaliser (+ reach / DLS features) -> (Linear -> ELU) x len(hidden) ->
+    Linear -> tanh. With `dls_residual` the DLS hint is added before the tanh (residual
+    policy learning): the untrained actor is the damped-least-squares controller and training
+    learns the correction that keeps the path stable and collision-free."""
 
     def __init__(self, spec: ActorSpec):
         super().__init__()
         self.normalizer = ObsNormalizer()
         self.features = ReachFeatures() if spec.reach_features else None
-        self.dls = DLSFeatures() if spec.dls_features else None
+        self.dls = DLSFeatures() if (spec.dls_features or spec.dls_residual) else None
+        self.residual = spec.dls_residual
         layers: list[nn.Module] = []
         width = OBS_DIM + (8 if self.features is not None else 0) + (13 if self.dls else 0)
         for h in spec.hidden:
@@ -161,15 +166,20 @@ class MLPActor(nn.Module):
         last = nn.Linear(width, ACT_DIM)
         nn.init.uniform_(last.weight, -1e-3, 1e-3)  # start near zero velocity
         nn.init.zeros_(last.bias)
-        self.net = nn.Sequential(*layers, last, nn.Tanh())
+        self.net = nn.Sequential(*layers, last)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = self.normalizer(obs)
         if self.features is not None:
             x = torch.cat([x, self.features(obs)], dim=-1)
+        hint = None
         if self.dls is not None:
-            x = torch.cat([x, self.dls(obs)], dim=-1)
-        return self.net(x)
+            hint = self.dls(obs)
+            x = torch.cat([x, hint], dim=-1)
+        out = self.net(x)
+        if self.residual:
+            out = out + hint  # the network learns a correction to the kinematic prior
+        return torch.tanh(out)
 
 
 class MLPCritic(nn.Module):
