@@ -1,0 +1,164 @@
+"""Jacobian IK baselines against independent references: autograd Jacobians, daqp on the QP,
+reachable pairs solved, and the constrained solver's paths re-judged by the model."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+from kin_train.baselines.constrained import ConstrainedConfig, ConstrainedIK, solve_constrained
+from kin_train.baselines.dls import solve_dls
+from kin_train.baselines.kinematics import Linearizer
+from kin_train.baselines.qp import solve_qp
+from kin_train.metrics import evaluate_path
+from kin_train.sampling import sample_valid, uniform_configurations
+
+
+@pytest.fixture(scope="module")
+def lin64(model64):
+    return Linearizer(model64)
+
+
+def test_analytic_jacobians_match_autograd(model64, lin64):
+    q = uniform_configurations(model64, 6, torch.Generator().manual_seed(11))
+
+    def f(x):
+        s = model64(x[None])
+        return torch.cat([s.hands.reshape(-1), s.com[0], s.margin, s.pair_depth[0]])
+
+    J = torch.func.vmap(torch.func.jacrev(f))(q)  # (6, 6 + 3 + 1 + P, 13)
+    hands, J_hands, com, J_com = lin64.hands_and_jacobians(q)
+    s = model64(q)
+    torch.testing.assert_close(hands, s.hands, atol=1e-12, rtol=0)
+    torch.testing.assert_close(com, s.com, atol=1e-12, rtol=0)
+    torch.testing.assert_close(J_hands, J[:, :6], atol=1e-12, rtol=0)
+    torch.testing.assert_close(J_com, J[:, 6:9], atol=1e-12, rtol=0)
+    lin = lin64.linearize(q, s.pair_depth, k_pairs=4, activation=10.0)
+    torch.testing.assert_close(lin.margin_grad, J[:, 9], atol=1e-12, rtol=0)
+    J_pairs = J[:, 10:].gather(1, lin.pair_index[..., None].expand(-1, -1, 13))
+    torch.testing.assert_close(lin.pair_grad, J_pairs, atol=1e-12, rtol=0)
+    torch.testing.assert_close(lin.pair_depth, s.pair_depth.gather(1, lin.pair_index))
+    # The selected pairs are the deepest ones.
+    torch.testing.assert_close(lin.pair_depth[:, 0], s.pair_depth.amax(-1))
+
+
+def test_qp_matches_daqp():
+    import qpsolvers
+
+    g = torch.Generator().manual_seed(5)
+    n, d, m = 60, 13, 4
+    A = torch.randn(n, 6, d, generator=g, dtype=torch.float64) * 0.3
+    H = A.transpose(1, 2) @ A + 1e-4 * torch.eye(d, dtype=torch.float64)
+    c = torch.randn(n, d, generator=g, dtype=torch.float64) * 0.05
+    lb = -torch.rand(n, d, generator=g, dtype=torch.float64) * 0.3
+    ub = torch.rand(n, d, generator=g, dtype=torch.float64) * 0.3
+    C = torch.randn(n, m, d, generator=g, dtype=torch.float64)
+    b = torch.rand(n, m, generator=g, dtype=torch.float64) * 0.05
+    b[:, -1] = torch.inf  # an unused row
+    res = solve_qp(H, c, lb, ub, C, b, max_iter=60)
+    assert res.done.all()
+    for i in range(n):
+        ref = qpsolvers.solve_qp(H[i].numpy(), c[i].numpy(), C[i, :-1].numpy(), b[i, :-1].numpy(),
+                                 lb=lb[i].numpy(), ub=ub[i].numpy(), solver="daqp")
+        np.testing.assert_allclose(res.x[i].numpy(), ref, atol=1e-8)
+    assert ((C[:, :-1] @ res.x[..., None])[..., 0] <= b[:, :-1] + 1e-12).all()
+    assert ((res.x >= lb) & (res.x <= ub)).all()
+
+
+def test_qp_unfinished_rows_stay_feasible():
+    g = torch.Generator().manual_seed(6)
+    n, d = 40, 13
+    A = torch.randn(n, 6, d, generator=g, dtype=torch.float64)
+    H = A.transpose(1, 2) @ A + 1e-6 * torch.eye(d, dtype=torch.float64)
+    c = -torch.randn(n, d, generator=g, dtype=torch.float64)
+    box = torch.full((n, d), 0.01, dtype=torch.float64)  # many bounds bind
+    C = torch.randn(n, 2, d, generator=g, dtype=torch.float64)
+    b = torch.full((n, 2), 0.001, dtype=torch.float64)
+    res = solve_qp(H, c, -box, box, C, b, max_iter=2)
+    assert not res.done.all()
+    assert ((C @ res.x[..., None])[..., 0] <= b + 1e-12).all()
+    obj = 0.5 * (res.x[:, None] @ H @ res.x[..., None])[:, 0, 0] + (c * res.x).sum(-1)
+    assert (obj <= 1e-15).all()  # no worse than x = 0
+
+
+def test_dls_solves_a_reachable_pair_below_1mm(model64):
+    q_start = torch.tensor(robot.UPPER_BODY_STANDING)[None]
+    offset = torch.tensor([0.1, -0.1, 0.2, 0.1, 0.0, -0.4, 0.3, 0.2, -0.5, -0.3, -0.2, 0.1, -0.6],
+                          dtype=torch.float64)
+    q_goal = (q_start + offset).clamp(model64.lower, model64.upper)
+    goals = model64(q_goal).hands
+    r = solve_dls(q_start, goals, model64)
+    err = (model64(r.q_final).hands - goals).norm(dim=-1).max()
+    assert err < 1e-3
+    assert torch.equal(r.q_path[0], q_start)
+    assert r.q_path.shape == (int(r.iterations[0]) + 1, 1, 13)
+    assert ((r.q_final >= model64.lower) & (r.q_final <= model64.upper)).all()
+
+
+def test_constrained_paths_are_valid_and_success_is_honest(model64):
+    """Reachable pairs plus goals that only an unstable or colliding configuration reaches:
+    every configuration on every path is valid (re-judged, python-fcl on the final ones), and
+    rows that end near an unreachable goal are still valid."""
+    g = torch.Generator().manual_seed(21)
+    q_start, _, _ = sample_valid(model64, 14, g, 0.01)
+    _, goals_ok, _ = sample_valid(model64, 8, g, 0.01)
+    q_bad = uniform_configurations(model64, 1000, g)
+    s_bad = model64(q_bad)
+    invalid = (s_bad.margin < 0.0) | s_bad.collided
+    goals_bad = s_bad.hands[invalid][:6]
+    goals = torch.cat([goals_ok, goals_bad])
+    r = solve_constrained(q_start, goals, model64, ConstrainedConfig(max_iters=40, stall_iters=6))
+    states = evaluate_path(model64, r.q_path, goals, r.iterations)
+    assert not states.violation.any(), "a configuration on the path is unstable or collides"
+    assert (states.margin >= 0.01).all()
+    fcl = model64.boxes.fcl_collisions(r.q_final.numpy())
+    assert not fcl.any()
+    err = states.dist[-1].amax(-1)
+    assert (err[:8] < 0.01).float().mean() >= 0.75  # most reachable pairs are solved
+    # The error never grows along a path (steps are accepted only when it shrinks).
+    sq = (states.dist**2).sum(-1)
+    assert (sq[1:] <= sq[:-1]).all()
+
+
+def test_constrained_leaves_invalid_starts_alone(model64):
+    q = uniform_configurations(model64, 500, torch.Generator().manual_seed(3))
+    s = model64(q)
+    bad = q[s.collided][:2]
+    goals = model64(torch.tensor(robot.UPPER_BODY_STANDING)[None]).hands.expand(2, 2, 3)
+    r = ConstrainedIK(model64, ConstrainedConfig(max_iters=5)).solve(bad, goals)
+    assert torch.equal(r.q_final, bad)
+    assert r.info["invalid_start"] == 2 and (r.iterations == 0).all()
+
+
+def test_mink_model_matches_the_kinematic_model(model64):
+    mujoco = pytest.importorskip("mujoco")
+    pytest.importorskip("mink")
+    from kin_train.baselines.mink_ik import MinkIK
+
+    ik = MinkIK(model64)
+    assert ik.n_collision_pairs == len(model64.pairs)  # every checked pair maps onto geoms
+    q = uniform_configurations(model64, 10, torch.Generator().manual_seed(4))
+    s = model64(q)
+    data = mujoco.MjData(ik.mj)
+    for i in range(10):
+        data.qpos[:] = ik.to_qpos(q[i].numpy())
+        mujoco.mj_kinematics(ik.mj, data)
+        mujoco.mj_comPos(ik.mj, data)
+        hands = np.stack([data.site_xpos[k] for k in ik._site_ids])
+        np.testing.assert_allclose(hands, s.hands[i].numpy(), atol=1e-12)
+        np.testing.assert_allclose(data.subtree_com[1], s.com[i].numpy(), atol=1e-12)
+
+
+def test_mink_solves_an_easy_pair(model64):
+    pytest.importorskip("mink")
+    from kin_train.baselines.mink_ik import MinkIK
+
+    q_start = torch.tensor(robot.UPPER_BODY_STANDING)[None]
+    q_goal = q_start + torch.tensor([0.0, 0.05, 0.1, 0.0, 0.0, -0.3, 0.2, 0.0, -0.3,
+                                     -0.3, -0.2, 0.0, -0.3], dtype=torch.float64)
+    goals = model64(q_goal).hands
+    r = MinkIK(model64).solve(q_start, goals)
+    assert not r.batched and r.time_per_pair_s.shape == (1,)
+    assert (model64(r.q_final).hands - goals).norm(dim=-1).max() < 1e-3

@@ -1,0 +1,223 @@
+"""Evaluation: metrics on constructed cases, path judging, results round trip, CLIs (good and
+bad inputs), make eval's skipping of missing policies."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+from kin_train import evaluate, evaluate_all
+from kin_train.goals import generate_goal_set, save_goal_file
+from kin_train.metrics import PathStates, compute_metrics, evaluate_path, per_pair_arrays
+from kin_train.networks import ActorSpec, build_actor
+from kin_train.policy import CheckpointError, policy_payload, save_policy
+
+
+def _states(dist, margin, collided):
+    dist = torch.tensor(dist, dtype=torch.float64)
+    margin = torch.tensor(margin, dtype=torch.float64)
+    n = dist.shape[1]
+    return PathStates(dist, margin, torch.tensor(collided), margin < 0.01,
+                      torch.zeros(n, 13, dtype=torch.float64), torch.zeros(n, 2, 3,
+                                                                           dtype=torch.float64))
+
+
+def test_metrics_on_constructed_cases():
+    # 4 pairs, 3 steps (T = 2), dist[t][pair] = (left, right) in m. Pair 0: clean, ends at
+    # 5 mm / 0.5 mm (success at 1 cm and 2 cm, not 1 mm). Pair 1: ends at 0.2 / 0.3 mm but
+    # collides at step 1. Pair 2: clean, ends at 15 mm / 3 mm (2 cm only). Pair 3: ends at
+    # 0.1 / 0.1 mm but unstable at the end (margin 5 mm).
+    dist = [[[0.3, 0.3], [0.2, 0.2], [0.1, 0.1], [0.1, 0.1]],
+            [[0.009, 0.0004], [0.05, 0.01], [0.02, 0.004], [0.001, 0.001]],
+            [[0.005, 0.0005], [0.0002, 0.0003], [0.015, 0.003], [0.0001, 0.0001]]]
+    margin = [[0.05, 0.05, 0.05, 0.05], [0.04, 0.02, 0.03, 0.02], [0.03, 0.02, 0.012, 0.005]]
+    collided = [[False] * 4, [False, True, False, False], [False] * 4]
+    states = _states(dist, margin, collided)
+    m = compute_metrics(states, solve_time_s=2.0, iterations=np.array([2, 2, 1, 2]))
+    assert m["success_rate_1cm"] == pytest.approx(0.25)
+    assert m["success_rate"] == m["success_rate_1cm"]
+    assert m["success_rate_2cm"] == pytest.approx(0.5)
+    assert m["success_rate_1mm"] == 0.0
+    assert m["reached_rate"] == pytest.approx(0.75)
+    left = np.array([5.0, 0.2, 15.0, 0.1])
+    assert m["error_mm"]["left"]["mean"] == pytest.approx(left.mean())
+    assert m["error_mm"]["left"]["median"] == pytest.approx(np.median(left))
+    assert m["error_mm"]["left"]["p95"] == pytest.approx(np.percentile(left, 95))
+    assert m["error_mm"]["right"]["max"] == pytest.approx(3.0)
+    assert m["violation_path"] == {"any": 0.5, "unstable": 0.25, "collision": 0.25}
+    assert m["violation_end"] == {"any": 0.25, "unstable": 0.25, "collision": 0.0}
+    assert m["min_margin_mm"] == pytest.approx(5.0)
+    # Steps to reach (both hands within 1 cm): pairs 0 and 3 at step 1, pair 1 at step 2.
+    assert m["steps_to_reach"]["reached_fraction"] == pytest.approx(0.75)
+    assert m["steps_to_reach"]["median"] == pytest.approx(1.0)
+    assert m["steps_to_reach"]["mean"] == pytest.approx(4 / 3)
+    assert m["time_per_pair_ms"] == pytest.approx(500.0) and m["timing"] == "batched"
+    assert m["iterations"]["mean"] == pytest.approx(1.75)
+    arrays = per_pair_arrays(states)
+    assert arrays["success"].tolist() == [True, False, False, False]
+    assert arrays["steps_to_reach"].tolist() == [1, 2, -1, 1]
+    seq = compute_metrics(states, 2.0, time_per_pair_s=np.array([0.001, 0.002, 0.003, 0.006]))
+    assert seq["timing"] == "sequential" and seq["time_per_pair_ms"] == pytest.approx(3.0)
+
+
+def test_evaluate_path_holds_stopped_rows(model64):
+    g = torch.Generator().manual_seed(1)
+    q = torch.stack([model64.lower + (model64.upper - model64.lower)
+                     * torch.rand(13, generator=g, dtype=torch.float64) for _ in range(8)])
+    path = torch.stack([q[0:2], q[2:4], q[4:6], q[6:8]])  # (4, 2, 13)
+    path[2:, 0] = path[1, 0]  # row 0 stopped after 1 iteration
+    goals = torch.zeros(2, 2, 3, dtype=torch.float64)
+    full = evaluate_path(model64, path, goals)
+    short = evaluate_path(model64, path, goals, iterations=torch.tensor([1, 3]))
+    for name in ("dist", "margin", "collided", "unstable", "hands_final"):
+        torch.testing.assert_close(getattr(short, name), getattr(full, name))
+    s = model64(path.reshape(-1, 13))
+    torch.testing.assert_close(full.margin, s.margin.reshape(4, 2))
+
+
+@pytest.fixture(scope="module")
+def goal_file(tmp_path_factory, model64):
+    path = tmp_path_factory.mktemp("goals") / "goals.npz"
+    save_goal_file(path, generate_goal_set(6, 3, model=model64))
+    return path
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tmp_path_factory):
+    path = tmp_path_factory.mktemp("policy") / "policy.pt"
+    spec = ActorSpec(kind="mlp", hidden=(32, 32))
+    torch.manual_seed(0)
+    save_policy(path, build_actor(spec), spec, {"note": "untrained, for tests"})
+    return path
+
+
+def test_policy_cli_writes_results_that_round_trip(tmp_path, goal_file, tiny_policy, capsys):
+    out = tmp_path / "res" / "policy"
+    rc = evaluate.main(["--goals", str(goal_file), "--out", str(out), "--checkpoint",
+                        str(tiny_policy), "--steps", "4", "--limit", "5"])
+    assert rc == 0
+    assert "| policy |" in capsys.readouterr().out
+    summary, arrays = evaluate.load_evaluation(out)
+    assert summary["solver"] == "policy" and summary["metrics"]["n_pairs"] == 5
+    assert arrays["q_final"].shape == (5, 13) and arrays["hands_final"].shape == (5, 2, 3)
+    assert arrays["violation"].shape == (5, 5) and arrays["success"].dtype == bool
+    # The arrays are consistent with the metrics and with the kinematic model.
+    assert summary["metrics"]["success_rate"] == pytest.approx(arrays["success"].mean())
+    from kin_train.model import KinematicModel
+
+    s = KinematicModel(dtype=torch.float64)(torch.as_tensor(arrays["q_final"]))
+    np.testing.assert_allclose(arrays["hands_final"], s.hands.numpy(), atol=1e-12)
+    ev = evaluate.Evaluation("x", summary["metrics"], arrays, {"a": 1})
+    evaluate.save_evaluation(tmp_path / "copy", ev)
+    again, arrays2 = evaluate.load_evaluation(tmp_path / "copy")
+    assert again["metrics"] == summary["metrics"] and again["info"] == {"a": 1}
+    for k, v in arrays.items():
+        np.testing.assert_array_equal(arrays2[k], v)
+
+
+def test_solver_cli_and_refine_near_goal(tmp_path, goal_file):
+    rc = evaluate.main(["--goals", str(goal_file), "--out", str(tmp_path / "c"), "--solver",
+                        "refine-near-goal"])
+    assert rc == 0
+    summary, arrays = evaluate.load_evaluation(tmp_path / "c")
+    assert summary["metrics"]["violation_path"]["any"] == 0.0
+    assert arrays["success_1cm"].all()
+
+
+@pytest.fixture(scope="module")
+def small_set(model64):
+    return generate_goal_set(3, 1, model=model64)
+
+
+def _bad_goal_file(tmp_path, good, name, **override):
+    data = dict(good)
+    data.update(override)
+    path = tmp_path / f"{name}.npz"
+    np.savez(path, **data)
+    return path
+
+
+@pytest.mark.parametrize("case, expect", [
+    ("shape", "shape"), ("dtype", "floating point"), ("nan", "NaN or inf"),
+    ("inf", "NaN or inf"), ("limits", "outside its limits"), ("missing", "not found"),
+])
+def test_cli_rejects_bad_goal_files(tmp_path, capsys, small_set, case, expect):
+    q, g = small_set["q_start"].copy(), small_set["goals"].copy()
+    override = {
+        "shape": {"goals": g.reshape(3, 6)},
+        "dtype": {"q_start": (q * 0).astype(np.int64)},
+        "nan": {"goals": np.where(np.arange(18).reshape(3, 2, 3) == 4, np.nan, g)},
+        "inf": {"q_start": np.where(np.arange(39).reshape(3, 13) == 7, np.inf, q)},
+        "limits": {"q_start": q + np.eye(3, 13) * 10.0},
+    }.get(case)
+    path = tmp_path / "nope.npz" if case == "missing" else _bad_goal_file(
+        tmp_path, small_set, case, **override)
+    out = tmp_path / "out"
+    rc = evaluate.main(["--goals", str(path), "--out", str(out), "--solver", "dls"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ") and expect in err
+    assert "Traceback" not in err
+    assert not list(tmp_path.glob("out*"))
+
+
+@pytest.mark.parametrize("what", ["robot", "layout", "corrupt", "missing"])
+def test_cli_rejects_bad_checkpoints(tmp_path, goal_file, tiny_policy, capsys, what):
+    path = tmp_path / "ckpt.pt"
+    spec = ActorSpec(kind="mlp", hidden=(32, 32))
+    payload = policy_payload(build_actor(spec), spec, {})
+    if what == "robot":
+        payload["robot_hash"] = "0" * 64
+        torch.save(payload, path)
+    elif what == "layout":
+        payload["obs_layout_version"] = 99
+        torch.save(payload, path)
+    elif what == "corrupt":
+        path.write_bytes(tiny_policy.read_bytes()[:100])
+    rc = evaluate.main(["--goals", str(goal_file), "--out", str(tmp_path / "o"),
+                        "--checkpoint", str(path)])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.startswith("error: ")
+    expect = {"robot": "another robot", "layout": "observation layout", "corrupt": "corrupt",
+              "missing": "not found"}[what]
+    assert expect in err
+    assert not list(tmp_path.glob("o.*"))
+
+
+def test_cli_exits_nonzero_without_traceback_in_a_process(tmp_path, small_set):
+    path = _bad_goal_file(tmp_path, small_set, "nan", goals=np.full((3, 2, 3), np.nan))
+    proc = subprocess.run([sys.executable, "-m", "kin_train.evaluate", "--goals", str(path),
+                           "--out", str(tmp_path / "x"), "--solver", "dls"],
+                          capture_output=True, text=True, cwd=Path(robot.__file__).parents[1])
+    assert proc.returncode == 2
+    assert "NaN or inf" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_evaluate_all_skips_missing_policy(tmp_path, goal_file, monkeypatch, capsys):
+    def no_policy():
+        raise CheckpointError("no policy: none is shipped")
+
+    monkeypatch.setattr(evaluate_all, "default_policy_path", no_policy)
+    run = tmp_path / "run"
+    rc = evaluate_all.main(["--run-dir", str(run), "--goals", str(goal_file), "--solvers",
+                            "policy,dls,refine-near-goal", "--limit", "4"])
+    captured = capsys.readouterr()
+    assert rc == 0 and "skipping the policy rows" in captured.err
+    md = (run / "results.md").read_text()
+    assert "| dls |" in md and "| refine-near-goal |" in md and "| policy |" not in md
+    results = json.loads((run / "results.json").read_text())
+    assert [r["solver"] for r in results["results"]] == ["dls", "refine-near-goal"]
+    assert results["n_pairs"] == 4 and results["notes"]
+    assert (run / "dls.npz").is_file() and (run / "refine-near-goal.json").is_file()
+
+
+def test_evaluate_all_rejects_unknown_solver(capsys):
+    with pytest.raises(SystemExit) as exc:
+        evaluate_all.main(["--solvers", "dls,magic"])
+    assert exc.value.code == 2 and "magic" in capsys.readouterr().err
