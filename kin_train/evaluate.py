@@ -297,6 +297,13 @@ def positive_int(text: str) -> int:
     return value
 
 
+def add_threads_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--threads", type=positive_int, default=1,
+                        help="torch intra-op threads (default 1: the solvers run many small "
+                        "batched ops, for which a second thread mostly adds contention; on "
+                        "the shared 2-core machine 1 thread was 3-4x faster than 2)")
+
+
 def load_pairs(goals: Path, limit: int | None) -> tuple[np.ndarray, np.ndarray]:
     q_start, g = load_goal_file(goals)
     if limit is not None:
@@ -322,7 +329,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sigma", type=float, default=NEAR_GOAL_SIGMA,
                         help="joint noise (rad) of refine-near-goal's starts")
     parser.add_argument("--seed", type=int, default=0, help="seed of refine-near-goal's noise")
+    add_threads_argument(parser)
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     try:
         q_start, goals = load_pairs(args.goals, args.limit)
         model64 = KinematicModel(dtype=torch.float64)

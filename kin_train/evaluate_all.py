@@ -25,6 +25,7 @@ from kin_train.evaluate import (
     POLICY_SOLVERS,
     SOLVERS,
     EvaluationError,
+    add_threads_argument,
     format_table,
     goal_configurations,
     load_pairs,
@@ -68,7 +69,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="policy to evaluate (default: default_policy_path())")
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="policy rollout steps (default: the episode length)")
+    add_threads_argument(parser)
     args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
     command = "python -m kin_train.evaluate_all " + " ".join(sys.argv[1:] if argv is None
                                                                else argv)
     notes: list[str] = []

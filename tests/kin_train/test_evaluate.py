@@ -20,6 +20,14 @@ from kin_train.networks import ActorSpec, build_actor
 from kin_train.policy import CheckpointError, policy_payload, save_policy
 
 
+@pytest.fixture(autouse=True)
+def _keep_torch_threads():
+    """The CLIs set torch's thread count (--threads); restore it for the other tests."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
 def _states(dist, margin, collided):
     dist = torch.tensor(dist, dtype=torch.float64)
     margin = torch.tensor(margin, dtype=torch.float64)
