@@ -208,3 +208,17 @@ def test_velocity_controller_integrates_like_the_kinematic_env(dyn_env, model64)
         theirs = kin.integrate(torch.as_tensor(q)[None], torch.as_tensor(a)[None])[0].numpy()
         np.testing.assert_allclose(ours, theirs, atol=1e-12)
         q = ours
+
+
+def test_jacobian_controller_reaches_a_gentle_goal_under_dynamics(dyn_env, model64):
+    """End to end: closed-loop IK on the observed hands reaches both goals within 1 cm under
+    dynamics, standing and collision-free."""
+    from dyn_test.scripted import JacobianPolicy
+
+    env, task = dyn_env
+    q_goal = _q(l_shoulder_y=-0.6, l_elbow_y=-0.6, r_shoulder_y=-0.3, r_shoulder_x=-0.4)
+    goals = model64(torch.as_tensor(q_goal)[None]).hands[0].numpy()
+    policy = JacobianPolicy(gain=0.1, max_action=0.1, model=model64)
+    r = run_episode(env, task, policy, robot.UPPER_BODY_STANDING, goals, steps=80)
+    assert r.success, (r.failure, r.final_error)
+    assert r.final_error.max() < 2e-3 and r.dist[0].min() > 0.05
