@@ -130,7 +130,8 @@ class TrainConfig:
     checkpoint_every: int = 500
     """Write a full resumable checkpoint every this many updates (and at the end)."""
     threads: int = 2
-    """torch intra-op threads."""
+    """torch intra-op threads. 1 is robust on a shared 2-core machine: with 2, every small op
+    waits for the slower thread, and another busy process makes training up to 10x slower."""
     env: EnvConfig = field(default_factory=EnvConfig)
     ddpg: DDPGConfig = field(default_factory=DDPGConfig)
     apg: APGConfig = field(default_factory=APGConfig)
@@ -140,6 +141,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "default": {
         "algo": "apg",
         "time_budget_s": 1500.0,
+        "threads": 1,
         "env": {"num_envs": 1024},
         "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
                 "collision_buffer": 0.01, "stability_buffer": 0.01},

@@ -3,7 +3,8 @@
     python -m kin_train.goals --n 1000 --seed 7 --out runs/goals_7.npz
 
 Format: `.npz` with `q_start (N, 13)` rad (robot.UPPER_BODY_JOINTS order) and
-`goals (N, 2, 3)` m, world frame (left, right), plus `seed` and `robot_hash`. Starts and goals
+`goals (N, 2, 3)` m, world frame (left, right), plus `q_goal (N, 13)` (the configuration whose
+hands are the goals: one known solution), `seed` and `robot_hash`. Starts and goals
 are independent valid configurations (stable with the minimum margin, collision-free); the
 goals are both hands of one such configuration, so each pair is reachable.
 """
@@ -41,8 +42,9 @@ def generate_goal_set(n: int, seed: int, min_margin: float | None = None,
     margin = EnvConfig().min_margin if min_margin is None else min_margin
     g = torch.Generator().manual_seed(GOAL_SEED_OFFSET + seed)
     q_start, _, _ = sample_valid(model, n, g, margin)
-    _, hands, _ = sample_valid(model, n, g, margin)
+    q_goal, hands, _ = sample_valid(model, n, g, margin)
     return {"q_start": q_start.double().numpy(), "goals": hands.double().numpy(),
+            "q_goal": q_goal.double().numpy(),
             "seed": np.array(seed), "robot_hash": np.array(robot.description_hash())}
 
 
