@@ -73,6 +73,12 @@ class DynConfig:
     load quasi-statically (a robot dropped into a leaning pose under full gravity rocks)."""
     gravity_ramp: float = 0.6
     """Seconds of the gravity ramp within the settle time."""
+    gravity_feedforward: bool = True
+    """Add the upper-body joints' gravity and Coriolis torques (MuJoCo's qfrc_bias of those
+    dofs: the load of the subtree beyond each joint, independent of the contacts) to their
+    servo command, as a model-based servo controller does; without it the torso and arms sag
+    by torque / kp, which moves the CoM by millimetres, next to a 1 cm stability margin.
+    Legs and head stay pure position servos."""
     velocity_feedforward: bool = True
     """Servo law tau = kp (q_target - q) + kv (v - qdot) (True), i.e. the commanded velocity is
     fed forward, instead of MuJoCo's plain position servo kp (q_target - q) - kv qdot, whose
@@ -232,6 +238,8 @@ class ReachTask(base.Task):
         self._v = np.zeros(ACT_DIM)
         self._upper_act = np.zeros(0, dtype=int)
         self._ff = np.zeros(ACT_DIM)
+        self._inv_kp = np.zeros(ACT_DIM)
+        self._upper_dof = np.zeros(0, dtype=int)
 
     # --- episode set-up -------------------------------------------------------------------
     def set_episode(self, q_start: np.ndarray, goals: np.ndarray) -> None:
@@ -249,6 +257,8 @@ class ReachTask(base.Task):
         self._upper_act = self._idx.actuators[self._idx.upper_in_all]
         kp = m.actuator_gainprm[self._upper_act, 0]
         self._ff = -m.actuator_biasprm[self._upper_act, 2] / kp  # kv / kp, s
+        self._inv_kp = 1.0 / kp
+        self._upper_dof = self._idx.joint_dof[self._idx.upper_in_all]
         physics.controller = self._substep_control
         physics.monitor = SubstepMonitor(m, self._idx, ContactSets.build(m, self._idx,
                                                                          self._pairs))
@@ -301,12 +311,12 @@ class ReachTask(base.Task):
         q_target at the period's end (a continuous integration of v, not a step)."""
         if self.cfg.ramp_targets:
             target = self._q_prev + (k + 1) / nstep * (self.q_target - self._q_prev)
-        elif k == 0:
-            target = self.q_target
         else:
-            return
+            target = self.q_target
         if self.cfg.velocity_feedforward:
             target = target + self._ff * self._v
+        if self.cfg.gravity_feedforward:  # qfrc_bias of the last substep's state
+            target = target + self._inv_kp * data.qfrc_bias[self._upper_dof]
         data.ctrl[self._upper_act] = target
 
     def after_step(self, physics: HumanoidPhysics) -> None:

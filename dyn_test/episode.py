@@ -46,6 +46,7 @@ class EpisodeResult:
     diverged: bool
     divergence: str | None
     tolerance: float
+    unstable_threshold: float  # the min margin (m) below which a step is unstable
     extra: dict = field(default_factory=dict)
 
     @property
@@ -151,4 +152,5 @@ def _collect(records, qpos, goals, steps, fell, fall_step, diverged, message, ta
         qpos=np.array(qpos) if qpos else np.zeros((0, 0)),
         steps_planned=steps, fell=fell, fall_step=fall_step, diverged=diverged,
         divergence=message, tolerance=task.cfg.tolerance,
+        unstable_threshold=task.cfg.min_margin,
     )

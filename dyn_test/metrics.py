@@ -47,9 +47,11 @@ def kinematic_records(traj, tolerance: float) -> list[dict]:
     return out
 
 
-def dynamic_record(r: EpisodeResult, wall_s: float) -> dict:
-    """Per-pair record of one dynamic episode."""
-    return {
+def dynamic_record(r: EpisodeResult, wall_s: float,
+                   commanded_margin: np.ndarray | None = None) -> dict:
+    """Per-pair record of one dynamic episode. `commanded_margin (T+1,)`: the margin of the
+    ZMP that the commanded motion demands on a rigid stance (dyn_test.analysis)."""
+    rec = {
         "success": r.success,
         "failure": r.failure,
         "final_error_mm": [float(e * 1000) if np.isfinite(e) else None for e in r.final_error],
@@ -73,6 +75,16 @@ def dynamic_record(r: EpisodeResult, wall_s: float) -> dict:
         "steps_to_reach": _first_reach(r.dist, r.tolerance) if len(r.dist) else None,
         "wall_s": wall_s,
     }
+    if commanded_margin is not None and len(commanded_margin):
+        low = commanded_margin < r.unstable_threshold
+        rec["min_commanded_zmp_margin_m"] = float(commanded_margin.min())
+        rec["commanded_unstable_steps"] = int(low.sum())
+        # of the steps measured unstable, how many the commanded motion already demanded
+        rec["unstable_steps_demanded"] = int((low[: len(r.unstable)] & r.unstable).sum())
+        rec["instability_source"] = (
+            "" if not r.unstable.any() else
+            "commanded motion" if rec["unstable_steps_demanded"] else "robot response")
+    return rec
 
 
 def summarise(dyn: list[dict], kin: list[dict]) -> dict:
@@ -111,6 +123,8 @@ def summarise(dyn: list[dict], kin: list[dict]) -> dict:
                 "episodes_with_other_self_contacts": int(sum(r["other_self_contacts"] > 0
                                                              for r in records)),
                 "failures": _counts([r["failure"] for r in records if r["failure"]]),
+                "instability_source": _counts([r.get("instability_source", "")
+                                               for r in records if r.get("instability_source")]),
             })
         return out
 
@@ -128,6 +142,13 @@ def summarise(dyn: list[dict], kin: list[dict]) -> dict:
         "dynamic_only": int((d_ok & ~k_ok).sum()),
         "dynamic": side(dyn, True),
         "kinematic": side(kin, False),
+        "gap": {  # the pairs that succeed kinematically but fail under dynamics, by reason
+            "failures": _counts([d["failure"] for d, k in zip(dyn, kin, strict=True)
+                                 if k["success"] and not d["success"]]),
+            "instability_source": _counts([d.get("instability_source", "") for d, k in
+                                           zip(dyn, kin, strict=True) if k["success"]
+                                           and not d["success"] and d.get("instability_source")]),
+        },
     }
 
 
@@ -175,8 +196,11 @@ def table(summary: dict) -> str:
     lines = [f"{'':{w0}}  {'kinematic':>12}  {'dynamic':>12}"]
     lines += [f"{a:{w0}}  {b:>12}  {c:>12}" for a, b, c in rows]
     ratio = summary["transfer_ratio"]
-    lines.append(f"transfer ratio (dynamic / kinematic success): {f(ratio, '{:.2f}')}; "
-                 f"failures: {d['failures'] or 'none'}")
+    lines.append(f"transfer ratio (dynamic / kinematic success): {f(ratio, '{:.2f}')}")
+    lines.append(f"dynamic failures: {d['failures'] or 'none'}")
+    gap = summary.get("gap", {})
+    lines.append(f"kinematic successes lost under dynamics: {gap.get('failures') or 'none'}; "
+                 f"instability from: {gap.get('instability_source') or '-'}")
     return "\n".join(lines)
 
 

@@ -40,6 +40,10 @@ FLOOR = "floor"
 GOAL_SITES: tuple[str, str] = ("goal_left", "goal_right")
 CAMERA = "front"
 ROOT_JOINT = "root"
+#: Servo commands may exceed the joint limits by this much (rad): room for the controller's
+#: velocity and gravity feedforward offsets (dyn_test.env); the targets themselves are clipped
+#: to the limits, and the joint limits are enforced by MuJoCo either way.
+CTRL_MARGIN = 0.5
 
 
 @dataclass(frozen=True)
@@ -236,8 +240,8 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
         effort = robot.EFFORT_LIMITS[name]
         act = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=servo.kp, kv=servo.kv)
-        act.ctrllimited = True
-        act.ctrlrange = [lo, hi]
+        act.ctrllimited = True  # targets stay within the limits; the controller's feedforward
+        act.ctrlrange = [lo - CTRL_MARGIN, hi + CTRL_MARGIN]  # terms may reach a bit beyond
         act.forcelimited = True
         act.forcerange = [-effort, effort]
 

@@ -129,6 +129,7 @@ def _progress(iterable, total: int, quiet: bool):
 
 def run(args) -> dict:
     from dyn_test import render
+    from dyn_test.analysis import CommandedZMP
     from dyn_test.env import DynConfig, make_environment
     from dyn_test.episode import run_episode
     from dyn_test.metrics import dynamic_record, kinematic_records, summarise, table
@@ -151,13 +152,16 @@ def run(args) -> dict:
     kin = kinematic_records(traj, cfg.tolerance)
 
     env, task = make_environment(cfg, seed=args.seed)
+    commanded = CommandedZMP(env.physics.model.ptr)
     dyn, results = [], []
     t1 = time.perf_counter()
     for i in _progress(range(n), n, args.quiet):
         task.random.seed(args.seed + i)
         ts = time.perf_counter()
         r = run_episode(env, task, policy, q_start[i], goals[i])
-        dyn.append(dynamic_record(r, time.perf_counter() - ts))
+        wall = time.perf_counter() - ts
+        margin = commanded(r.q_target)[1] if len(r.q_target) else None
+        dyn.append(dynamic_record(r, wall, margin))
         results.append(r)
     dyn_s = time.perf_counter() - t1
 

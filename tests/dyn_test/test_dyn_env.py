@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+import pytest
 import torch
 
 import robot
@@ -222,3 +223,33 @@ def test_jacobian_controller_reaches_a_gentle_goal_under_dynamics(dyn_env, model
     r = run_episode(env, task, policy, robot.UPPER_BODY_STANDING, goals, steps=80)
     assert r.success, (r.failure, r.final_error)
     assert r.final_error.max() < 2e-3 and r.dist[0].min() > 0.05
+
+
+def test_commanded_zmp_static_steady_and_onset(scene_model, model64):
+    """The rigid-stance ZMP of a commanded motion: the quasi-static ZMP when still or moving
+    steadily; at a velocity step of the torso pitch it moves against the pitch (reaction),
+    in proportion to the step."""
+    from dyn_test.analysis import CommandedZMP
+
+    cz = CommandedZMP(scene_model)
+    q0 = _q(abs_y=0.3, l_shoulder_y=-0.7)
+    still = np.repeat(q0[None], 4, axis=0)
+    zmp, margin = cz(still)
+    kin = model64(torch.as_tensor(still))
+    np.testing.assert_allclose(zmp, kin.zmp.numpy(), atol=1e-9)
+    np.testing.assert_allclose(margin, kin.margin.numpy(), atol=1e-9)
+
+    def onset(speed):
+        traj = np.repeat(q0[None], 6, axis=0)
+        traj[1:, J.index("abs_y")] += speed * robot.CONTROL_DT * np.arange(1, 6)
+        return traj, cz(traj)[0]
+
+    traj, z1 = onset(0.2)
+    _, z2 = onset(0.4)
+    quasi = model64(torch.as_tensor(traj)).zmp.numpy()
+    shift1 = z1[1] - quasi[1]
+    assert shift1[0] < -5e-3  # the torso pitches forward: the CoP moves back
+    quasi2 = model64(torch.as_tensor(onset(0.4)[0])).zmp.numpy()
+    shift2 = z2[1] - quasi2[1]
+    assert shift2[0] == pytest.approx(2 * shift1[0], rel=0.1)
+    np.testing.assert_allclose(z1[3:], quasi[3:], atol=1.5e-3)  # steady motion: quasi-static
