@@ -9,19 +9,27 @@ control-suite loop is the thinner one. What composer would add, per-substep hook
 the torso) are not missed, and the centre of pressure is averaged over the period.
 
 One control step (robot.CONTROL_DT, 25 physics steps of 2 ms):
-  1. `ReachTask.before_step`: the velocity-level controller turns the policy's action
-     (13,) in [-1, 1] into joint velocities (times each joint's velocity limit), integrates
-     q_target += v * dt clipped to the joint limits, and writes q_target to the position
-     actuators of the upper body; legs and head keep their standing-pose targets throughout.
-  2. `HumanoidPhysics.step`: 25 mj_steps, each followed by the monitor; then mj_forward so that
-     every derived quantity belongs to the final state. MuJoCo warnings (a diverging
-     simulation) raise dm_control's PhysicsError, which the episode runner turns into a failed
-     episode.
+  1. `ReachTask.before_step`, the velocity-level controller: the policy's action (13,) in
+     [-1, 1] times each joint's velocity limit is the commanded joint velocity v; the target
+     is integrated as in the kinematic env, q_target += v * dt clipped to the joint limits
+     (`ReachTask.integrate`, tested equal to `kin_train.env.ReachEnv.integrate`). Optionally
+     (`DynConfig.accel_limit`, off by default) v may change by at most a_max * dt per period.
+  2. `HumanoidPhysics.step`: 25 mj_steps. Before each, `ReachTask._substep_control` writes the
+     upper-body servo commands: the target moving at v through the period (it reaches q_target
+     at the period's end), plus velocity and gravity feedforward offsets (see `DynConfig`);
+     legs and head keep their standing-pose targets throughout. After each, the
+     `SubstepMonitor` reads the contacts. Then mj_forward, so that every derived quantity
+     belongs to the final state. MuJoCo warnings (a diverging simulation) raise dm_control's
+     PhysicsError, which the episode runner turns into a failed episode.
   3. `ReachTask.get_observation`: the policy's 30-dim observation, laid out by
      `kin_train.observation.build_observation` (the same code path as the kinematic env) from
      MuJoCo state: measured joint angles, hand and spine-top sites, the goals, the collision
      flag (a checked-pair self-contact during the period) and the stability flag (the period's
-     CoP margin below EnvConfig().min_margin).
+     mean CoP closer than EnvConfig().min_margin to the support polygon's edge, or outside).
+
+Before an episode the robot is put at its start configuration (base at the standing pose) and
+settles for `DynConfig.settle_time` with gravity ramped in; step 0 of an episode is that
+settled state.
 """
 
 from __future__ import annotations
@@ -111,7 +119,8 @@ class DynConfig:
             episode_length=self.episode_length >= 1, settle_time=self.settle_time >= 0,
             gravity_ramp=0 <= self.gravity_ramp <= self.settle_time,
             tolerance=self.tolerance > 0, fall_height=self.fall_height > 0,
-            fall_tilt=self.fall_tilt > 0, start_noise=self.start_noise >= 0).items() if not v}
+            fall_tilt=self.fall_tilt > 0, start_noise=self.start_noise >= 0,
+            accel_limit=self.accel_limit is None or self.accel_limit > 0).items() if not v}
         if bad:
             raise ValueError("DynConfig: invalid " + ", ".join(
                 f"{k}={getattr(self, k)!r}" for k in bad))
@@ -183,6 +192,8 @@ class HumanoidPhysics(dm_mujoco.Physics):
         try:
             for k in range(n_ramp):
                 m.opt.gravity[:] = g * (k + 1) / n_ramp
+                if self.controller is not None:
+                    self.controller(self.data.ptr, 0, 1)
                 mujoco.mj_step(m, self.data.ptr)
         finally:
             m.opt.gravity[:] = g
