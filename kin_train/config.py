@@ -154,7 +154,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ddpg": {
             "actor": "mlp", "actor_hidden": (256, 256), "critic": "mlp",
             "critic_hidden": (256, 256), "optimizer": "adam", "actor_lr": 3e-4,
-            "critic_lr": 3e-4, "critic_l2": 0.0, "buffer_size": 1_000_000, "batch_size": 256,
+            "critic_lr": 3e-4, "critic_l2": 0.0, "buffer_size": 300_000, "batch_size": 256,
             "warmup_steps": 5000, "updates_per_step": 1.0, "tau": 0.005, "twin_critics": True,
             "target_noise": 0.2, "policy_delay": 2, "noise_std": 0.2, "noise_decay": 1.0,
             "noise_min": 0.2, "obs_norm": True, "her_ratio": 0.5,

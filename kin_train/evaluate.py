@@ -127,17 +127,27 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
     return Evaluation(solver, metrics, arrays, info or {})
 
 
-def _policy_rollout(checkpoint, q_start, goals, steps):
+def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True):
+    """Roll the policy out on all pairs at once. With `compile`, the kinematic model and the
+    actor run under torch.compile; a 2-step warm-up on the same batch pays the one-off
+    compilation first, reported separately as `compile_time_s` (not in the per-pair time)."""
     from kin_train.rollout import rollout
 
     path = Path(checkpoint) if checkpoint is not None else default_policy_path()
     policy = load_policy(path)
-    model32 = KinematicModel(dtype=torch.float32)
+    model32 = KinematicModel(dtype=torch.float32, compile=compile)
+    compile_time = 0.0
+    if compile:
+        policy.actor = torch.compile(policy.actor, dynamic=False)
+        t0 = time.perf_counter()
+        rollout(policy, q_start, goals, steps=2, model=model32)
+        compile_time = time.perf_counter() - t0
     t0 = time.perf_counter()
     traj = rollout(policy, q_start, goals, steps=steps, model=model32)
     elapsed = time.perf_counter() - t0
     q_path = traj.q.detach().cpu().double()
-    return q_path, elapsed, {"checkpoint": str(path), "steps": int(q_path.shape[0] - 1)}
+    return q_path, elapsed, {"checkpoint": str(path), "steps": int(q_path.shape[0] - 1),
+                             "compiled": compile, "compile_time_s": round(compile_time, 2)}
 
 
 def run_solver(
@@ -150,6 +160,7 @@ def run_solver(
     sigma: float = NEAR_GOAL_SIGMA,
     seed: int = 0,
     model64: KinematicModel | None = None,
+    compile_policy: bool = False,
 ) -> Evaluation:
     """Run `solver` (a key of SOLVERS) on all pairs and judge it.
 
@@ -165,7 +176,7 @@ def run_solver(
     n = q0.shape[0]
 
     if solver in POLICY_SOLVERS:
-        q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps)
+        q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, compile_policy)
         iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
         if solver == "policy+refine":
             _, rinfo = refine(q_path[-1], g, model64, record_path=True)
@@ -297,6 +308,12 @@ def positive_int(text: str) -> int:
     return value
 
 
+def add_compile_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--no-compile", dest="compile", action="store_false",
+                        help="run the policy rollout eagerly (default: torch.compile the model "
+                             "and actor after a warm-up; compile time is reported apart)")
+
+
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--threads", type=positive_int, default=1,
                         help="torch intra-op threads (default 1: the solvers run many small "
@@ -329,6 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sigma", type=float, default=NEAR_GOAL_SIGMA,
                         help="joint noise (rad) of refine-near-goal's starts")
     parser.add_argument("--seed", type=int, default=0, help="seed of refine-near-goal's noise")
+    add_compile_argument(parser)
     add_threads_argument(parser)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -340,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
             goal_configs = goal_configurations(args.goals, model64)[:len(q_start)]
         ev = run_solver(args.solver, q_start, goals, checkpoint=args.checkpoint,
                         steps=args.steps, goal_configs=goal_configs, sigma=args.sigma,
-                        seed=args.seed, model64=model64)
+                        seed=args.seed, model64=model64, compile_policy=args.compile)
         save_evaluation(args.out, ev, {"goal_file": str(args.goals), "limit": args.limit,
                                        "machine": machine_info()})
     except (InputError, CheckpointError, EvaluationError, robot.RobotDescriptionError,

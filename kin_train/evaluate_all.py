@@ -25,6 +25,7 @@ from kin_train.evaluate import (
     POLICY_SOLVERS,
     SOLVERS,
     EvaluationError,
+    add_compile_argument,
     add_threads_argument,
     format_table,
     goal_configurations,
@@ -69,6 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="policy to evaluate (default: default_policy_path())")
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="policy rollout steps (default: the episode length)")
+    add_compile_argument(parser)
     add_threads_argument(parser)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -100,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
         for solver in solvers:
             t0 = time.perf_counter()
             ev = run_solver(solver, q_start, goals, checkpoint=args.checkpoint,
-                            steps=args.steps, goal_configs=goal_configs, model64=model64)
+                            steps=args.steps, goal_configs=goal_configs, model64=model64,
+                            compile_policy=args.compile)
             wall = time.perf_counter() - t0
             name = solver.replace("+", "_")
             extra = {"goal_file": str(goals_path), "limit": args.limit, "wall_time_s": wall}

@@ -1,0 +1,100 @@
+"""Ablation at equal wall-clock: train each variant for the same budget, evaluate on held-out pairs.
+
+    python benchmarks/ablation.py --budget 300 --pairs 300 --out runs/ablation
+
+Variants are presets with config overrides (see VARIANTS). Each is trained through the
+training CLI with the same seed and thread count, two at a time (one thread each), then its
+policy is rolled out on the same held-out goal file (seed 77) and judged with the evaluation
+metrics: success at 1 cm and 2 cm (both hands, no unstable or colliding step), median final
+error and the fraction of trajectories with any violation. Writes OUT/ablation.md and .json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+VARIANTS: dict[str, list[str]] = {
+    "paper (DDPG, paper networks)": ["--preset", "paper", "--max_episodes", "0"],
+    "td3 (DDPG family default)": ["--preset", "td3"],
+    "apg, no input features": ["--preset", "default", "--apg.reach_features", "false",
+                               "--apg.dls_features", "false"],
+    "apg + reach features": ["--preset", "default", "--apg.dls_features", "false"],
+    "apg + reach + DLS features (default)": ["--preset", "default"],
+    "apg + DLS residual actor": ["--preset", "default", "--apg.dls_features", "false",
+                                 "--apg.dls_residual", "true"],
+    "apg default, weak hinges (w=20, 5 mm)": [
+        "--preset", "default", "--apg.w_collision", "20", "--apg.w_stability", "20",
+        "--apg.collision_buffer", "0.005", "--apg.stability_buffer", "0.005"],
+}
+
+
+def evaluate(policy_path: Path, goals: dict) -> dict:
+    from kin_train.rollout import rollout
+
+    traj = rollout(str(policy_path), goals["q_start"], goals["goals"])
+    final = traj.dist[-1]
+    clean = ~traj.violation.any(0)
+    worst = final.max(-1).values
+    return {
+        "success_1cm": float(((final < 0.01).all(-1) & clean).float().mean()),
+        "success_2cm": float(((final < 0.02).all(-1) & clean).float().mean()),
+        "median_error_mm": float(worst.median() * 1e3),
+        "any_violation": float((~clean).float().mean()),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--budget", type=float, default=300.0, help="training seconds each")
+    parser.add_argument("--pairs", type=int, default=300, help="held-out pairs")
+    parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
+    parser.add_argument("--only", nargs="*", default=None, help="variant names to run")
+    parser.add_argument("--parallel", type=int, default=2, help="runs at once")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    args.out.mkdir(parents=True, exist_ok=True)
+    names = [n for n in VARIANTS if args.only is None or n in args.only]
+    dirs = {n: args.out / f"v{i}" for i, n in enumerate(VARIANTS)}
+    pending = [n for n in names if not (dirs[n] / "policy.pt").exists()]
+    while pending:
+        batch, pending = pending[:args.parallel], pending[args.parallel:]
+        procs = []
+        for n in batch:
+            cmd = [sys.executable, "-m", "kin_train.train", *VARIANTS[n], "--time_budget_s",
+                   str(args.budget), "--threads", "1", "--quiet", "--run-dir", str(dirs[n])]
+            log = open(dirs[n].with_suffix(".log"), "w")
+            procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
+            print(f"[{time.strftime('%H:%M:%S')}] training {n}", flush=True)
+        for p in procs:
+            p.wait()
+    from kin_train.goals import generate_goal_set
+
+    goals = generate_goal_set(args.pairs, 77)
+    rows = {}
+    for n in names:
+        summary = json.loads((dirs[n] / "summary.json").read_text())
+        rows[n] = {**evaluate(dirs[n] / "policy.pt", goals), "updates": summary["updates"],
+                   "env_steps": summary["env_steps"], "wall_clock_s": summary["wall_clock_s"]}
+        print(n, rows[n], flush=True)
+    lines = [f"Training budget {args.budget:.0f} s each (one thread, two runs at a time), "
+             f"{args.pairs} held-out pairs (seed 77), 150-step rollouts.", "",
+             "| variant | success 1 cm | success 2 cm | median error (mm) | any violation | "
+             "updates | env steps |", "|---|---|---|---|---|---|---|"]
+    for n, r in rows.items():
+        lines.append(f"| {n} | {r['success_1cm']:.1%} | {r['success_2cm']:.1%} | "
+                     f"{r['median_error_mm']:.1f} | {r['any_violation']:.1%} | {r['updates']} | "
+                     f"{r['env_steps']:,} |")
+    (args.out / "ablation.md").write_text("\n".join(lines) + "\n")
+    (args.out / "ablation.json").write_text(json.dumps(rows, indent=2) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
