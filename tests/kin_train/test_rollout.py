@@ -1,0 +1,60 @@
+"""The public batched-rollout API: validation and whole trajectories."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+from kin_train.rollout import InputError, rollout
+
+
+def _pairs(n=3):
+    q = np.tile(robot.UPPER_BODY_STANDING, (n, 1))
+    goals = np.zeros((n, 2, 3))
+    goals[:, 0] = (0.1, 0.15, 0.5)
+    goals[:, 1] = (0.1, -0.15, 0.5)
+    return q, goals
+
+
+def zero_policy(obs):
+    return torch.zeros(obs.shape[0], 13, dtype=obs.dtype)
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda q, g: (q[:, :12], g), "shape"),
+    (lambda q, g: (q, g[:, :1]), "shape"),
+    (lambda q, g: (q.astype(np.int64), g), "floating"),
+    (lambda q, g: (np.where(np.arange(13) == 2, np.nan, q), g), "NaN"),
+    (lambda q, g: (q, g + np.inf), "NaN or inf"),
+    (lambda q, g: (q + np.eye(13)[0] * 5.0, g), "outside its limits"),
+    (lambda q, g: (q[:2], g), "rows"),
+])
+def test_bad_inputs_raise_clear_errors(mutate, message):
+    q, g = _pairs()
+    q, g = mutate(q, g)
+    with pytest.raises(InputError, match=message):
+        rollout(zero_policy, q, g, steps=2)
+
+
+def test_whole_trajectories_and_zero_policy_stands_still(model64):
+    q, g = _pairs()
+    traj = rollout(zero_policy, q, g, steps=5, model=model64)
+    assert traj.q.shape == (6, 3, 13) and traj.hands.shape == (6, 3, 2, 3)
+    assert traj.reward.shape == (5, 3) and traj.dist.shape == (6, 3, 2)
+    torch.testing.assert_close(traj.q[-1], traj.q[0])
+    expected = (model64(torch.as_tensor(q)).hands - torch.as_tensor(g)).norm(dim=-1)
+    torch.testing.assert_close(traj.dist[-1], expected)
+    assert not traj.violation.any()
+
+
+def test_checkpoint_path_policy(tmp_path, model64):
+    from kin_train.networks import ActorSpec, build_actor
+    from kin_train.policy import save_policy
+
+    spec = ActorSpec(kind="mlp", hidden=(16,), reach_features=True, dls_features=True)
+    save_policy(tmp_path / "p.pt", build_actor(spec), spec, {})
+    q, g = _pairs(2)
+    traj = rollout(str(tmp_path / "p.pt"), q, g, steps=3, model=model64, dtype=torch.float64)
+    assert traj.q.shape == (4, 2, 13)
