@@ -73,6 +73,8 @@ class DDPGConfig:
     """Fraction of sampled transitions relabelled with future achieved hands as goals."""
     her_horizon: int = 20
     """Hindsight goals are taken up to this many steps ahead in the same episode."""
+    compile: bool = False
+    """torch.compile the actor and critic forward/backward (same maths, faster updates)."""
 
 
 @dataclass

@@ -72,6 +72,12 @@ class DDPGTrainer:
         self.critic_targets = copy.deepcopy(self.critics).eval()
         for p in (*self.actor_target.parameters(), *self.critic_targets.parameters()):
             p.requires_grad_(False)
+        # Call-side wrappers (compiled or not); state dicts stay on the plain modules.
+        wrap = (lambda m: torch.compile(m, dynamic=False)) if d.compile else (lambda m: m)
+        self._actor = wrap(self.actor)
+        self._actor_target = wrap(self.actor_target)
+        self._critics = [wrap(c) for c in self.critics]
+        self._critic_targets = [wrap(c) for c in self.critic_targets]
         self.actor_opt = _optimizer(d.optimizer, self.actor.parameters(), d.actor_lr)
         self.critic_opt = _optimizer(d.optimizer, self.critics.parameters(), d.critic_lr)
         self.buffer = ReplayBuffer(d.buffer_size, cfg.env.num_envs, OBS_DIM, ACT_DIM, device)
@@ -103,16 +109,16 @@ class DDPGTrainer:
         obs, action, reward, next_obs, terminal = self.buffer.sample(
             d.batch_size, self.generator, d.her_ratio, d.her_horizon, cfg.env)
         with torch.no_grad():
-            next_a = self.actor_target(next_obs)
+            next_a = self._actor_target(next_obs)
             if d.target_noise > 0:
                 noise = (d.target_noise * torch.randn(next_a.shape, generator=self.generator,
                                                       device=next_a.device))
                 next_a = (next_a + noise.clamp(-d.target_noise_clip, d.target_noise_clip)
                           ).clamp(-1.0, 1.0)
-            q_next = torch.stack([c(next_obs, next_a) for c in self.critic_targets]).min(0).values
+            q_next = torch.stack([c(next_obs, next_a) for c in self._critic_targets]).min(0).values
             y = reward + d.gamma * (~terminal).to(reward.dtype) * q_next
         self.critics.train()
-        q = [c(obs, action) for c in self.critics]
+        q = [c(obs, action) for c in self._critics]
         critic_loss = sum(((qi - y) ** 2).mean() for qi in q)
         if d.critic_l2 > 0:
             critic_loss = critic_loss + d.critic_l2 * sum(c.l2_penalty() for c in self.critics)
@@ -126,7 +132,7 @@ class DDPGTrainer:
             self.critics.eval()
             for p in self.critics.parameters():
                 p.requires_grad_(False)
-            actor_loss = -self.critics[0](obs, self.actor(obs)).mean()
+            actor_loss = -self._critics[0](obs, self._actor(obs)).mean()
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_opt.step()
