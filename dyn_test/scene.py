@@ -188,6 +188,9 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
     cfg = config or SceneConfig()
     spec = mujoco.MjSpec.from_file(str(robot.URDF_PATH))
     spec.modelname = "humanoid27_scene"
+    # The URDF importer sets discardvisual (it imported only the collision shapes); keep the
+    # visual-only elements added below (floor texture, skybox, joint housings).
+    spec.compiler.discardvisual = False
     spec.option.timestep = cfg.timestep
     spec.option.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{cfg.integrator.upper()}")
     spec.option.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
