@@ -48,6 +48,9 @@ class EnvConfig:
     """Valid configurations pre-sampled for resets (starts and goals are drawn independently)."""
     pool_refresh_steps: int = 2000
     """Steps between fresh draws of the reset pool, so that training sees new goals."""
+    desync_start: bool = False
+    """Start the first episodes at random step counts in [0, episode_length), so that the N
+    environments are not all in the same phase of their episodes (steadier batches)."""
 
     def __post_init__(self) -> None:
         checks = {
@@ -113,6 +116,9 @@ class ReachEnv:
         self.obs = torch.zeros(n, OBS_DIM, **tensor)
         self.state: KinematicState | None = None
         self.reset()
+        if self.cfg.desync_start:
+            self.t = torch.randint(self.cfg.episode_length, (n,), generator=self.generator,
+                                   device=self.device)
 
     # --- resets ---------------------------------------------------------------------------
     def _refill_pool(self) -> None:

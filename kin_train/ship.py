@@ -1,0 +1,58 @@
+"""Ship a trained policy with the project: `kin_train/policies/default.pt` + a sidecar JSON.
+
+    python -m kin_train.ship runs/default-20261213-124720 [--eval runs/eval/policy.json ...]
+
+Copies the run's `policy.pt` (actor only, the DESIGN.md policy contract) and writes
+`default.json` beside it with the run's preset and configuration, seed, command, wall-clock,
+machine, and the evaluation metrics from the given evaluation JSON files. Nothing in the
+weights or numbers is edited: they are copied from the run and its evaluations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+from kin_train.policy import SHIPPED_POLICY, atomic_write_json, load_policy
+
+
+def ship(run_dir: Path, evals: list[Path], dest: Path = SHIPPED_POLICY) -> Path:
+    policy_path = run_dir / "policy.pt"
+    load_policy(policy_path)  # validates format, layout and robot hash
+    summary = json.loads((run_dir / "summary.json").read_text())
+    config = json.loads((run_dir / "config.json").read_text())
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_suffix(".tmp")
+    shutil.copyfile(policy_path, tmp)
+    tmp.replace(dest)
+    sidecar = {
+        "source_run": run_dir.name,
+        "command": summary.get("command"),
+        "wall_clock_s": summary.get("wall_clock_s"),
+        "machine": summary.get("machine"),
+        "episodes": summary.get("episodes"),
+        "updates": summary.get("updates"),
+        "env_steps": summary.get("env_steps"),
+        "seed": config.get("seed"),
+        "algo": config.get("algo"),
+        "config": config,
+        "evaluations": {p.stem: json.loads(p.read_text()) for p in evals},
+    }
+    atomic_write_json(dest.with_suffix(".json"), sidecar)
+    return dest
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Ship a run's policy as the default policy.")
+    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("--eval", type=Path, nargs="*", default=[],
+                        help="evaluation JSON files to record in the sidecar")
+    args = parser.parse_args(argv)
+    print(f"wrote {ship(args.run_dir, args.eval)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
