@@ -135,7 +135,9 @@ def run(args) -> dict:
     from dyn_test.metrics import dynamic_record, kinematic_records, summarise, table
     from kin_train.rollout import rollout
 
-    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
+    # One intra-op thread: the dynamic loop evaluates the policy on one observation at a time,
+    # where a thread pool only adds hand-off latency (and stalls badly on a busy machine).
+    torch.set_num_threads(1)
     q_start, goals = _load_goals(args)
     policy, label = _load_policy(args)
     if args.accel_limit is not None and args.accel_limit <= 0:
