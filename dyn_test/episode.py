@@ -97,7 +97,17 @@ def run_episode(env, task: ReachTask, policy: Policy, q_start, goals,
                 steps: int | None = None, obs_dtype: torch.dtype = torch.float32
                 ) -> EpisodeResult:
     """Reset `env` to `q_start (13,)` with `goals (2, 3)` and run `policy` for `steps`
-    control steps (default: the task's episode length)."""
+    control steps (default: the task's episode length). Torch runs on one intra-op thread
+    meanwhile (one observation at a time: a thread pool only adds latency)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _run(env, task, policy, q_start, goals, steps, obs_dtype)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _run(env, task, policy, q_start, goals, steps, obs_dtype) -> EpisodeResult:
     steps = task.cfg.episode_length if steps is None else int(steps)
     task.set_episode(q_start, goals)
     physics = env.physics
