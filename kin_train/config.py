@@ -144,7 +144,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "algo": "apg",
         "time_budget_s": 1500.0,
         "threads": 1,
-        "env": {"num_envs": 1024, "desync_start": True},
+        "env": {"num_envs": 1024},
         "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
                 "collision_buffer": 0.01, "stability_buffer": 0.01},
     },
