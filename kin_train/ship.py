@@ -18,7 +18,8 @@ from pathlib import Path
 from kin_train.policy import SHIPPED_POLICY, atomic_write_json, load_policy
 
 
-def ship(run_dir: Path, evals: list[Path], dest: Path = SHIPPED_POLICY) -> Path:
+def ship(run_dir: Path, evals: list[Path], dest: Path = SHIPPED_POLICY,
+         invocation: str | None = None) -> Path:
     policy_path = run_dir / "policy.pt"
     load_policy(policy_path)  # validates format, layout and robot hash
     summary = json.loads((run_dir / "summary.json").read_text())
@@ -30,6 +31,7 @@ def ship(run_dir: Path, evals: list[Path], dest: Path = SHIPPED_POLICY) -> Path:
     sidecar = {
         "source_run": run_dir.name,
         "command": summary.get("command"),
+        "invocation": invocation,
         "wall_clock_s": summary.get("wall_clock_s"),
         "machine": summary.get("machine"),
         "episodes": summary.get("episodes"),
@@ -49,8 +51,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--eval", type=Path, nargs="*", default=[],
                         help="evaluation JSON files to record in the sidecar")
+    parser.add_argument("--invocation", default=None,
+                        help="how the run was started, as typed (e.g. 'make train')")
     args = parser.parse_args(argv)
-    print(f"wrote {ship(args.run_dir, args.eval)}")
+    print(f"wrote {ship(args.run_dir, args.eval, invocation=args.invocation)}")
     return 0
 
 
