@@ -253,3 +253,28 @@ def test_commanded_zmp_static_steady_and_onset(scene_model, model64):
     shift2 = z2[1] - quasi2[1]
     assert shift2[0] == pytest.approx(2 * shift1[0], rel=0.1)
     np.testing.assert_allclose(z1[3:], quasi[3:], atol=1.5e-3)  # steady motion: quasi-static
+
+
+def _hold_valid_configurations(dyn_env, model64, n, seed):
+    from kin_train.sampling import sample_valid
+
+    env, task = dyn_env
+    min_margin = EnvConfig().min_margin + 0.003  # clear of the threshold by the stance's sag
+    q, hands, _ = sample_valid(model64, n, torch.Generator().manual_seed(seed), min_margin)
+    kin_margin = model64(q).margin.numpy()
+    for k in range(n):
+        r = run_episode(env, task, ZeroPolicy(), q[k].numpy(), hands[k].numpy(), steps=20)
+        assert r.completed and not r.fell and not r.collided.any(), k
+        assert not r.unstable.any(), (k, r.cop_margin.min(), kin_margin[k])
+        # the static CoP margin equals the quasi-static ZMP margin up to the stance's sag
+        assert abs(r.cop_margin[-1] - kin_margin[k]) < 3e-3, k
+        assert np.abs(r.q[-1] - q[k].numpy()).max() < 1e-3  # gravity feedforward holds it
+
+
+def test_valid_configurations_are_held_stably(dyn_env, model64):
+    _hold_valid_configurations(dyn_env, model64, 4, seed=5)
+
+
+@pytest.mark.slow
+def test_many_valid_configurations_are_held_stably(dyn_env, model64):
+    _hold_valid_configurations(dyn_env, model64, 60, seed=6)
