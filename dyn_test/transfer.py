@@ -57,6 +57,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int, default=None,
                    help="control steps per episode (default: the env's episode length, 150)")
     p.add_argument("--seed", type=int, default=0, help="seed of the dynamic episodes")
+    p.add_argument("--action-scale", type=float, default=1.0,
+                   help="multiply the policy's actions by this factor in (0, 1] (slower "
+                        "motion, less dynamic ZMP excursion), in both the kinematic and the "
+                        "dynamic runs (default 1)")
     p.add_argument("--accel-limit", type=float, default=None,
                    help="profile acceleration (rad/s^2) of the velocity-level controller "
                         "(default: none, q_target += v * dt exactly as in training)")
@@ -116,6 +120,17 @@ def _load_policy(args):
     return policy, f"checkpoint:{path}"
 
 
+class ScaledPolicy:
+    """`scale * policy(obs)`: the same feedback policy commanding slower joint velocities,
+    applied identically to the kinematic and the dynamic runs."""
+
+    def __init__(self, policy, scale: float):
+        self.policy, self.scale = policy, scale
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.scale * self.policy(obs)
+
+
 def _progress(iterable, total: int, quiet: bool):
     if quiet:
         return iterable
@@ -140,6 +155,10 @@ def run(args) -> dict:
     torch.set_num_threads(1)
     q_start, goals = _load_goals(args)
     policy, label = _load_policy(args)
+    if not 0 < args.action_scale <= 1:
+        raise UsageError(f"--action-scale must be in (0, 1], got {args.action_scale}")
+    if args.action_scale != 1.0:
+        policy, label = ScaledPolicy(policy, args.action_scale), f"{label} x{args.action_scale}"
     if args.accel_limit is not None and args.accel_limit <= 0:
         raise UsageError(f"--accel-limit must be positive, got {args.accel_limit}")
     if args.steps is not None and args.steps < 1:
@@ -178,7 +197,8 @@ def run(args) -> dict:
             "substeps": cfg.scene.n_substeps, "episode_steps": cfg.episode_length,
             "tolerance_m": cfg.tolerance, "min_margin_m": cfg.min_margin,
             "fall_height_m": cfg.fall_height, "fall_tilt_rad": cfg.fall_tilt,
-            "accel_limit": cfg.accel_limit, "settle_time_s": cfg.settle_time,
+            "accel_limit": cfg.accel_limit, "action_scale": args.action_scale,
+            "settle_time_s": cfg.settle_time,
             "velocity_feedforward": cfg.velocity_feedforward,
             "servos": {k: dataclasses.asdict(getattr(cfg.scene, k)) for k in
                        ("leg_servo", "torso_servo", "arm_servo", "head_servo")},

@@ -148,3 +148,16 @@ def test_renderer_falls_back_to_matplotlib_without_gl(scene_model, monkeypatch):
     frame = r.render(data.qpos, np.zeros((2, 3)))
     assert frame.shape == (120, 160, 3) and frame.dtype == np.uint8
     assert frame.std() > 0  # something was drawn
+
+
+def test_action_scale_wraps_the_policy_and_rejects_bad_values(tmp_path):
+    import torch
+
+    from dyn_test.transfer import ScaledPolicy, main
+
+    scaled = ScaledPolicy(lambda obs: torch.ones(obs.shape[0], 13), 0.25)
+    assert torch.equal(scaled(torch.zeros(2, 30)), torch.full((2, 13), 0.25))
+    code = main(["--goals", str(tmp_path / "g.npz"), "--out", str(tmp_path / "o"),
+                 "--scripted", "zero", "--generate-goals", "--episodes", "1",
+                 "--action-scale", "1.5", "--quiet"])
+    assert code == 2
