@@ -183,7 +183,6 @@ class DDPGTrainer:
 
     # --- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:
-        env = self.env
         return {
             "actor": self.actor.state_dict(), "critics": self.critics.state_dict(),
             "actor_target": self.actor_target.state_dict(),
@@ -195,10 +194,7 @@ class DDPGTrainer:
             "episode_id": self.episode_id, "next_episode_id": self.next_episode_id,
             "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
             "replay": self.buffer.state_dict(),
-            "env": {"q": env.q, "goals": env.goals, "t": env.t, "obs": env.obs,
-                    "episode_return": env.episode_return,
-                    "pool": (env._pool_q, env._pool_hands, env._pool_spine),
-                    "steps_since_pool": env._steps_since_pool},
+            "env": self.env.state_dict(),
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -215,11 +211,7 @@ class DDPGTrainer:
         self.generator.set_state(sd["generator"])
         torch.set_rng_state(sd["torch_rng"])
         self.buffer.load_state_dict(sd["replay"])
-        e, env = sd["env"], self.env
-        env.q, env.goals, env.t, env.obs = e["q"], e["goals"], e["t"], e["obs"]
-        env.episode_return = e["episode_return"]
-        env._pool_q, env._pool_hands, env._pool_spine = e["pool"]
-        env._steps_since_pool = e["steps_since_pool"]
+        self.env.load_state_dict(sd["env"])
 
     def policy(self) -> dict:
         return policy_payload(self.actor, self.spec, to_dict(self.cfg))

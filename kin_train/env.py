@@ -162,6 +162,19 @@ class ReachEnv:
                                      unstable, self.state.spine_top)
         return self.obs
 
+    def state_dict(self) -> dict:
+        """The env's mutable state (for resumable checkpoints)."""
+        return {"q": self.q, "goals": self.goals, "t": self.t, "obs": self.obs,
+                "episode_return": self.episode_return,
+                "pool": (self._pool_q, self._pool_hands, self._pool_spine),
+                "steps_since_pool": self._steps_since_pool}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.q, self.goals, self.t, self.obs = sd["q"], sd["goals"], sd["t"], sd["obs"]
+        self.episode_return = sd["episode_return"]
+        self._pool_q, self._pool_hands, self._pool_spine = sd["pool"]
+        self._steps_since_pool = sd["steps_since_pool"]
+
     def detach_(self) -> None:
         """Cut the autograd graph at the current state (truncated backpropagation)."""
         self.q, self.goals, self.obs = self.q.detach(), self.goals.detach(), self.obs.detach()
