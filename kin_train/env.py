@@ -100,7 +100,12 @@ class ReachEnv:
         compile: bool = False,
     ):
         self.cfg = config or EnvConfig()
-        self.model = model or KinematicModel(device=device, dtype=dtype, compile=compile)
+        self.model = model or KinematicModel(device=device, dtype=dtype)
+        # torch.compile the whole pure transition (model, reward, observation) when asked,
+        # or when the given model was built compiled.
+        compile = compile or self.model.compiled
+        self._transition = torch.compile(self._transition_tensors, dynamic=False) if compile \
+            else self._transition_tensors
         self.device, self.dtype = self.model.device, self.model.dtype
         self.generator = generator or torch.Generator(self.device).manual_seed(0)
         n = self.cfg.num_envs
@@ -186,6 +191,20 @@ class ReachEnv:
         v = action.clamp(-1.0, 1.0) * self.model.velocity_limit
         return torch.minimum(torch.maximum(q + v * self.cfg.dt, self.model.lower), self.model.upper)
 
+    def _transition_tensors(self, q: torch.Tensor, action: torch.Tensor, goals: torch.Tensor):
+        """The pure part of a step (integration, model, reward, observation): no state, no
+        randomness, so it compiles as one graph."""
+        cfg = self.cfg
+        q = self.integrate(q, action)
+        state = KinematicState(*self.model._forward_tensors(q))
+        dist = (state.hands - goals).norm(dim=-1)
+        collided = state.collided
+        unstable = state.margin < cfg.min_margin
+        terms = reward_terms(dist, collided | unstable, cfg)
+        reward = sum(terms.values())
+        obs = build_observation(q, state.hands, goals, collided, unstable, state.spine_top)
+        return q, state, dist, collided, unstable, terms, reward, obs
+
     def step(self, action: torch.Tensor):
         """Advance all N environments by one control period.
 
@@ -196,20 +215,14 @@ class ReachEnv:
         `episode_return`, `episode_length`.
         """
         cfg = self.cfg
-        q = self.integrate(self.q, action.to(self.dtype))
-        state = self.model(q)
-        dist = (state.hands - self.goals).norm(dim=-1)
-        collided = state.collided
-        unstable = state.margin < cfg.min_margin
+        q, state, dist, collided, unstable, terms, reward, obs = self._transition(
+            self.q, action.to(self.dtype), self.goals)
         violation = collided | unstable
-        terms = reward_terms(dist, violation, cfg)
-        reward = sum(terms.values())
         self.q, self.state = q, state
         self.t = self.t + 1
         self.episode_return = self.episode_return + reward
         terminated = violation if cfg.terminate_on_violation else torch.zeros_like(violation)
         truncated = (self.t >= cfg.episode_length) & ~terminated
-        obs = build_observation(q, state.hands, self.goals, collided, unstable, state.spine_top)
         info = {**terms, "dist": dist, "reached": dist < cfg.tolerance, "collided": collided,
                 "unstable": unstable, "margin": state.margin}
         self.obs = obs

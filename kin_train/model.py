@@ -100,6 +100,7 @@ class KinematicModel:
         self.lower = torch.as_tensor(robot.UPPER_BODY_LOWER, **tensor)
         self.upper = torch.as_tensor(robot.UPPER_BODY_UPPER, **tensor)
         self.velocity_limit = torch.as_tensor(robot.UPPER_BODY_VELOCITY, **tensor)
+        self.compiled = compile
         self._forward = torch.compile(self._forward_tensors, dynamic=False) if compile \
             else self._forward_tensors
 
