@@ -145,7 +145,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "time_budget_s": 1500.0,
         "threads": 1,
         "env": {"num_envs": 1024},
-        "apg": {"dls_features": True, "lr": 5e-4, "w_collision": 100.0, "w_stability": 100.0,
+        "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
                 "collision_buffer": 0.01, "stability_buffer": 0.01},
     },
     "td3": {
