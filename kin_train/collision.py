@@ -145,9 +145,7 @@ class CollisionBoxes:
         out = np.zeros((q.shape[0], len(self.pairs)), dtype=bool)
         for m in range(q.shape[0]):
             for name, obj in objects.items():
-                T = all_poses[name][m]
-                centre = T[:3, :3] @ np.asarray(self.boxes[name].centre) + T[:3, 3]
-                obj.setTransform(fcl.Transform(T[:3, :3], centre))
+                obj.setTransform(_fcl_transform(self.boxes[name], all_poses[name][m]))
             for p, (a, b) in enumerate(self.pairs):
                 out[m, p] = fcl.collide(objects[a], objects[b], request, fcl.CollisionResult()) > 0
         return out if np.ndim(q_upper) == 2 else out[0]
@@ -220,10 +218,15 @@ def _reference_poses(q_upper: torch.Tensor) -> dict[str, np.ndarray]:
     return {k: (v.numpy() if q_upper.ndim == 2 else v[0].numpy()) for k, v in batch.items()}
 
 
-def _fcl_object(box: LinkBox, T_world_link: np.ndarray) -> fcl.CollisionObject:
+def _fcl_transform(box: LinkBox, T_world_link: np.ndarray) -> fcl.Transform:
+    """World pose of the box (its centre, the link's axes)."""
     centre = T_world_link[:3, :3] @ np.asarray(box.centre) + T_world_link[:3, 3]
+    return fcl.Transform(T_world_link[:3, :3], centre)
+
+
+def _fcl_object(box: LinkBox, T_world_link: np.ndarray) -> fcl.CollisionObject:
     return fcl.CollisionObject(fcl.Box(*(2 * np.asarray(box.half))),
-                               fcl.Transform(T_world_link[:3, :3], centre))
+                               _fcl_transform(box, T_world_link))
 
 
 def _fcl_collide(a: LinkBox, Ta: np.ndarray, b: LinkBox, Tb: np.ndarray) -> bool:

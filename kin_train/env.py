@@ -8,7 +8,7 @@ Python loop over environments and no host round-trip.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
 import torch
 
@@ -235,7 +235,3 @@ class ReachEnv:
                 self._refill_pool()
             self._draw(done)
         return self.obs, reward, terminated, truncated, info
-
-
-def config_fields() -> list[str]:
-    return [f.name for f in fields(EnvConfig)]

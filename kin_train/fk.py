@@ -248,16 +248,3 @@ def reference_link_poses(chain: pk.Chain, q_upper: torch.Tensor) -> dict[str, to
     T_world_base[:3, 3] = torch.tensor(robot.BASE_POSITION_STANDING, dtype=q_upper.dtype)
     return {name: T_world_base @ tf.get_matrix() for name, tf in rel.items()}
 
-
-def pose_matrix(pose: Pose, n: int, like: torch.Tensor) -> torch.Tensor:
-    """Stack a structure-of-arrays Pose into `(N, 4, 4)` (for tests and plotting)."""
-    def t(x: Scalar) -> torch.Tensor:
-        return torch.full((n,), x, dtype=like.dtype, device=like.device) if _is_const(x) else x
-
-    out = torch.zeros(n, 4, 4, dtype=like.dtype, device=like.device)
-    for i in range(3):
-        for j in range(3):
-            out[:, i, j] = t(pose.R[i][j])
-        out[:, i, 3] = t(pose.p[i])
-    out[:, 3, 3] = 1.0
-    return out
