@@ -8,7 +8,13 @@ between windows). The surrogate per step and environment is
     mean_i sqrt(d_i^2 + eps^2)                          reach, both hands
     + w_s * relu(min_margin + buffer_s - margin)        stability hinge (ZMP margin, m)
     + w_c * sum_pairs relu(depth + buffer_c)            self-collision hinge (SAT depth, m)
+    + w_d * relu(min_margin + buffer_d - margin_dyn)    dynamic stability hinge (optional)
     + w_a * mean(a^2)                                   smoothness
+
+`margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
+rollout (kin_train.dynamics; each episode starts at rest). The quasi-static ZMP the env judges
+ignores them; under full dynamics (dyn_test) the robot's centre of pressure does not, so this
+term teaches the policy to change its velocities gently enough that the real CoP stays inside.
 
 Stability and self-collision stay hard constraints at evaluation: they are judged by the env's
 flags, as in the paper's reward; the hinges ask for a little clearance beyond them.
@@ -23,6 +29,7 @@ import torch
 from kin_train.config import TrainConfig, to_dict
 from kin_train.env import ReachEnv
 from kin_train.episodes import EpisodeTracker
+from kin_train.dynamics import MomentumZMP
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, build_actor
 from kin_train.policy import policy_payload
@@ -45,6 +52,9 @@ class APGTrainer:
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
                               dls_features=a.dls_features, dls_residual=a.dls_residual)
         self.actor = build_actor(self.spec).to(device)
+        # The compiled actor (its DLS features hold a whole FK + Jacobian) shares the eager
+        # module's parameters; checkpoints and the shipped policy use the eager module.
+        self._act = torch.compile(self.actor, dynamic=False) if a.compile else self.actor
         mean, std = observation_statistics(self.model, self.generator, cfg.env.min_margin)
         self.actor.normalizer.set(mean, std)
         self.opt = torch.optim.Adam(self.actor.parameters(), lr=a.lr)
@@ -52,6 +62,9 @@ class APGTrainer:
         self.env_steps = 0
         self.tracker = EpisodeTracker()
         self.progress = 0.0  # fraction of the run done, set by the loop (drives the lr schedule)
+        # Momentum ZMP along the rollouts (the optional dynamic stability hinge).
+        self.zmp = MomentumZMP(self.model, cfg.env.dt, compile=a.compile)
+        self.zmp.restart(self.env.q)
 
     def _lr(self) -> float:
         a = self.cfg.apg
@@ -64,19 +77,26 @@ class APGTrainer:
             group["lr"] = self._lr()
         obs = env.obs
         total = torch.zeros((), device=env.device)
-        terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "action": 0.0}
+        terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "dynamic": 0.0, "action": 0.0}
         records: list[dict] = []
         for _ in range(a.horizon):
-            action = self.actor(obs)
+            action = self._act(obs)
             obs, _, terminated, truncated, info = env.step(action)
             st = env.state
             reach = torch.sqrt(info["dist"] ** 2 + a.reach_eps**2).mean(-1)
             stab = torch.relu(self.cfg.env.min_margin + a.stability_buffer - st.margin)
             coll = torch.relu(st.pair_depth + a.collision_buffer).sum(-1)
             act = (action**2).mean(-1)
-            total = total + (reach + a.w_stability * stab + a.w_collision * coll
-                             + a.w_action * act).mean()
-            for k, v in (("reach", reach), ("stability", stab), ("collision", coll), ("action", act)):
+            step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
+            dyn = torch.zeros_like(reach)
+            if a.w_dynamic > 0:
+                _, margin_dyn = self.zmp.step(info["final_obs"][:, :13])  # pre-reset q
+                self.zmp.restart(env.q, terminated | truncated)
+                dyn = torch.relu(self.cfg.env.min_margin + a.dynamic_buffer - margin_dyn)
+                step_loss = step_loss + a.w_dynamic * dyn
+            total = total + step_loss.mean()
+            for k, v in (("reach", reach), ("stability", stab), ("collision", coll),
+                         ("dynamic", dyn), ("action", act)):
                 terms[k] += float(v.detach().mean()) / a.horizon
             records += self.tracker.collect(info, terminated, truncated)
         loss = total / a.horizon
@@ -85,6 +105,7 @@ class APGTrainer:
         grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), a.grad_clip)
         self.opt.step()
         env.detach_()
+        self.zmp.detach_()
         self.updates += 1
         self.env_steps += a.horizon * env.num_envs
         return records, {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
@@ -97,7 +118,7 @@ class APGTrainer:
             "updates": self.updates, "env_steps": self.env_steps,
             "episodes": self.tracker.episodes, "progress": self.progress,
             "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
-            "env": self.env.state_dict(),
+            "env": self.env.state_dict(), "zmp": self.zmp.state_dict(),
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -108,6 +129,10 @@ class APGTrainer:
         self.generator.set_state(sd["generator"])
         torch.set_rng_state(sd["torch_rng"])
         self.env.load_state_dict(sd["env"])
+        if "zmp" in sd:
+            self.zmp.load_state_dict(sd["zmp"])
+        else:  # a checkpoint from before the momentum ZMP: its envs restart at rest
+            self.zmp.restart(self.env.q)
 
     def policy(self) -> dict:
         return policy_payload(self.actor, self.spec, to_dict(self.cfg))

@@ -2,7 +2,8 @@
 
 Presets:
 - `default`: the analytic policy gradient trainer (`apg`) through short differentiable
-  rollouts of the batched kinematic model, the setting `make train` runs.
+  rollouts of the batched kinematic model, with the momentum-ZMP hinge (so that the policy
+  also keeps its balance under full dynamics), the setting `make train` runs.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
   actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
 - `paper`: DDPG exactly as the paper describes it (§3.2, Algorithm 1).
@@ -107,6 +108,11 @@ class APGConfig:
     """Weight of the collision hinge relu(depth + collision_buffer) summed over pairs (per m)."""
     collision_buffer: float = 0.005
     """Clearance (m) the smooth collision penalty asks for between checked boxes."""
+    w_dynamic: float = 0.0
+    """Weight of the dynamic-ZMP hinge relu(min_margin + dynamic_buffer - margin_dyn) (per m;
+    0 = off): the ZMP with its momentum terms along the rollout (kin_train.dynamics)."""
+    dynamic_buffer: float = 0.005
+    """Extra dynamic-ZMP margin (m) beyond the hard minimum."""
     w_action: float = 1e-3
     """Weight of the squared action (smoothness)."""
     compile: bool = True
@@ -146,7 +152,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "threads": 1,
         "env": {"num_envs": 1024},
         "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
-                "collision_buffer": 0.01, "stability_buffer": 0.01},
+                "collision_buffer": 0.01, "stability_buffer": 0.01,
+                "w_dynamic": 100.0, "dynamic_buffer": 0.01},
     },
     "td3": {
         "algo": "ddpg",
