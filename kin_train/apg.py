@@ -27,9 +27,9 @@ import math
 import torch
 
 from kin_train.config import TrainConfig, to_dict
+from kin_train.dynamics import MomentumZMP
 from kin_train.env import ReachEnv
 from kin_train.episodes import EpisodeTracker
-from kin_train.dynamics import MomentumZMP
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, build_actor
 from kin_train.policy import policy_payload
