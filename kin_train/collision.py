@@ -18,6 +18,7 @@ Two checkers give the same answer:
 from __future__ import annotations
 
 import itertools
+import random
 from dataclasses import dataclass
 
 import fcl
@@ -104,34 +105,38 @@ class CollisionBoxes:
         self.out_of_reach: list[tuple[str, str]] = [
             (a, b) for a, b in free if reach.out_of_reach(self.boxes[a], self.boxes[b])]
         self.pairs: list[tuple[str, str]] = [x for x in free if x not in self.out_of_reach]
+        self.order, self.blocks = _block_layout(self.pairs)
+        pos = {pair: k for k, pair in enumerate(
+            (a, b) for a, lo, hi in self.blocks for b in self.order[lo:hi])}
+        # Column of each checked pair (in `pairs` order) among the blocks' outputs.
+        self._column = [pos[(a, b)] if (a, b) in pos else pos[(b, a)] for a, b in self.pairs]
 
     # --- fast path --------------------------------------------------------------------------
     def sat_depth(self, link_poses: dict[str, Pose], like: torch.Tensor) -> torch.Tensor:
         """Signed SAT penetration depth `(N, P)` for the checked pairs (P = len(self.pairs));
-        > 0 means the pair collides. `like` gives N, dtype and device."""
-        names = list(self.boxes)
-        index = {n: k for k, n in enumerate(names)}
+        > 0 means the pair collides. `like` gives N, dtype and device.
+
+        The pairs are evaluated as `blocks`: one box against a contiguous run of boxes in
+        `order` (a (K, N) table per pose component), so every load in the fused loop is a
+        contiguous slice along N — no per-element gather, which cost 2/3 of the time."""
         n = like.shape[0]
 
         def full(x: Scalar) -> torch.Tensor:
             return x if isinstance(x, torch.Tensor) else like.new_full((n,), x)
 
-        comps: list[list[torch.Tensor]] = [[] for _ in range(12)]  # centre 3, then R row-major
-        for name in names:
+        values = {}  # box -> 12 Scalars: world centre (3), then R row-major (9)
+        for name in self.order:
             pose = link_poses[name]
-            values = pose.apply(self.boxes[name].centre) + [x for row in pose.R for x in row]
-            for k, x in enumerate(values):
-                comps[k].append(full(x))
-        ia = torch.tensor([index[a] for a, _ in self.pairs], device=like.device)
-        ib = torch.tensor([index[b] for _, b in self.pairs], device=like.device)
-        box = [torch.stack(c, dim=-1) for c in comps]  # 12 x (N, K)
-        a = [c[:, ia] for c in box]  # 12 x (N, P)
-        b = [c[:, ib] for c in box]
-        half = like.new_tensor([self.boxes[k].half for k in names])  # (K, 3)
-        ha, hb = half[ia].unbind(-1), half[ib].unbind(-1)
-        Ra = [a[3:6], a[6:9], a[9:12]]
-        Rb = [b[3:6], b[6:9], b[9:12]]
-        return sat_depth_soa(a[:3], Ra, ha, b[:3], Rb, hb)
+            values[name] = pose.apply(self.boxes[name].centre) + [x for row in pose.R for x in row]
+        table = [torch.stack([full(values[name][k]) for name in self.order]) for k in range(12)]
+        half = like.new_tensor([self.boxes[name].half for name in self.order])  # (K, 3)
+        out = []
+        for a, lo, hi in self.blocks:
+            va, vb = values[a], [t[lo:hi] for t in table]  # 12 x (N,) and 12 x (B, N)
+            hb = [half[lo:hi, i:i + 1] for i in range(3)]
+            out.append(sat_depth_soa(va[:3], [va[3:6], va[6:9], va[9:12]], self.boxes[a].half,
+                                     vb[:3], [vb[3:6], vb[6:9], vb[9:12]], hb))
+        return torch.cat(out)[self._column].t()
 
     # --- reference --------------------------------------------------------------------------
     def fcl_collisions(self, q_upper: np.ndarray) -> np.ndarray:
@@ -232,6 +237,47 @@ def _fcl_object(box: LinkBox, T_world_link: np.ndarray) -> fcl.CollisionObject:
 def _fcl_collide(a: LinkBox, Ta: np.ndarray, b: LinkBox, Tb: np.ndarray) -> bool:
     return fcl.collide(_fcl_object(a, Ta), _fcl_object(b, Tb),
                        fcl.CollisionRequest(), fcl.CollisionResult()) > 0
+
+
+def _block_layout(pairs: list[tuple[str, str]], trials: int = 10, iters: int = 1000, seed: int = 0
+                  ) -> tuple[list[str], list[tuple[str, int, int]]]:
+    """An order of the boxes in `pairs` and blocks (a, lo, hi) covering every pair exactly
+    once as a against order[lo:hi]. Few blocks make a fast SAT; a deterministic local search
+    over orders (swaps that do not add blocks) finds 7-8 for the 60 pairs of this robot."""
+    boxes = sorted({x for pair in pairs for x in pair})
+    partners = {x: set() for x in boxes}
+    for a, b in pairs:
+        partners[a].add(b)
+        partners[b].add(a)
+
+    def blocks(order: list[str]) -> list[tuple[str, int, int]]:
+        pos = {x: i for i, x in enumerate(order)}
+        out = []
+        for x in order:
+            later = sorted(pos[y] for y in partners[x] if pos[y] > pos[x])
+            for k, i in enumerate(later):
+                if k and i == later[k - 1] + 1:
+                    out[-1] = (x, out[-1][1], i + 1)
+                else:
+                    out.append((x, i, i + 1))
+        return out
+
+    rng, best = random.Random(seed), None
+    for _ in range(trials):
+        order = boxes[:]
+        rng.shuffle(order)
+        cost = len(blocks(order))
+        for _ in range(iters):
+            i, j = rng.randrange(len(order)), rng.randrange(len(order))
+            order[i], order[j] = order[j], order[i]
+            new = len(blocks(order))
+            if new <= cost:
+                cost = new
+            else:
+                order[i], order[j] = order[j], order[i]
+        if best is None or cost < len(best[1]):
+            best = (order[:], blocks(order))
+    return best
 
 
 def sat_depth_soa(ca, Ra, ha, cb, Rb, hb) -> torch.Tensor:
