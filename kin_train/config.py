@@ -137,6 +137,13 @@ class TrainConfig:
     """Stop after this many gradient updates (0 = no limit)."""
     checkpoint_every: int = 500
     """Write a full resumable checkpoint every this many updates (and at the end)."""
+    validate_every: int = 0
+    """Validate the policy on held-out pairs every this many updates and ship the best one as
+    policy.pt (the last one is policy_last.pt); 0 = off, policy.pt is the last policy."""
+    validate_pairs: int = 256
+    """Number of held-out validation goal pairs."""
+    validate_seed: int = 4242
+    """Seed of the validation goal set (the default evaluation set uses 2026)."""
     threads: int = 2
     """torch intra-op threads. 1 is robust on a shared 2-core machine: with 2, every small op
     waits for the slower thread, and another busy process makes training up to 10x slower."""
@@ -150,6 +157,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "algo": "apg",
         "time_budget_s": 1500.0,
         "threads": 1,
+        "validate_every": 50,
         "env": {"num_envs": 1024},
         "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
                 "collision_buffer": 0.01, "stability_buffer": 0.01,

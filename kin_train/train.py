@@ -8,8 +8,9 @@ Every config field is a flag (`--help` lists them all), e.g.
 
 A run directory holds `config.json`, `checkpoint.pt` (everything needed to resume, replay buffer
 included, written atomically every `checkpoint_every` updates and at the end), `policy.pt`
-(the policy alone, DESIGN.md contract), `episodes.csv`, `updates.csv` and the paper's
-Fig. 4 and Fig. 5 as `fig4_reward.png`, `fig5_error.png`.
+(the policy alone, DESIGN.md contract: with `validate_every` the best on held-out validation
+pairs, `validation.csv`, and the last one as `policy_last.pt`), `episodes.csv`, `updates.csv`
+and the paper's Fig. 4 and Fig. 5 as `fig4_reward.png`, `fig5_error.png`.
 """
 
 from __future__ import annotations
@@ -175,6 +176,34 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
 
     from tqdm import tqdm
 
+    validator, best, validation_rows = None, None, 0
+    if cfg.validate_every:
+        from kin_train.validation import Validator
+
+        validator = Validator(cfg.validate_pairs, cfg.validate_seed, cfg.device)
+        if resume:
+            best, validation_rows = sd.get("best_validation"), sd.get("validation_rows", 0)
+        validation_log = CsvLog(run_dir / "validation.csv",
+                                ["updates", "success_1cm", "success_2cm", "median_error_mm",
+                                 "any_violation", "wall_s"],
+                                keep_rows=validation_rows if resume else None)
+    best_path = run_dir / "policy_best.pt"
+
+    validated_at = -1
+
+    def validate() -> None:
+        nonlocal best, validation_rows, validated_at
+        if trainer.updates == validated_at:
+            return
+        validated_at = trainer.updates
+        result = validator(trainer.actor, trainer.updates).row()
+        result["wall_s"] = round(elapsed(), 2)
+        validation_log.write([result])
+        validation_rows += 1
+        if best is None or result["success_1cm"] > best["success_1cm"]:
+            best = result
+            atomic_torch_save(trainer.policy(), best_path)
+
     bar = tqdm(total=cfg.time_budget_s or None, disable=quiet, unit="s", dynamic_ncols=True,
                bar_format="{l_bar}{bar}| {n:.0f}/{total_fmt}s {postfix}", file=sys.stderr)
     start = time.time()
@@ -187,7 +216,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
     def save() -> None:
         atomic_torch_save({"trainer": trainer.state_dict(), "config": to_dict(cfg),
                            "elapsed_s": elapsed(), "update_rows": update_rows,
-                           "policy": trainer.policy()}, ckpt_path)
+                           "policy": trainer.policy(), "best_validation": best,
+                           "validation_rows": validation_rows}, ckpt_path)
 
     def finished() -> bool:
         return bool((cfg.time_budget_s and elapsed() >= cfg.time_budget_s)
@@ -217,6 +247,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
                 updates_log.write([{"updates": trainer.updates, "env_steps": trainer.env_steps,
                                     "wall_s": round(now, 2), **stats}])
                 update_rows += 1
+        if validator is not None and trainer.updates % cfg.validate_every == 0:
+            validate()
         if trainer.updates - last_ckpt >= cfg.checkpoint_every:
             save()
             last_ckpt = trainer.updates
@@ -230,14 +262,24 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
             bar.set_postfix_str(f"ep {trainer.tracker.episodes} upd {trainer.updates} "
                                 f"{rate:,.0f} steps/s success {succ:.1%} median err {med:.1f} mm")
     bar.close()
+    if validator is not None:
+        validate()
     save()
-    atomic_torch_save(trainer.policy(), run_dir / "policy.pt")
+    atomic_torch_save(trainer.policy(), run_dir / "policy_last.pt")
+    if validator is not None and best_path.exists():
+        os.replace(best_path, run_dir / "policy.pt")
+    else:
+        atomic_torch_save(trainer.policy(), run_dir / "policy.pt")
     episodes.close()
     if updates_log:
         updates_log.close()
+    if validator is not None:
+        validation_log.close()
     summary = {"run_dir": str(run_dir), "episodes": trainer.tracker.episodes,
                "updates": trainer.updates, "env_steps": trainer.env_steps,
                "wall_clock_s": round(elapsed(), 1), "machine": machine_description(),
+               "policy": "best on validation" if best else "last",
+               "best_validation": best,
                "command": " ".join(sys.argv)}
     atomic_write_json(run_dir / "summary.json", summary)
     try:

@@ -233,3 +233,65 @@ def test_corrupt_checkpoint_names_the_file(tmp_path):
     assert "checkpoint.pt" in res.stderr and "Traceback" not in res.stderr
     with pytest.raises(CheckpointError, match="checkpoint.pt"):
         load_policy(run / "checkpoint.pt")
+
+
+def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
+    """With validate_every, policy.pt is the policy of the best validation row and
+    policy_last.pt the final one; validation.csv logs every validation."""
+    import csv
+
+    from kin_train import train as train_mod
+    from kin_train import validation
+
+    scores = iter([0.2, 0.6, 0.4, 0.1])  # the second validation (update 2) is the best
+
+    class FakeValidator:
+        def __init__(self, *a, **k):
+            pass
+
+        def __call__(self, actor, updates):
+            return validation.ValidationResult(updates, next(scores), 0.0, 1.0, 0.0)
+
+    monkeypatch.setattr(validation, "Validator", FakeValidator)
+    snapshots = {}
+    real_save = train_mod.atomic_torch_save
+
+    def spy(obj, path):
+        if Path(path).name == "policy_best.pt":
+            snapshots["best"] = {k: v.clone() for k, v in obj["actor_state"].items()}
+        real_save(obj, path)
+
+    monkeypatch.setattr(train_mod, "atomic_torch_save", spy)
+    cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256},
+                                  "apg": {"horizon": 2, "compile": False, "hidden": (16,),
+                                          "lr": 0.05},
+                                  "max_updates": 4, "validate_every": 1, "time_budget_s": 0.0})
+    run = tmp_path / "run"
+    summary = train_mod.train(cfg, run, quiet=True)
+    rows = list(csv.DictReader(open(run / "validation.csv")))
+    assert [int(r["updates"]) for r in rows] == [1, 2, 3, 4]
+    assert summary["best_validation"]["updates"] == 2
+    best, last = torch.load(run / "policy.pt"), torch.load(run / "policy_last.pt")
+    for k, v in best["actor_state"].items():
+        torch.testing.assert_close(v, snapshots["best"][k])
+    assert any(not torch.equal(v, last["actor_state"][k]) for k, v in best["actor_state"].items())
+
+
+def test_validator_on_a_standing_still_policy():
+    """A policy that never moves: valid starts stay valid (no violation), no goal is reached,
+    and the median error is the start-to-goal distance of the worse hand."""
+    from kin_train.validation import Validator
+
+    v = Validator(8, 11)
+
+    class Still(torch.nn.Module):
+        def forward(self, obs):
+            return torch.zeros(obs.shape[0], 13)
+
+    r = v(Still(), updates=0)
+    assert r.success_1cm == 0.0 and r.any_violation == 0.0
+    from kin_train.model import KinematicModel
+
+    hands = KinematicModel()(v.q_start).hands
+    worst = (hands - v.goals).norm(dim=-1).max(-1).values
+    assert r.median_error_mm == pytest.approx(float(worst.median()) * 1e3, rel=1e-4)
