@@ -24,14 +24,17 @@ VARIANTS: dict[str, list[str]] = {
     "paper (DDPG, paper networks)": ["--preset", "paper", "--max_episodes", "0"],
     "td3 (DDPG family default)": ["--preset", "td3"],
     "apg, no input features": ["--preset", "default", "--apg.reach_features", "false",
-                               "--apg.dls_features", "false"],
-    "apg + reach features": ["--preset", "default", "--apg.dls_features", "false"],
-    "apg + reach + DLS features (default)": ["--preset", "default"],
+                               "--apg.dls_features", "false", "--apg.w_dynamic", "0"],
+    "apg + reach features": ["--preset", "default", "--apg.dls_features", "false",
+                             "--apg.w_dynamic", "0"],
+    "apg + reach + DLS features": ["--preset", "default", "--apg.w_dynamic", "0"],
     "apg + DLS residual actor": ["--preset", "default", "--apg.dls_features", "false",
-                                 "--apg.dls_residual", "true"],
-    "apg default, weak hinges (w=20, 5 mm)": [
+                                 "--apg.dls_residual", "true", "--apg.w_dynamic", "0"],
+    "apg + reach + DLS, weak hinges (w=20, 5 mm)": [
         "--preset", "default", "--apg.w_collision", "20", "--apg.w_stability", "20",
-        "--apg.collision_buffer", "0.005", "--apg.stability_buffer", "0.005"],
+        "--apg.collision_buffer", "0.005", "--apg.stability_buffer", "0.005",
+        "--apg.w_dynamic", "0"],
+    "apg + reach + DLS + momentum-ZMP hinge (default)": ["--preset", "default"],
 }
 
 
@@ -50,6 +53,18 @@ def evaluate(policy_path: Path, goals: dict) -> dict:
     }
 
 
+def transfer(policy_path: Path, out: Path, pairs: int) -> dict:
+    """Dynamic success and falls over the first `pairs` pairs of the transfer goal file."""
+    goals = Path("runs/transfer_goals.npz")
+    cmd = [sys.executable, "-m", "dyn_test.transfer", "--goals", str(goals), "--generate-goals",
+           "--out", str(out), "--checkpoint", str(policy_path), "--episodes", str(pairs),
+           "--quiet", "--snapshots", "0"]
+    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+    res = json.loads(out.with_suffix(".json").read_text())
+    return {"dynamic_success": res["dynamic_success_rate"], "falls": res["falls"],
+            "kinematic_success_transfer": res["kinematic_success_rate"]}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--budget", type=float, default=300.0, help="training seconds each")
@@ -57,6 +72,8 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/ablation"))
     parser.add_argument("--only", nargs="*", default=None, help="variant names to run")
     parser.add_argument("--parallel", type=int, default=2, help="runs at once")
+    parser.add_argument("--transfer-pairs", type=int, default=30,
+                        help="pairs of the MuJoCo transfer test per variant (0 = skip)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -82,15 +99,23 @@ def main() -> None:
         summary = json.loads((dirs[n] / "summary.json").read_text())
         rows[n] = {**evaluate(dirs[n] / "policy.pt", goals), "updates": summary["updates"],
                    "env_steps": summary["env_steps"], "wall_clock_s": summary["wall_clock_s"]}
+        if args.transfer_pairs:
+            rows[n].update(transfer(dirs[n] / "policy.pt", dirs[n] / "transfer",
+                                    args.transfer_pairs))
         print(n, rows[n], flush=True)
-    lines = [f"Training budget {args.budget:.0f} s each (one thread, two runs at a time), "
-             f"{args.pairs} held-out pairs (seed 77), 150-step rollouts.", "",
+    lines = [f"Training budget {args.budget:.0f} s each (one thread, {args.parallel} run(s) at "
+             f"a time), {args.pairs} held-out pairs (seed 77), 150-step rollouts. Dynamic: "
+             f"the first {args.transfer_pairs} pairs of the transfer goal file through "
+             "dyn_test.transfer (MuJoCo, full dynamics).", "",
              "| variant | success 1 cm | success 2 cm | median error (mm) | any violation | "
-             "updates | env steps |", "|---|---|---|---|---|---|---|"]
+             "dynamic success (kinematic) | falls | updates | env steps |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for n, r in rows.items():
+        dyn = (f"{r['dynamic_success']:.0%} ({r['kinematic_success_transfer']:.0%}) | "
+               f"{r['falls']}") if "falls" in r else "- | -"
         lines.append(f"| {n} | {r['success_1cm']:.1%} | {r['success_2cm']:.1%} | "
-                     f"{r['median_error_mm']:.1f} | {r['any_violation']:.1%} | {r['updates']} | "
-                     f"{r['env_steps']:,} |")
+                     f"{r['median_error_mm']:.1f} | {r['any_violation']:.1%} | {dyn} | "
+                     f"{r['updates']} | {r['env_steps']:,} |")
     (args.out / "ablation.md").write_text("\n".join(lines) + "\n")
     (args.out / "ablation.json").write_text(json.dumps(rows, indent=2) + "\n")
     print("\n".join(lines))
