@@ -143,3 +143,22 @@ def test_sample_valid_is_valid_and_seeded(model64):
     assert (s.margin >= 0.01).all() and not s.collided.any()
     torch.testing.assert_close(s.hands, hands1)
     assert ((q1 >= model64.lower) & (q1 <= model64.upper)).all()
+
+
+def test_block_layout_covers_every_pair_once(model64):
+    """The SAT blocks (one box against a contiguous run of the box order) cover exactly the
+    checked pairs, each once, and the output columns follow `pairs`."""
+    from kin_train.collision import _block_layout
+
+    boxes = model64.boxes
+    covered = [frozenset((a, b)) for a, lo, hi in boxes.blocks for b in boxes.order[lo:hi]]
+    assert len(covered) == len(set(covered)) == len(boxes.pairs)
+    assert set(covered) == {frozenset(p) for p in boxes.pairs}
+    assert len(boxes.blocks) <= 10  # 60 pairs; the gather-free layout is only fast when few
+    flat = [(a, b) for a, lo, hi in boxes.blocks for b in boxes.order[lo:hi]]
+    for (a, b), col in zip(boxes.pairs, boxes._column):
+        assert frozenset(flat[col]) == frozenset((a, b))
+    small = [("a", "b"), ("a", "c"), ("b", "c"), ("d", "a")]
+    order, blocks = _block_layout(small)
+    got = sorted(tuple(sorted((x, y))) for x, lo, hi in blocks for y in order[lo:hi])
+    assert got == sorted(tuple(sorted(p)) for p in small)
