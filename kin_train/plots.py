@@ -91,7 +91,39 @@ def plot_run(run_dir: Path | str, window: int | None = None) -> list[Path]:
     out.append(run_dir / "fig5_error.png")
     fig.savefig(out[-1], dpi=120)
     plt.close(fig)
+    if (run_dir / "validation.csv").is_file():
+        out.append(plot_validation(run_dir))
     return out
+
+
+def plot_validation(run_dir: Path) -> Path:
+    """Held-out validation success against updates (`validation.csv`), the best marked."""
+    import matplotlib.pyplot as plt
+
+    with open(run_dir / "validation.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise ValueError(f"{run_dir / 'validation.csv'} has no rows")
+    upd = np.array([int(r["updates"]) for r in rows])
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, color, label in (("success_1cm", "C0", "within 1 cm"),
+                              ("success_2cm", "C1", "within 2 cm")):
+        y = 100 * np.array([float(r[key]) for r in rows])
+        ax.plot(upd, y, color=color, lw=1.5, marker=".", label=f"{label}, clean path")
+    best = max(range(len(rows)), key=lambda i: float(rows[i]["success_1cm"]))
+    ax.scatter([upd[best]], [100 * float(rows[best]["success_1cm"])], s=80, facecolors="none",
+               edgecolors="k", zorder=3, label=f"kept policy (update {upd[best]})")
+    ax.set_xlabel("update")
+    ax.set_ylabel("validation success (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(f"Held-out validation ({run_dir.name})")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path = run_dir / "validation.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def main(argv: list[str] | None = None) -> int:

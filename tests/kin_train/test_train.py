@@ -271,6 +271,7 @@ def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
     rows = list(csv.DictReader(open(run / "validation.csv")))
     assert [int(r["updates"]) for r in rows] == [1, 2, 3, 4]
     assert summary["best_validation"]["updates"] == 2
+    assert (run / "validation.png").is_file()
     best, last = torch.load(run / "policy.pt"), torch.load(run / "policy_last.pt")
     for k, v in best["actor_state"].items():
         torch.testing.assert_close(v, snapshots["best"][k])
