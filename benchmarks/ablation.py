@@ -28,12 +28,6 @@ VARIANTS: dict[str, list[str]] = {
     "apg + reach features": ["--preset", "default", "--apg.dls_features", "false",
                              "--apg.w_dynamic", "0"],
     "apg + reach + DLS features": ["--preset", "default", "--apg.w_dynamic", "0"],
-    "apg + DLS residual actor": ["--preset", "default", "--apg.dls_features", "false",
-                                 "--apg.dls_residual", "true", "--apg.w_dynamic", "0"],
-    "apg + reach + DLS, weak hinges (w=20, 5 mm)": [
-        "--preset", "default", "--apg.w_collision", "20", "--apg.w_stability", "20",
-        "--apg.collision_buffer", "0.005", "--apg.stability_buffer", "0.005",
-        "--apg.w_dynamic", "0"],
     "apg + reach + DLS + momentum-ZMP hinge (default)": ["--preset", "default"],
 }
 
