@@ -108,6 +108,10 @@ class DynConfig:
     kinematic contract q_target += v * dt exactly). With a limit the applied joint velocity
     follows the commanded one at most this fast, like a servo's acceleration profile; the
     policy closes the loop on the measured state either way."""
+    start_ramp: int = 0
+    """Soft start of the velocity-level controller: over the first `start_ramp` control
+    periods of an episode the commanded velocity is scaled by k / start_ramp (k = 1, 2, ...),
+    so the robot does not jump from rest to the policy's velocity in one period (0 = off)."""
     ramp_targets: bool = True
     """Move the servo targets at the commanded velocity within each control period (True), or
     jump them to q_target at the period's start (False)."""
@@ -120,7 +124,8 @@ class DynConfig:
             gravity_ramp=0 <= self.gravity_ramp <= self.settle_time,
             tolerance=self.tolerance > 0, fall_height=self.fall_height > 0,
             fall_tilt=self.fall_tilt > 0, start_noise=self.start_noise >= 0,
-            accel_limit=self.accel_limit is None or self.accel_limit > 0).items() if not v}
+            accel_limit=self.accel_limit is None or self.accel_limit > 0,
+            start_ramp=self.start_ramp >= 0).items() if not v}
         if bad:
             raise ValueError("DynConfig: invalid " + ", ".join(
                 f"{k}={getattr(self, k)!r}" for k in bad))
@@ -247,6 +252,7 @@ class ReachTask(base.Task):
         self._sole_start = np.zeros((2, 2))
         self._q_prev = self.q_target.copy()
         self._v = np.zeros(ACT_DIM)
+        self._period = 0  # control periods since the episode start
         self._upper_act = np.zeros(0, dtype=int)
         self._ff = np.zeros(ACT_DIM)
         self._inv_kp = np.zeros(ACT_DIM)
@@ -287,6 +293,7 @@ class ReachTask(base.Task):
         self.q_target = q0.copy()
         self._q_prev = q0.copy()
         self._v = np.zeros(ACT_DIM)
+        self._period = 0
         mujoco.mj_forward(m, d)
         with physics.check_invalid_state():
             physics.settle(self.cfg.settle_time, self.cfg.gravity_ramp)
@@ -311,6 +318,9 @@ class ReachTask(base.Task):
             raise ValueError("the policy returned a non-finite action")
         self._q_prev = self.q_target
         v = np.clip(action, -1.0, 1.0) * self._vel
+        self._period += 1
+        if self._period <= self.cfg.start_ramp:
+            v = v * (self._period / self.cfg.start_ramp)
         if self.cfg.accel_limit is not None:
             dv = self.cfg.accel_limit * self._dt
             v = np.clip(v, self._v - dv, self._v + dv)

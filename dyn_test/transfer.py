@@ -61,6 +61,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="multiply the policy's actions by this factor in (0, 1] (slower "
                         "motion, less dynamic ZMP excursion), in both the kinematic and the "
                         "dynamic runs (default 1)")
+    p.add_argument("--start-ramp", type=int, default=6,
+                   help="soft start: scale the commanded velocity by k/N over the first N "
+                        "control periods (default 6: 0.3 s; 0 = off)")
     p.add_argument("--accel-limit", type=float, default=None,
                    help="profile acceleration (rad/s^2) of the velocity-level controller "
                         "(default: none, q_target += v * dt exactly as in training)")
@@ -161,9 +164,11 @@ def run(args) -> dict:
         policy, label = ScaledPolicy(policy, args.action_scale), f"{label} x{args.action_scale}"
     if args.accel_limit is not None and args.accel_limit <= 0:
         raise UsageError(f"--accel-limit must be positive, got {args.accel_limit}")
+    if args.start_ramp < 0:
+        raise UsageError(f"--start-ramp must be >= 0, got {args.start_ramp}")
     if args.steps is not None and args.steps < 1:
         raise UsageError(f"--steps must be at least 1, got {args.steps}")
-    cfg = DynConfig(accel_limit=args.accel_limit,
+    cfg = DynConfig(accel_limit=args.accel_limit, start_ramp=args.start_ramp,
                     **({} if args.steps is None else {"episode_length": args.steps}))
     n = len(q_start)
 
@@ -197,7 +202,8 @@ def run(args) -> dict:
             "substeps": cfg.scene.n_substeps, "episode_steps": cfg.episode_length,
             "tolerance_m": cfg.tolerance, "min_margin_m": cfg.min_margin,
             "fall_height_m": cfg.fall_height, "fall_tilt_rad": cfg.fall_tilt,
-            "accel_limit": cfg.accel_limit, "action_scale": args.action_scale,
+            "accel_limit": cfg.accel_limit, "start_ramp": cfg.start_ramp,
+            "action_scale": args.action_scale,
             "settle_time_s": cfg.settle_time,
             "velocity_feedforward": cfg.velocity_feedforward,
             "servos": {k: dataclasses.asdict(getattr(cfg.scene, k)) for k in

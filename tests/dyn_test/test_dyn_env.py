@@ -278,3 +278,22 @@ def test_valid_configurations_are_held_stably(dyn_env, model64):
 @pytest.mark.slow
 def test_many_valid_configurations_are_held_stably(dyn_env, model64):
     _hold_valid_configurations(dyn_env, model64, 60, seed=6)
+
+
+def test_start_ramp_scales_the_first_periods(kin_pairs):
+    """With start_ramp = 4 a constant command moves the servo targets by k/4 of v*dt in
+    periods k = 1..4 and by v*dt afterwards (the kinematic contract)."""
+    env, task = make_environment(DynConfig(start_ramp=4), seed=0, pairs=kin_pairs)
+    q0 = _q(l_shoulder_y=-0.5)
+    task.set_episode(q0, GOALS)
+    env.reset()
+    action = np.zeros(13)
+    action[J.index("l_shoulder_y")] = -0.5
+    step = -0.5 * robot.UPPER_BODY_VELOCITY[J.index("l_shoulder_y")] * robot.CONTROL_DT
+    prev, moves = task.q_target.copy(), []
+    for _ in range(6):
+        env.step(action)
+        moves.append(task.q_target[J.index("l_shoulder_y")] - prev[J.index("l_shoulder_y")])
+        prev = task.q_target.copy()
+    np.testing.assert_allclose(moves, step * np.array([0.25, 0.5, 0.75, 1.0, 1.0, 1.0]),
+                               atol=1e-12)
