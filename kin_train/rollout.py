@@ -105,8 +105,9 @@ def rollout(
     if isinstance(act, Policy):
         act.to(device, dtype)
     n = q.shape[0]
+    # no resets happen here (set_state puts every env at its start), so the reset pool is minimal
     cfg = replace(config or EnvConfig(), num_envs=n, auto_reset=False,
-                  terminate_on_violation=False, pool_size=min(256, (config or EnvConfig()).pool_size))
+                  terminate_on_violation=False, pool_size=1)
     steps = cfg.episode_length if steps is None else int(steps)
     if model is None:
         model = KinematicModel(device=device, dtype=dtype)
