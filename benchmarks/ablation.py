@@ -33,18 +33,11 @@ VARIANTS: dict[str, list[str]] = {
 
 
 def evaluate(policy_path: Path, goals: dict) -> dict:
+    from kin_train.metrics import from_trajectory, success_summary
     from kin_train.rollout import rollout
 
     traj = rollout(str(policy_path), goals["q_start"], goals["goals"])
-    final = traj.dist[-1]
-    clean = ~traj.violation.any(0)
-    worst = final.max(-1).values
-    return {
-        "success_1cm": float(((final < 0.01).all(-1) & clean).float().mean()),
-        "success_2cm": float(((final < 0.02).all(-1) & clean).float().mean()),
-        "median_error_mm": float(worst.median() * 1e3),
-        "any_violation": float((~clean).float().mean()),
-    }
+    return success_summary(from_trajectory(traj))
 
 
 def transfer(policy_path: Path, out: Path, pairs: int) -> dict:

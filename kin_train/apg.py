@@ -62,9 +62,12 @@ class APGTrainer:
         self.env_steps = 0
         self.tracker = EpisodeTracker()
         self.progress = 0.0  # fraction of the run done, set by the loop (drives the lr schedule)
-        # Momentum ZMP along the rollouts (the optional dynamic stability hinge).
-        self.zmp = MomentumZMP(self.model, cfg.env.dt, compile=a.compile)
-        self.zmp.restart(self.env.q)
+        # Momentum ZMP along the rollouts, only for the dynamic stability hinge (its compile
+        # and its extra model pass per step are not paid when the hinge is off).
+        self.zmp: MomentumZMP | None = None
+        if a.w_dynamic > 0:
+            self.zmp = MomentumZMP(self.model, cfg.env.dt, compile=a.compile)
+            self.zmp.restart(self.env.q)
 
     def _lr(self) -> float:
         a = self.cfg.apg
@@ -89,7 +92,7 @@ class APGTrainer:
             act = (action**2).mean(-1)
             step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
             dyn = torch.zeros_like(reach)
-            if a.w_dynamic > 0:
+            if self.zmp is not None:
                 _, margin_dyn = self.zmp.step(info["final_obs"][:, :13])  # pre-reset q
                 self.zmp.restart(env.q, terminated | truncated)
                 dyn = torch.relu(self.cfg.env.min_margin + a.dynamic_buffer - margin_dyn)
@@ -105,7 +108,8 @@ class APGTrainer:
         grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), a.grad_clip)
         self.opt.step()
         env.detach_()
-        self.zmp.detach_()
+        if self.zmp is not None:
+            self.zmp.detach_()
         self.updates += 1
         self.env_steps += a.horizon * env.num_envs
         return records, {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
@@ -118,7 +122,8 @@ class APGTrainer:
             "updates": self.updates, "env_steps": self.env_steps,
             "episodes": self.tracker.episodes, "progress": self.progress,
             "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
-            "env": self.env.state_dict(), "zmp": self.zmp.state_dict(),
+            "env": self.env.state_dict(),
+            "zmp": self.zmp.state_dict() if self.zmp is not None else None,
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -129,10 +134,11 @@ class APGTrainer:
         self.generator.set_state(sd["generator"])
         torch.set_rng_state(sd["torch_rng"])
         self.env.load_state_dict(sd["env"])
-        if "zmp" in sd:
-            self.zmp.load_state_dict(sd["zmp"])
-        else:  # a checkpoint from before the momentum ZMP: its envs restart at rest
-            self.zmp.restart(self.env.q)
+        if self.zmp is not None:
+            if sd.get("zmp") is not None:
+                self.zmp.load_state_dict(sd["zmp"])
+            else:  # a checkpoint made without the hinge: its envs restart at rest
+                self.zmp.restart(self.env.q)
 
     def policy(self) -> dict:
         return policy_payload(self.actor, self.spec, to_dict(self.cfg))

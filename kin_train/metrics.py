@@ -52,6 +52,22 @@ def from_trajectory(traj) -> PathStates:
                       traj.hands[-1].double().cpu())
 
 
+def success_summary(states: PathStates) -> dict[str, float]:
+    """The four headline figures of a batch of trajectories: success within 1 cm and 2 cm
+    (clean path), the median of the worse hand's final error (mm) and the fraction of
+    trajectories with any violating step. Used by training-time validation and the ablation."""
+    final = states.dist[-1]  # (N, 2)
+    clean = ~states.violation.any(0)
+    return {
+        "success_1cm": float(((final < SUCCESS_TOLERANCES_M["1cm"]).all(-1) & clean)
+                             .double().mean()),
+        "success_2cm": float(((final < SUCCESS_TOLERANCES_M["2cm"]).all(-1) & clean)
+                             .double().mean()),
+        "median_error_mm": float(final.amax(-1).median() * 1e3),
+        "any_violation": float((~clean).double().mean()),
+    }
+
+
 @torch.no_grad()
 def evaluate_path(
     model: KinematicModel,

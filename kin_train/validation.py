@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from kin_train.goals import generate_goal_set
+from kin_train.metrics import from_trajectory, success_summary
 from kin_train.model import KinematicModel
 from kin_train.rollout import rollout
 
@@ -49,12 +50,4 @@ class Validator:
                            device=self.model.device)
         finally:
             actor.train(was_training)
-        final = traj.dist[-1]
-        clean = ~traj.violation.any(0)
-        return ValidationResult(
-            updates=updates,
-            success_1cm=float(((final < 0.01).all(-1) & clean).float().mean()),
-            success_2cm=float(((final < 0.02).all(-1) & clean).float().mean()),
-            median_error_mm=float(final.max(-1).values.median() * 1e3),
-            any_violation=float((~clean).float().mean()),
-        )
+        return ValidationResult(updates=updates, **success_summary(from_trajectory(traj)))

@@ -145,12 +145,14 @@ def test_checkpoint_round_trip_same_actions_and_same_continuation(tmp_path):
     torch.testing.assert_close(tr.act(obs, explore=False), tr2.act(obs, explore=False))
 
 
-def test_apg_update_and_round_trip(tmp_path):
+@pytest.mark.parametrize("w_dynamic", [100.0, 0.0])  # with and without the momentum hinge
+def test_apg_update_and_round_trip(tmp_path, w_dynamic):
     from kin_train.apg import APGTrainer
     from kin_train.policy import atomic_torch_save, safe_torch_load
 
     cfg = make_config("default", {"env": {"num_envs": 16, "pool_size": 512},
-                                  "apg": {"horizon": 4, "compile": False, "hidden": (32, 32)}})
+                                  "apg": {"horizon": 4, "compile": False, "hidden": (32, 32),
+                                          "w_dynamic": w_dynamic}})
     tr = APGTrainer(cfg)
     before = [p.clone() for p in tr.actor.parameters()]
     _, stats = tr.iterate()
