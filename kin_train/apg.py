@@ -32,6 +32,7 @@ from kin_train.env import ReachEnv
 from kin_train.episodes import EpisodeTracker
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, build_actor
+from kin_train.observation import OBS_SLICES
 from kin_train.policy import policy_payload
 from kin_train.sampling import observation_statistics
 
@@ -93,7 +94,7 @@ class APGTrainer:
             step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
             dyn = torch.zeros_like(reach)
             if self.zmp is not None:
-                _, margin_dyn = self.zmp.step(info["final_obs"][:, :13])  # pre-reset q
+                _, margin_dyn = self.zmp.step(info["final_obs"][:, OBS_SLICES["q"]])  # pre-reset
                 self.zmp.restart(env.q, terminated | truncated)
                 dyn = torch.relu(self.cfg.env.min_margin + a.dynamic_buffer - margin_dyn)
                 step_loss = step_loss + a.w_dynamic * dyn

@@ -25,6 +25,7 @@ import torch
 import robot
 from kin_train.fk import Scalar
 from kin_train.model import KinematicModel, polygon_margin
+from kin_train.observation import ACT_DIM
 
 GRAVITY = 9.81  # m/s^2, as in the MuJoCo scene
 
@@ -40,7 +41,7 @@ class MomentumZMP:
 
     def __init__(self, model: KinematicModel, dt: float, compile: bool = False):
         self.model, self.dt = model, float(dt)
-        probe = model.fast_fk(torch.zeros(1, 13, dtype=model.dtype, device=model.device))
+        probe = model.fast_fk(torch.zeros(1, ACT_DIM, dtype=model.dtype, device=model.device))
         self.moving = [name for name, (_, local) in model.masses.items()
                        if any(isinstance(x, torch.Tensor) for x in probe[name].apply(local))]
         tensor = dict(dtype=model.dtype, device=model.device)
