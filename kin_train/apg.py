@@ -22,6 +22,7 @@ flags, as in the paper's reward; the hinges ask for a little clearance beyond th
 
 from __future__ import annotations
 
+import copy
 import math
 
 import torch
@@ -59,6 +60,9 @@ class APGTrainer:
         mean, std = observation_statistics(self.model, self.generator, cfg.env.min_margin)
         self.actor.normalizer.set(mean, std)
         self.opt = torch.optim.Adam(self.actor.parameters(), lr=a.lr)
+        # Polyak average of the weights: the live actor's validation success swings by tens
+        # of points within 50-100 updates; the average over ~1/(1-d) updates damps that.
+        self.ema = copy.deepcopy(self.actor).requires_grad_(False) if a.ema_decay > 0 else None
         self.updates = 0
         self.env_steps = 0
         self.tracker = EpisodeTracker()
@@ -108,6 +112,10 @@ class APGTrainer:
         loss.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.actor.parameters(), a.grad_clip)
         self.opt.step()
+        if self.ema is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(list(self.ema.parameters()), list(self.actor.parameters()),
+                                     1.0 - a.ema_decay)
         env.detach_()
         if self.zmp is not None:
             self.zmp.detach_()
@@ -125,6 +133,7 @@ class APGTrainer:
             "generator": self.generator.get_state(), "torch_rng": torch.get_rng_state(),
             "env": self.env.state_dict(),
             "zmp": self.zmp.state_dict() if self.zmp is not None else None,
+            "ema": self.ema.state_dict() if self.ema is not None else None,
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -140,6 +149,12 @@ class APGTrainer:
                 self.zmp.load_state_dict(sd["zmp"])
             else:  # a checkpoint made without the hinge: its envs restart at rest
                 self.zmp.restart(self.env.q)
+        if self.ema is not None:
+            self.ema.load_state_dict(sd["ema"] if sd.get("ema") is not None else sd["actor"])
 
-    def policy(self) -> dict:
-        return policy_payload(self.actor, self.spec, to_dict(self.cfg))
+    def actors(self) -> dict[str, torch.nn.Module]:
+        """The weights a validation judges: the live actor and, if kept, its average."""
+        return {"live": self.actor} | ({"ema": self.ema} if self.ema is not None else {})
+
+    def policy(self, weights: str = "live") -> dict:
+        return policy_payload(self.actors()[weights], self.spec, to_dict(self.cfg))

@@ -115,6 +115,9 @@ class APGConfig:
     """Extra dynamic-ZMP margin (m) beyond the hard minimum."""
     w_action: float = 1e-3
     """Weight of the squared action (smoothness)."""
+    ema_decay: float = 0.0
+    """Keep an exponential moving average of the actor's weights, ema <- d ema + (1 - d)
+    actor after every update (0 = off). Validation judges both and keeps the better."""
     compile: bool = True
     """torch.compile the kinematic model (faster on CPU after a one-off compile)."""
 
@@ -158,10 +161,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "time_budget_s": 1500.0,
         "threads": 1,
         "validate_every": 50,
-        "env": {"num_envs": 1024},
+        "env": {"num_envs": 1024, "desync_start": True},
         "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
                 "collision_buffer": 0.01, "stability_buffer": 0.01,
-                "w_dynamic": 100.0, "dynamic_buffer": 0.01},
+                "w_dynamic": 100.0, "dynamic_buffer": 0.01, "ema_decay": 0.99},
     },
     "td3": {
         "algo": "ddpg",

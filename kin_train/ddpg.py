@@ -213,5 +213,9 @@ class DDPGTrainer:
         self.buffer.load_state_dict(sd["replay"])
         self.env.load_state_dict(sd["env"])
 
-    def policy(self) -> dict:
-        return policy_payload(self.actor, self.spec, to_dict(self.cfg))
+    def actors(self) -> dict[str, torch.nn.Module]:
+        """The weights a validation judges."""
+        return {"live": self.actor}
+
+    def policy(self, weights: str = "live") -> dict:
+        return policy_payload(self.actors()[weights], self.spec, to_dict(self.cfg))

@@ -104,15 +104,20 @@ def plot_validation(run_dir: Path) -> Path:
         rows = list(csv.DictReader(f))
     if not rows:
         raise ValueError(f"{run_dir / 'validation.csv'} has no rows")
-    upd = np.array([int(r["updates"]) for r in rows])
     fig, ax = plt.subplots(figsize=(7, 4))
-    for key, color, label in (("success_1cm", "C0", "within 1 cm"),
-                              ("success_2cm", "C1", "within 2 cm")):
-        y = 100 * np.array([float(r[key]) for r in rows])
-        ax.plot(upd, y, color=color, lw=1.5, marker=".", label=f"{label}, clean path")
-    best = max(range(len(rows)), key=lambda i: float(rows[i]["success_1cm"]))
-    ax.scatter([upd[best]], [100 * float(rows[best]["success_1cm"])], s=80, facecolors="none",
-               edgecolors="k", zorder=3, label=f"kept policy (update {upd[best]})")
+    weights = list(dict.fromkeys(r.get("weights") or "live" for r in rows))  # logs before EMA
+    for wi, w in enumerate(weights):
+        sel = [r for r in rows if (r.get("weights") or "live") == w]
+        upd = np.array([int(r["updates"]) for r in sel])
+        for ki, (key, label) in enumerate((("success_1cm", "within 1 cm"),
+                                           ("success_2cm", "within 2 cm"))):
+            y = 100 * np.array([float(r[key]) for r in sel])
+            ax.plot(upd, y, "-" if wi == 0 else "--", color=f"C{2 * wi + ki}", lw=1.5,
+                    marker=".", label=f"{w} weights: {label}, clean path")
+    b = max(rows, key=lambda r: float(r["success_1cm"]))
+    ax.scatter([int(b["updates"])], [100 * float(b["success_1cm"])], s=80, facecolors="none",
+               edgecolors="k", zorder=3,
+               label=f"kept policy ({b.get('weights') or 'live'}, update {b['updates']})")
     ax.set_xlabel("update")
     ax.set_ylabel("validation success (%)")
     ax.set_ylim(0, 100)

@@ -184,8 +184,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
         if resume:
             best, validation_rows = sd.get("best_validation"), sd.get("validation_rows", 0)
         validation_log = CsvLog(run_dir / "validation.csv",
-                                ["updates", "success_1cm", "success_2cm", "median_error_mm",
-                                 "any_violation", "wall_s"],
+                                ["updates", "weights", "success_1cm", "success_2cm",
+                                 "median_error_mm", "any_violation", "wall_s"],
                                 keep_rows=validation_rows if resume else None)
     best_path = run_dir / "policy_best.pt"
 
@@ -196,13 +196,14 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
         if trainer.updates == validated_at:
             return
         validated_at = trainer.updates
-        result = validator(trainer.actor, trainer.updates).row()
-        result["wall_s"] = round(elapsed(), 2)
-        validation_log.write([result])
-        validation_rows += 1
-        if best is None or result["success_1cm"] > best["success_1cm"]:
-            best = result
-            atomic_torch_save(trainer.policy(), best_path)
+        for weights, actor in trainer.actors().items():  # the live actor, its average if kept
+            result = {"weights": weights, **validator(actor, trainer.updates).row()}
+            result["wall_s"] = round(elapsed(), 2)
+            validation_log.write([result])
+            validation_rows += 1
+            if best is None or result["success_1cm"] > best["success_1cm"]:
+                best = result
+                atomic_torch_save(trainer.policy(weights), best_path)
 
     bar = tqdm(total=cfg.time_budget_s or None, disable=quiet, unit="s", dynamic_ncols=True,
                bar_format="{l_bar}{bar}| {n:.0f}/{total_fmt}s {postfix}", file=sys.stderr)

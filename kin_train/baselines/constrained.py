@@ -14,9 +14,9 @@ mid-range, mostly in the hands' null space, and fades out within `posture_fade` 
 which keeps rows out of joint-limit corners) with the batched active-set solver in
 `kin_train.baselines.qp`, and scaled down as a whole so that no joint moves more than the
 trust region. The step is then checked on the full nonlinear model with a
-backtracking line search over step fractions (1, 1/2, 1/4, 1/8): it is accepted only if the
-new configuration is valid (margin >= min_margin + eps, every pair depth <= -eps) and the hand
-error decreases. Accepted steps shrink the Levenberg-Marquardt damping mu, rejected steps grow
+backtracking line search over step fractions (1, then 1/2, 1/4, 1/8 in one model call): it is
+accepted only if the new configuration is valid (margin >= min_margin + eps, every pair
+depth <= -eps) and the hand error decreases. Accepted steps shrink the Levenberg-Marquardt damping mu, rejected steps grow
 it and the row stays put. So every configuration on the path is valid and the error is
 monotone. A row finishes when both hands are within `tol`, when its error has not improved by
 `stall_tol` over `stall_iters` iterations, or at `max_iters`.
@@ -165,19 +165,31 @@ class ConstrainedIK:
             dq = self.step_direction(qa, ea, margin[idx], depth[idx], mu[idx])
             sq_err = (ea * ea).sum(-1)
             accepted = torch.zeros(idx.shape[0], dtype=torch.bool, device=m.device)
-            for frac in cfg.line_search:
+            # Backtracking: the first fraction for every row, then the remaining ones stacked
+            # into one model call for the rows it rejected (the first fraction that passes
+            # wins, as in a sequential search; two calls instead of one per fraction).
+            fracs = list(cfg.line_search)
+            for group in (fracs[:1], fracs[1:]):
                 todo = (~accepted).nonzero().squeeze(-1)
-                if todo.numel() == 0:
+                if todo.numel() == 0 or not group:
                     break
-                qc = clip_to_limits(qa[todo] + frac * dq[todo], m.lower, m.upper)
-                sc = m(qc)
-                hc = sc.hands.reshape(-1, 6)
-                ec = goals[idx[todo]] - hc
-                ok = self.valid(sc.margin, sc.pair_depth) & ((ec * ec).sum(-1) < sq_err[todo])
-                rows = idx[todo[ok]]
-                q[rows], hands[rows] = qc[ok], hc[ok]
-                margin[rows], depth[rows] = sc.margin[ok], sc.pair_depth[ok]
-                accepted[todo[ok]] = True
+                f = torch.tensor(group, dtype=m.dtype, device=m.device)  # (F,)
+                qc = clip_to_limits(qa[todo][None] + f[:, None, None] * dq[todo][None],
+                                    m.lower, m.upper)  # (F, T, 13)
+                sc = m(qc.reshape(-1, qc.shape[-1]))
+                hc = sc.hands.reshape(len(group), -1, 6)
+                ec = goals[idx[todo]][None] - hc
+                ok = (self.valid(sc.margin, sc.pair_depth).reshape(len(group), -1)
+                      & ((ec * ec).sum(-1) < sq_err[todo][None]))  # (F, T)
+                hit = ok.any(0)
+                first = ok.to(torch.uint8).argmax(0)  # index of the first passing fraction
+                t_rows = torch.arange(todo.shape[0], device=m.device)
+                sel = (first * todo.shape[0] + t_rows)[hit]  # rows of the stacked batch
+                rows = idx[todo[hit]]
+                q[rows] = qc.reshape(-1, qc.shape[-1])[sel]
+                hands[rows] = hc.reshape(-1, 6)[sel]
+                margin[rows], depth[rows] = sc.margin[sel], sc.pair_depth[sel]
+                accepted[todo[hit]] = True
             n_acc = int(accepted.sum())
             accepted_total += n_acc
             rejected_total += idx.numel() - n_acc

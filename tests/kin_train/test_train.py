@@ -163,6 +163,31 @@ def test_apg_update_and_round_trip(tmp_path, w_dynamic):
     tr2 = APGTrainer(cfg)
     tr2.load_state_dict(safe_torch_load(tmp_path / "ck.pt"))
     assert s1 == [tr2.iterate()[1]["loss"] for _ in range(3)]
+    for p, q in zip(tr.ema.parameters(), tr2.ema.parameters()):  # the weight average resumes
+        torch.testing.assert_close(p, q, rtol=0, atol=0)
+
+
+def test_apg_weight_average_follows_its_recursion():
+    """ema <- d ema + (1 - d) actor after every update, starting from the initial actor; with
+    ema_decay 0 there is none and only the live actor is validated."""
+    from kin_train.apg import APGTrainer
+
+    d = 0.9
+    cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256},
+                                  "apg": {"horizon": 2, "compile": False, "hidden": (16,),
+                                          "w_dynamic": 0.0, "ema_decay": d, "lr": 0.05}})
+    tr = APGTrainer(cfg)
+    expect = [p.detach().clone() for p in tr.actor.parameters()]
+    for _ in range(3):
+        tr.iterate()
+        expect = [d * e + (1 - d) * p.detach() for e, p in zip(expect, tr.actor.parameters())]
+    for e, p, live in zip(expect, tr.ema.parameters(), tr.actor.parameters()):
+        torch.testing.assert_close(p, e)
+        assert not torch.allclose(p, live)
+    assert set(tr.actors()) == {"live", "ema"}
+    assert not any(p.requires_grad for p in tr.ema.parameters())
+    cfg.apg.ema_decay = 0.0
+    assert set(APGTrainer(cfg).actors()) == {"live"}
 
 
 def _cli(*args, **kw):
@@ -245,13 +270,16 @@ def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
     from kin_train import train as train_mod
     from kin_train import validation
 
-    scores = iter([0.2, 0.6, 0.4, 0.1])  # the second validation (update 2) is the best
+    # per update (live, ema): the averaged weights of the second validation are the best
+    scores = iter([0.2, 0.1, 0.5, 0.6, 0.4, 0.3, 0.1, 0.0])
+    judged = []
 
     class FakeValidator:
         def __init__(self, *a, **k):
             pass
 
         def __call__(self, actor, updates):
+            judged.append({k: v.clone() for k, v in actor.state_dict().items()})
             return validation.ValidationResult(updates, next(scores), 0.0, 1.0, 0.0)
 
     monkeypatch.setattr(validation, "Validator", FakeValidator)
@@ -271,12 +299,18 @@ def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
     run = tmp_path / "run"
     summary = train_mod.train(cfg, run, quiet=True)
     rows = list(csv.DictReader(open(run / "validation.csv")))
-    assert [int(r["updates"]) for r in rows] == [1, 2, 3, 4]
+    assert [(int(r["updates"]), r["weights"]) for r in rows] == [
+        (u, w) for u in (1, 2, 3, 4) for w in ("live", "ema")]
     assert summary["best_validation"]["updates"] == 2
+    assert summary["best_validation"]["weights"] == "ema"
     assert (run / "validation.png").is_file()
     best, last = torch.load(run / "policy.pt"), torch.load(run / "policy_last.pt")
     for k, v in best["actor_state"].items():
         torch.testing.assert_close(v, snapshots["best"][k])
+    # the shipped weights are the average's at update 2 (row 3), not the live actor's (row 2)
+    for k, v in best["actor_state"].items():
+        torch.testing.assert_close(v, judged[3][k])
+    assert any(not torch.equal(v, judged[2][k]) for k, v in best["actor_state"].items())
     assert any(not torch.equal(v, last["actor_state"][k]) for k, v in best["actor_state"].items())
 
 
