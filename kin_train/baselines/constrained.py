@@ -13,12 +13,12 @@ clamped at 0 so that dq = 0 is always feasible; the posture term pulls the joint
 mid-range, mostly in the hands' null space, and fades out within `posture_fade` of the goals,
 which keeps rows out of joint-limit corners) with the batched active-set solver in
 `kin_train.baselines.qp`, and scaled down as a whole so that no joint moves more than the
-trust region. The step is then checked on the full nonlinear model with a
-backtracking line search over step fractions (1, then 1/2, 1/4, 1/8 in one model call): it is
-accepted only if the new configuration is valid (margin >= min_margin + eps, every pair
-depth <= -eps) and the hand error decreases. Accepted steps shrink the Levenberg-Marquardt
-damping mu, rejected steps grow it and the row stays put. So every configuration on the path
-is valid and the error is monotone. A row finishes when both hands are within `tol`, when its error has not improved by
+trust region. The step is then checked on the full nonlinear model with a backtracking line
+search over step fractions (1, then 1/2, 1/4, 1/8 in one model call): it is accepted only if
+the new configuration is valid (margin >= min_margin + eps, every pair depth <= -eps) and the
+hand error decreases. Accepted steps shrink the Levenberg-Marquardt damping mu, rejected steps
+grow it and the row stays put. So every configuration on the path is valid and the error is
+monotone. A row finishes when both hands are within `tol`, when its error has not improved by
 `stall_tol` over `stall_iters` iterations, or at `max_iters`.
 
 `ConstrainedIK.solve` is also the engine of `kin_train.refine` (few iterations from a
