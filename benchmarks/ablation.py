@@ -20,15 +20,21 @@ from pathlib import Path
 
 import torch
 
+# Each APG row adds one mechanism to the row above; the first three have neither the momentum
+# hinge, the desynchronised starts nor the weight average of the default preset.
+_OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false"]
+
 VARIANTS: dict[str, list[str]] = {
     "paper (DDPG, paper networks)": ["--preset", "paper", "--max_episodes", "0"],
     "td3 (DDPG family default)": ["--preset", "td3"],
     "apg, no input features": ["--preset", "default", "--apg.reach_features", "false",
-                               "--apg.dls_features", "false", "--apg.w_dynamic", "0"],
-    "apg + reach features": ["--preset", "default", "--apg.dls_features", "false",
-                             "--apg.w_dynamic", "0"],
-    "apg + reach + DLS features": ["--preset", "default", "--apg.w_dynamic", "0"],
-    "apg + reach + DLS + momentum-ZMP hinge (default)": ["--preset", "default"],
+                               "--apg.dls_features", "false", *_OLD],
+    "apg + reach features": ["--preset", "default", "--apg.dls_features", "false", *_OLD],
+    "apg + reach + DLS features": ["--preset", "default", *_OLD],
+    "apg + reach + DLS + momentum-ZMP hinge": ["--preset", "default", "--apg.ema_decay", "0",
+                                               "--env.desync_start", "false"],
+    "+ desynchronised episode starts": ["--preset", "default", "--apg.ema_decay", "0"],
+    "+ averaged weights (default)": ["--preset", "default"],
 }
 
 

@@ -6,6 +6,7 @@ of N environments at once (truncated backpropagation through time; the state car
 between windows). The surrogate per step and environment is
 
     mean_i sqrt(d_i^2 + eps^2)                          reach, both hands
+    + w_l * mean_i log(1 + d_i / scale)                 precision (optional)
     + w_s * relu(min_margin + buffer_s - margin)        stability hinge (ZMP margin, m)
     + w_c * sum_pairs relu(depth + buffer_c)            self-collision hinge (SAT depth, m)
     + w_d * relu(min_margin + buffer_d - margin_dyn)    dynamic stability hinge (optional)
@@ -92,6 +93,8 @@ class APGTrainer:
             obs, _, terminated, truncated, info = env.step(action)
             st = env.state
             reach = torch.sqrt(info["dist"] ** 2 + a.reach_eps**2).mean(-1)
+            if a.w_log_reach > 0:
+                reach = reach + a.w_log_reach * torch.log1p(info["dist"] / a.log_reach_scale).mean(-1)
             stab = torch.relu(self.cfg.env.min_margin + a.stability_buffer - st.margin)
             coll = torch.relu(st.pair_depth + a.collision_buffer).sum(-1)
             act = (action**2).mean(-1)

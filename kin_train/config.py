@@ -100,6 +100,11 @@ class APGConfig:
     """Global gradient-norm clip."""
     reach_eps: float = 1e-3
     """Smoothing of the distance loss sqrt(d^2 + eps^2) (m): keeps a unit pull near goals."""
+    w_log_reach: float = 0.0
+    """Weight of a precision term mean_i log(1 + d_i / log_reach_scale) (0 = off): its pull
+    grows towards the goal (w / (d + scale) per m) where the distance term's stays 1."""
+    log_reach_scale: float = 0.002
+    """Distance scale (m) of the precision term."""
     w_stability: float = 20.0
     """Weight of the stability hinge relu(min_margin + stability_buffer - margin) (per m)."""
     stability_buffer: float = 0.005

@@ -167,6 +167,26 @@ def test_apg_update_and_round_trip(tmp_path, w_dynamic):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
 
 
+def test_apg_precision_term_adds_its_formula():
+    """With w_log_reach the reach term grows by exactly w * mean_i log(1 + d_i / scale) at the
+    same first step (same seed: same envs, same initial actor, same action)."""
+    from kin_train.apg import APGTrainer
+
+    def trainer(w):
+        cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256,
+                                              "desync_start": False},
+                                      "apg": {"horizon": 1, "compile": False, "hidden": (16,),
+                                              "w_dynamic": 0.0, "w_log_reach": w}})
+        return APGTrainer(cfg)
+
+    plain, precise = trainer(0.0), trainer(0.5)
+    r0, r1 = plain.iterate()[1]["reach"], precise.iterate()[1]["reach"]
+    dist = (precise.env.state.hands - precise.env.goals).norm(dim=-1)
+    expect = 0.5 * float(torch.log1p(dist / precise.cfg.apg.log_reach_scale).mean())
+    assert r1 - r0 == pytest.approx(expect, rel=1e-4)
+    assert expect > 0
+
+
 def test_apg_weight_average_follows_its_recursion():
     """ema <- d ema + (1 - d) actor after every update, starting from the initial actor; with
     ema_decay 0 there is none and only the live actor is validated."""
