@@ -56,6 +56,7 @@ SOLVERS: dict[str, str] = {
     "refine-start": "kin_train.refine alone from q_start (its short iteration budget)",
 }
 POLICY_SOLVERS = ("policy", "policy+refine")
+MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 NEAR_GOAL_SIGMA = 0.03  # rad
 
 
@@ -127,14 +128,18 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
     return Evaluation(solver, metrics, arrays, info or {})
 
 
-def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True):
+def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
+                    matmul: str = "float32"):
     """Roll the policy out on all pairs at once. With `compile`, the kinematic model and the
     actor run under torch.compile; a 2-step warm-up on the same batch pays the one-off
-    compilation first, reported separately as `compile_time_s` (not in the per-pair time)."""
+    compilation first, reported separately as `compile_time_s` (not in the per-pair time).
+    `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype)."""
     from kin_train.rollout import rollout
 
     path = Path(checkpoint) if checkpoint is not None else default_policy_path()
     policy = load_policy(path)
+    if matmul != "float32":
+        policy.set_matmul_dtype(MATMUL_DTYPES[matmul])
     model32 = KinematicModel(dtype=torch.float32, compile=compile)
     compile_time = 0.0
     if compile:
@@ -147,7 +152,8 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True):
     elapsed = time.perf_counter() - t0
     q_path = traj.q.detach().cpu().double()
     return q_path, elapsed, {"checkpoint": str(path), "steps": int(q_path.shape[0] - 1),
-                             "compiled": compile, "compile_time_s": round(compile_time, 2)}
+                             "compiled": compile, "compile_time_s": round(compile_time, 2),
+                             "policy_matmul": matmul}
 
 
 def run_solver(
@@ -161,6 +167,7 @@ def run_solver(
     seed: int = 0,
     model64: KinematicModel | None = None,
     compile_policy: bool = False,
+    policy_matmul: str = "float32",
 ) -> Evaluation:
     """Run `solver` (a key of SOLVERS) on all pairs and judge it.
 
@@ -176,7 +183,8 @@ def run_solver(
     n = q0.shape[0]
 
     if solver in POLICY_SOLVERS:
-        q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, compile_policy)
+        q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, compile_policy,
+                                                policy_matmul)
         iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
         if solver == "policy+refine":
             _, rinfo = refine(q_path[-1], g, model64, record_path=True)
@@ -308,10 +316,14 @@ def positive_int(text: str) -> int:
     return value
 
 
-def add_compile_argument(parser: argparse.ArgumentParser) -> None:
+def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-compile", dest="compile", action="store_false",
                         help="run the policy rollout eagerly (default: torch.compile the model "
                              "and actor after a warm-up; compile time is reported apart)")
+    parser.add_argument("--policy-matmul", choices=sorted(MATMUL_DTYPES), default="bfloat16",
+                        help="dtype of the policy's MLP layers (default bfloat16: 4-5x faster "
+                             "matmuls on CPUs with AMX / AVX-512 BF16, the same success on the "
+                             "default set; everything else stays float32)")
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
@@ -346,7 +358,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sigma", type=float, default=NEAR_GOAL_SIGMA,
                         help="joint noise (rad) of refine-near-goal's starts")
     parser.add_argument("--seed", type=int, default=0, help="seed of refine-near-goal's noise")
-    add_compile_argument(parser)
+    add_policy_arguments(parser)
     add_threads_argument(parser)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -358,7 +370,8 @@ def main(argv: list[str] | None = None) -> int:
             goal_configs = goal_configurations(args.goals, model64)[:len(q_start)]
         ev = run_solver(args.solver, q_start, goals, checkpoint=args.checkpoint,
                         steps=args.steps, goal_configs=goal_configs, sigma=args.sigma,
-                        seed=args.seed, model64=model64, compile_policy=args.compile)
+                        seed=args.seed, model64=model64, compile_policy=args.compile,
+                        policy_matmul=args.policy_matmul)
         save_evaluation(args.out, ev, {"goal_file": str(args.goals), "limit": args.limit,
                                        "machine": machine_info()})
     except (InputError, CheckpointError, EvaluationError, robot.RobotDescriptionError,

@@ -25,7 +25,7 @@ from kin_train.evaluate import (
     POLICY_SOLVERS,
     SOLVERS,
     EvaluationError,
-    add_compile_argument,
+    add_policy_arguments,
     add_threads_argument,
     format_table,
     goal_configurations,
@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="policy to evaluate (default: default_policy_path())")
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="policy rollout steps (default: the episode length)")
-    add_compile_argument(parser)
+    add_policy_arguments(parser)
     add_threads_argument(parser)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -103,7 +103,7 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             ev = run_solver(solver, q_start, goals, checkpoint=args.checkpoint,
                             steps=args.steps, goal_configs=goal_configs, model64=model64,
-                            compile_policy=args.compile)
+                            compile_policy=args.compile, policy_matmul=args.policy_matmul)
             wall = time.perf_counter() - t0
             name = solver.replace("+", "_")
             extra = {"goal_file": str(goals_path), "limit": args.limit, "wall_time_s": wall}
@@ -123,7 +123,9 @@ def main(argv: list[str] | None = None) -> int:
             "unstable (ZMP margin below "
             "0.01 m) or in self-collision. Every solver iteration counts as a trajectory step. "
             "Times are wall-clock per goal pair: batch = the whole batch's time / N, seq. = "
-            "the mean of per-pair times.", "",
+            "the mean of per-pair times. The policy's MLP layers run in "
+            f"{args.policy_matmul} (`--policy-matmul`), everything else in float32 (policy "
+            "rollout) or float64 (solvers and judging).", "",
             *(f"- **{s}**: {SOLVERS[s]}" for s, _ in rows), "",
             f"Machine: {finished['cpu_count']} CPUs, torch {finished['torch']} with "
             f"{finished['torch_threads']} threads; load average at start "

@@ -176,7 +176,9 @@ class MLPActor(nn.Module):
         if self.dls is not None:
             hint = self.dls(obs)
             x = torch.cat([x, hint], dim=-1)
-        out = self.net(x)
+        # the layers run in their weights' dtype (bfloat16 after Policy.set_matmul_dtype)
+        w = self.net[0].weight.dtype
+        out = self.net(x.to(w)).to(x.dtype)
         if self.residual:
             out = out + hint  # the network learns a correction to the kinematic prior
         return torch.tanh(out)

@@ -58,3 +58,42 @@ def test_checkpoint_path_policy(tmp_path, model64):
     q, g = _pairs(2)
     traj = rollout(str(tmp_path / "p.pt"), q, g, steps=3, model=model64, dtype=torch.float64)
     assert traj.q.shape == (4, 2, 13)
+
+
+def test_bfloat16_matmuls_change_only_the_mlp_layers(tmp_path):
+    """Policy.set_matmul_dtype runs the MLP layers in bfloat16: actions stay within bfloat16
+    rounding of the float32 ones (but are not bitwise equal), inputs and features stay float32,
+    and the setting survives Policy.to."""
+    from kin_train.networks import ActorSpec, build_actor
+    from kin_train.policy import load_policy, save_policy
+
+    spec = ActorSpec(kind="mlp", hidden=(64, 64), reach_features=True, dls_features=True)
+    torch.manual_seed(1)
+    actor = build_actor(spec)
+    torch.nn.init.normal_(actor.net[-1].weight, std=0.1)  # actions well away from zero
+    save_policy(tmp_path / "p.pt", actor, spec, {})
+    policy = load_policy(tmp_path / "p.pt").to("cpu", torch.float32)
+    q, g = _pairs(4)
+    q = q + np.random.default_rng(0).normal(0, 0.05, q.shape)
+    from kin_train.env import EnvConfig, ReachEnv
+
+    env = ReachEnv(EnvConfig(num_envs=4, pool_size=64, auto_reset=False))
+    obs = env.set_state(torch.as_tensor(q), torch.as_tensor(g))
+    a32 = policy(obs)
+    policy.set_matmul_dtype(torch.bfloat16).to("cpu", torch.float32)
+    assert policy.actor.net[0].weight.dtype == torch.bfloat16
+    assert policy.actor.normalizer.mean.dtype == torch.float32
+    a16 = policy(obs)
+    assert a16.dtype == torch.float32
+    assert not torch.equal(a16, a32)
+    torch.testing.assert_close(a16, a32, atol=0.03, rtol=0.0)
+
+
+def test_matmul_dtype_needs_the_mlp_actor(tmp_path):
+    from kin_train.networks import ActorSpec, build_actor
+    from kin_train.policy import load_policy, save_policy
+
+    spec = ActorSpec(kind="paper")
+    save_policy(tmp_path / "p.pt", build_actor(spec), spec, {})
+    with pytest.raises(ValueError, match="MLP actor"):
+        load_policy(tmp_path / "p.pt").set_matmul_dtype(torch.bfloat16)
