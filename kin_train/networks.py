@@ -167,6 +167,8 @@ class MLPActor(nn.Module):
         nn.init.uniform_(last.weight, -1e-3, 1e-3)  # start near zero velocity
         nn.init.zeros_(last.bias)
         self.net = nn.Sequential(*layers, last)
+        # dtype of the layers' matmuls under autocast (None: the actor's own dtype)
+        self.matmul_dtype: torch.dtype | None = None
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         x = self.normalizer(obs)
@@ -176,9 +178,10 @@ class MLPActor(nn.Module):
         if self.dls is not None:
             hint = self.dls(obs)
             x = torch.cat([x, hint], dim=-1)
-        # the layers run in their weights' dtype (bfloat16 after Policy.set_matmul_dtype)
-        w = self.net[0].weight.dtype
-        out = self.net(x.to(w)).to(x.dtype)
+        # matmul_dtype (e.g. bfloat16): the layers under autocast, weights kept as they are
+        with torch.autocast(x.device.type, dtype=self.matmul_dtype or torch.bfloat16,
+                            enabled=self.matmul_dtype is not None):
+            out = self.net(x).to(x.dtype)
         if self.residual:
             out = out + hint  # the network learns a correction to the kinematic prior
         return torch.tanh(out)

@@ -98,27 +98,21 @@ class Policy:
     def __init__(self, actor: torch.nn.Module, spec: ActorSpec, config: dict, path: Path | None):
         self.actor = actor.eval()
         self.spec, self.config, self.path = spec, config, path
-        self.device, self.dtype = torch.device("cpu"), torch.float32  # of inputs and features
-        self.matmul_dtype: torch.dtype | None = None  # of the MLP layers, if it differs
+        self.device, self.dtype = torch.device("cpu"), torch.float32  # of its inputs
 
     def to(self, device: torch.device | str, dtype: torch.dtype = torch.float32) -> Policy:
-        """Move the actor (a matmul dtype set before is kept for its MLP layers)."""
         self.actor.to(device=device, dtype=dtype)
         self.device, self.dtype = torch.device(device), dtype
-        if self.matmul_dtype is not None:
-            self.actor.net.to(dtype=self.matmul_dtype)
         return self
 
-    def set_matmul_dtype(self, dtype: torch.dtype) -> Policy:
-        """Run the MLP actor's layers in `dtype` (torch.bfloat16: several times faster matmuls
-        on CPUs with AMX / AVX-512 BF16); the normaliser, the reach and DLS features and the
-        output stay in the policy's dtype. The weights are rounded for good: load the policy
-        again for full precision."""
+    def set_matmul_dtype(self, dtype: torch.dtype | None) -> Policy:
+        """Run the MLP actor's layers under autocast to `dtype` (torch.bfloat16: several
+        times faster matmuls on CPUs with AMX / AVX-512 BF16); the normaliser, the reach and
+        DLS features and the output stay in the policy's dtype. None: off."""
         if not isinstance(self.actor, MLPActor):
             raise ValueError("a matmul dtype is only supported for the MLP actor, not "
                              f"{type(self.actor).__name__}")
-        self.matmul_dtype = dtype
-        self.actor.net.to(dtype=dtype)
+        self.actor.matmul_dtype = dtype
         return self
 
     @torch.no_grad()

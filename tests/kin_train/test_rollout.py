@@ -62,8 +62,8 @@ def test_checkpoint_path_policy(tmp_path, model64):
 
 def test_bfloat16_matmuls_change_only_the_mlp_layers(tmp_path):
     """Policy.set_matmul_dtype runs the MLP layers in bfloat16: actions stay within bfloat16
-    rounding of the float32 ones (but are not bitwise equal), inputs and features stay float32,
-    and the setting survives Policy.to."""
+    rounding of the float32 ones (but are not bitwise equal), the weights, inputs and features
+    stay float32, and None restores the float32 actions exactly."""
     from kin_train.networks import ActorSpec, build_actor
     from kin_train.policy import load_policy, save_policy
 
@@ -80,13 +80,14 @@ def test_bfloat16_matmuls_change_only_the_mlp_layers(tmp_path):
     env = ReachEnv(EnvConfig(num_envs=4, pool_size=64, auto_reset=False))
     obs = env.set_state(torch.as_tensor(q), torch.as_tensor(g))
     a32 = policy(obs)
-    policy.set_matmul_dtype(torch.bfloat16).to("cpu", torch.float32)
-    assert policy.actor.net[0].weight.dtype == torch.bfloat16
-    assert policy.actor.normalizer.mean.dtype == torch.float32
+    policy.set_matmul_dtype(torch.bfloat16)
     a16 = policy(obs)
+    assert policy.actor.net[0].weight.dtype == torch.float32
     assert a16.dtype == torch.float32
     assert not torch.equal(a16, a32)
     torch.testing.assert_close(a16, a32, atol=0.03, rtol=0.0)
+    policy.set_matmul_dtype(None)
+    torch.testing.assert_close(policy(obs), a32, atol=0.0, rtol=0.0)
 
 
 def test_matmul_dtype_needs_the_mlp_actor(tmp_path):
