@@ -55,10 +55,6 @@ class APGTrainer:
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
                               dls_features=a.dls_features, dls_residual=a.dls_residual)
         self.actor = build_actor(self.spec).to(device)
-        if a.matmul_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"apg.matmul_dtype must be 'float32' or 'bfloat16', got "
-                             f"{a.matmul_dtype!r}")
-        self.actor.matmul_dtype = torch.bfloat16 if a.matmul_dtype == "bfloat16" else None
         # The compiled actor (its DLS features hold a whole FK + Jacobian) shares the eager
         # module's parameters; checkpoints and the shipped policy use the eager module.
         self._act = torch.compile(self.actor, dynamic=False) if a.compile else self.actor

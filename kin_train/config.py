@@ -120,9 +120,6 @@ class APGConfig:
     """Extra dynamic-ZMP margin (m) beyond the hard minimum."""
     w_action: float = 1e-3
     """Weight of the squared action (smoothness)."""
-    matmul_dtype: str = "float32"
-    """'bfloat16': the actor's MLP layers under autocast to bfloat16 (fp32 weights and
-    Adam; several times faster matmuls on CPUs with AMX / AVX-512 BF16), 'float32': off."""
     ema_decay: float = 0.0
     """Keep an exponential moving average of the actor's weights, ema <- d ema + (1 - d)
     actor after every update (0 = off). Validation judges both and keeps the better."""

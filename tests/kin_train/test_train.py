@@ -187,27 +187,6 @@ def test_apg_precision_term_adds_its_formula():
     assert expect > 0
 
 
-def test_apg_bfloat16_matmuls_train_float32_weights():
-    """apg.matmul_dtype bfloat16: the same first loss as float32 to bfloat16 rounding (not
-    bitwise), float32 weights that change, and an unknown dtype is refused."""
-    from kin_train.apg import APGTrainer
-
-    def trainer(dtype):
-        return APGTrainer(make_config("default", {
-            "env": {"num_envs": 16, "pool_size": 256},
-            "apg": {"horizon": 2, "compile": False, "hidden": (32,), "w_dynamic": 0.0,
-                    "matmul_dtype": dtype}}))
-
-    fp32, bf16 = trainer("float32"), trainer("bfloat16")
-    before = [p.clone() for p in bf16.actor.parameters()]
-    l32, l16 = fp32.iterate()[1]["loss"], bf16.iterate()[1]["loss"]
-    assert l16 != l32 and l16 == pytest.approx(l32, rel=1e-2)
-    assert all(p.dtype == torch.float32 for p in bf16.actor.parameters())
-    assert any(not torch.equal(a, b) for a, b in zip(before, bf16.actor.parameters()))
-    with pytest.raises(ValueError, match="matmul_dtype"):
-        trainer("float16")
-
-
 def test_apg_weight_average_follows_its_recursion():
     """ema <- d ema + (1 - d) actor after every update, starting from the initial actor; with
     ema_decay 0 there is none and only the live actor is validated."""
