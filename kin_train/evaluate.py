@@ -44,7 +44,8 @@ from kin_train.rollout import InputError
 #: name -> description (the table's legend).
 SOLVERS: dict[str, str] = {
     "policy": "learned policy, batched kinematic rollout (150 control steps)",
-    "policy+refine": "learned policy, then kin_train.refine on its final configurations",
+    "policy+refine": "learned policy for its first 100 steps, then kin_train.refine on the "
+                     "configurations it reached",
     "dls": "(a) damped least squares on the 6x13 hand Jacobian, clipped to joint limits; "
            "stability and collision ignored",
     "constrained": "(b) constrained IK: batched QP with linearised ZMP-margin and box-depth "
@@ -57,6 +58,10 @@ SOLVERS: dict[str, str] = {
 }
 POLICY_SOLVERS = ("policy", "policy+refine")
 MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+#: Policy steps before refinement in `policy+refine` (without --steps): by then the policy has
+#: done what it can (default set, shipped policy: 92.2 % within 1 mm after refinement from
+#: step 100, 92.1 % from step 150), and the last third of the rollout is a third of its time.
+REFINE_AFTER_STEPS = 100
 NEAR_GOAL_SIGMA = 0.03  # rad
 
 
@@ -183,6 +188,8 @@ def run_solver(
     n = q0.shape[0]
 
     if solver in POLICY_SOLVERS:
+        if steps is None and solver == "policy+refine":
+            steps = REFINE_AFTER_STEPS
         q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, compile_policy,
                                                 policy_matmul)
         iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
@@ -352,7 +359,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--solver", default="policy", choices=list(SOLVERS),
                         help="which solver to evaluate (default: policy)")
     parser.add_argument("--steps", type=positive_int, default=None,
-                        help="policy rollout steps (default: the episode length, 150)")
+                        help="policy rollout steps (default: the episode length, 150; "
+                        "policy+refine: 100 steps, then refinement)")
     parser.add_argument("--limit", type=positive_int, default=None,
                         help="evaluate only the first N pairs")
     parser.add_argument("--sigma", type=float, default=NEAR_GOAL_SIGMA,

@@ -69,7 +69,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", type=Path, default=None,
                         help="policy to evaluate (default: default_policy_path())")
     parser.add_argument("--steps", type=positive_int, default=None,
-                        help="policy rollout steps (default: the episode length)")
+                        help="policy rollout steps (default: the episode length, 150; "
+                        "policy+refine: 100 steps, then refinement)")
     add_policy_arguments(parser)
     add_threads_argument(parser)
     args = parser.parse_args(argv)
