@@ -21,8 +21,10 @@ from pathlib import Path
 import torch
 
 # Each APG row adds one mechanism to the row above; the first three have neither the momentum
-# hinge, the desynchronised starts nor the weight average of the default preset.
-_OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false"]
+# hinge, the desynchronised starts, the weight average nor the precision term of the default
+# preset.
+_OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false",
+        "--apg.w_log_reach", "0"]
 
 VARIANTS: dict[str, list[str]] = {
     "paper (DDPG, paper networks)": ["--preset", "paper", "--max_episodes", "0"],
@@ -32,9 +34,12 @@ VARIANTS: dict[str, list[str]] = {
     "apg + reach features": ["--preset", "default", "--apg.dls_features", "false", *_OLD],
     "apg + reach + DLS features": ["--preset", "default", *_OLD],
     "apg + reach + DLS + momentum-ZMP hinge": ["--preset", "default", "--apg.ema_decay", "0",
-                                               "--env.desync_start", "false"],
-    "+ desynchronised episode starts": ["--preset", "default", "--apg.ema_decay", "0"],
-    "+ averaged weights (default)": ["--preset", "default"],
+                                               "--env.desync_start", "false",
+                                               "--apg.w_log_reach", "0"],
+    "+ desynchronised episode starts": ["--preset", "default", "--apg.ema_decay", "0",
+                                        "--apg.w_log_reach", "0"],
+    "+ averaged weights": ["--preset", "default", "--apg.w_log_reach", "0"],
+    "+ precision term (default)": ["--preset", "default"],
 }
 
 
@@ -47,8 +52,15 @@ def evaluate(policy_path: Path, goals: dict) -> dict:
 
 
 def transfer(policy_path: Path, out: Path, pairs: int) -> dict:
-    """Dynamic success and falls over the first `pairs` pairs of the transfer goal file."""
+    """Dynamic success and falls over the first `pairs` pairs of the transfer goal file (kept
+    from an earlier call when it ran on the same policy file and pairs)."""
     goals = Path("runs/transfer_goals.npz")
+    done = out.with_suffix(".json")
+    if done.is_file() and done.stat().st_mtime > policy_path.stat().st_mtime:
+        res = json.loads(done.read_text())
+        if res["pairs"] == pairs:
+            return {"dynamic_success": res["dynamic_success_rate"], "falls": res["falls"],
+                    "kinematic_success_transfer": res["kinematic_success_rate"]}
     cmd = [sys.executable, "-m", "dyn_test.transfer", "--goals", str(goals), "--generate-goals",
            "--out", str(out), "--checkpoint", str(policy_path), "--episodes", str(pairs),
            "--quiet", "--snapshots", "0"]
@@ -70,9 +82,9 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     args.out.mkdir(parents=True, exist_ok=True)
-    names = [n for n in VARIANTS if args.only is None or n in args.only]
     dirs = {n: args.out / f"v{i}" for i, n in enumerate(VARIANTS)}
-    pending = [n for n in names if not (dirs[n] / "policy.pt").exists()]
+    selected = [n for n in VARIANTS if args.only is None or n in args.only]
+    pending = [n for n in selected if not (dirs[n] / "policy.pt").exists()]
     while pending:
         batch, pending = pending[:args.parallel], pending[args.parallel:]
         procs = []
@@ -88,7 +100,8 @@ def main() -> None:
 
     goals = generate_goal_set(args.pairs, 77)
     rows = {}
-    for n in names:
+    # the table: every variant trained so far in OUT (--only limits what is trained)
+    for n in [n for n in VARIANTS if (dirs[n] / "policy.pt").exists()]:
         summary = json.loads((dirs[n] / "summary.json").read_text())
         rows[n] = {**evaluate(dirs[n] / "policy.pt", goals), "updates": summary["updates"],
                    "env_steps": summary["env_steps"], "wall_clock_s": summary["wall_clock_s"]}

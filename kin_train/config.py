@@ -3,7 +3,8 @@
 Presets:
 - `default`: the analytic policy gradient trainer (`apg`) through short differentiable
   rollouts of the batched kinematic model, with the momentum-ZMP hinge (so that the policy
-  also keeps its balance under full dynamics), the setting `make train` runs.
+  also keeps its balance under full dynamics), a precision term, desynchronised episodes and a
+  weight average: the setting `make train` runs.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
   actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
 - `paper`: DDPG exactly as the paper describes it (§3.2, Algorithm 1).
@@ -169,7 +170,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "env": {"num_envs": 1024, "desync_start": True},
         "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
                 "collision_buffer": 0.01, "stability_buffer": 0.01,
-                "w_dynamic": 100.0, "dynamic_buffer": 0.01, "ema_decay": 0.99},
+                "w_dynamic": 100.0, "dynamic_buffer": 0.01, "ema_decay": 0.99,
+                "w_log_reach": 0.01},
     },
     "td3": {
         "algo": "ddpg",

@@ -59,8 +59,9 @@ SOLVERS: dict[str, str] = {
 POLICY_SOLVERS = ("policy", "policy+refine")
 MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 #: Policy steps before refinement in `policy+refine` (without --steps): by then the policy has
-#: done what it can (default set, shipped policy: 92.2 % within 1 mm after refinement from
-#: step 100, 92.1 % from step 150), and the last third of the rollout is a third of its time.
+#: done what it can (default set, the policy of runs/ema-desync: 92.2 % within 1 mm after
+#: refinement from step 100, 92.1 % from step 150), and the last third of the rollout is a
+#: third of its time.
 REFINE_AFTER_STEPS = 100
 NEAR_GOAL_SIGMA = 0.03  # rad
 
@@ -328,9 +329,10 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the policy rollout eagerly (default: torch.compile the model "
                              "and actor after a warm-up; compile time is reported apart)")
     parser.add_argument("--policy-matmul", choices=sorted(MATMUL_DTYPES), default="bfloat16",
-                        help="dtype of the policy's MLP layers (default bfloat16: 4-5x faster "
-                             "matmuls on CPUs with AMX / AVX-512 BF16, the same success on the "
-                             "default set; everything else stays float32)")
+                        help="dtype of the policy's MLP layers (default bfloat16: a 1.4x faster "
+                             "rollout on CPUs with AMX / AVX-512 BF16 and the same success on "
+                             "the default set, benchmarks/bench_policy.py; the rest stays "
+                             "float32)")
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
