@@ -7,6 +7,9 @@ training CLI with the same seed and thread count, two at a time (one thread each
 policy is rolled out on the same held-out goal file (seed 77) and judged with the evaluation
 metrics: success at 1 cm and 2 cm (both hands, no unstable or colliding step), median final
 error and the fraction of trajectories with any violation. Writes OUT/ablation.md and .json.
+
+The table holds every variant trained in OUT so far (`--only` limits what is trained now);
+folders are numbered by a variant's position in VARIANTS, so new variants go at the end.
 """
 
 from __future__ import annotations
@@ -58,7 +61,7 @@ def transfer(policy_path: Path, out: Path, pairs: int) -> dict:
     done = out.with_suffix(".json")
     if done.is_file() and done.stat().st_mtime > policy_path.stat().st_mtime:
         res = json.loads(done.read_text())
-        if res["pairs"] == pairs:
+        if res["pairs"] == pairs and Path(res["goal_file"]) == goals:
             return {"dynamic_success": res["dynamic_success_rate"], "falls": res["falls"],
                     "kinematic_success_transfer": res["kinematic_success_rate"]}
     cmd = [sys.executable, "-m", "dyn_test.transfer", "--goals", str(goals), "--generate-goals",
@@ -109,8 +112,9 @@ def main() -> None:
             rows[n].update(transfer(dirs[n] / "policy.pt", dirs[n] / "transfer",
                                     args.transfer_pairs))
         print(n, rows[n], flush=True)
-    lines = [f"Training budget {args.budget:.0f} s each (one thread, {args.parallel} run(s) at "
-             f"a time), {args.pairs} held-out pairs (seed 77), 150-step rollouts. Dynamic: "
+    lines = [f"Training budget {args.budget:.0f} s each (one thread; this call trained "
+             f"{args.parallel} run(s) at a time), {args.pairs} held-out pairs (seed 77), "
+             "150-step rollouts. Dynamic: "
              f"the first {args.transfer_pairs} pairs of the transfer goal file through "
              "dyn_test.transfer (MuJoCo, full dynamics).", "",
              "| variant | success 1 cm | success 2 cm | median error (mm) | any violation | "

@@ -63,6 +63,7 @@ class APGTrainer:
         self.opt = torch.optim.Adam(self.actor.parameters(), lr=a.lr)
         # Polyak average of the weights: the live actor's validation success swings by tens
         # of points within 50-100 updates; the average over ~1/(1-d) updates damps that.
+        # Parameters only: the MLP actor's buffers (the normaliser) are fixed before the copy.
         self.ema = copy.deepcopy(self.actor).requires_grad_(False) if a.ema_decay > 0 else None
         self.updates = 0
         self.env_steps = 0

@@ -123,7 +123,8 @@ class APGConfig:
     """Weight of the squared action (smoothness)."""
     ema_decay: float = 0.0
     """Keep an exponential moving average of the actor's weights, ema <- d ema + (1 - d)
-    actor after every update (0 = off). Validation judges both and keeps the better."""
+    actor after every update (0 = off). Validation (validate_every) judges both and keeps the
+    better; without validation policy.pt is the live actor."""
     compile: bool = True
     """torch.compile the kinematic model (faster on CPU after a one-off compile)."""
 

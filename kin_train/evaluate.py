@@ -32,6 +32,7 @@ from kin_train.env import EnvConfig
 from kin_train.goals import GOAL_SEED_OFFSET, load_goal_file
 from kin_train.metrics import compute_metrics, evaluate_path, per_pair_arrays
 from kin_train.model import KinematicModel
+from kin_train.networks import MLPActor
 from kin_train.policy import (
     CheckpointError,
     atomic_write_bytes,
@@ -135,15 +136,18 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
 
 
 def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
-                    matmul: str = "float32"):
+                    matmul: str = "bfloat16"):
     """Roll the policy out on all pairs at once. With `compile`, the kinematic model and the
     actor run under torch.compile; a 2-step warm-up on the same batch pays the one-off
     compilation first, reported separately as `compile_time_s` (not in the per-pair time).
-    `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype)."""
+    `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype; other
+    actors, e.g. the paper's, always run in float32, and the info says so)."""
     from kin_train.rollout import rollout
 
     path = Path(checkpoint) if checkpoint is not None else default_policy_path()
     policy = load_policy(path)
+    if not isinstance(policy.actor, MLPActor):
+        matmul = "float32"
     if matmul != "float32":
         policy.set_matmul_dtype(MATMUL_DTYPES[matmul])
     model32 = KinematicModel(dtype=torch.float32, compile=compile)
@@ -173,7 +177,7 @@ def run_solver(
     seed: int = 0,
     model64: KinematicModel | None = None,
     compile_policy: bool = False,
-    policy_matmul: str = "float32",
+    policy_matmul: str = "bfloat16",
 ) -> Evaluation:
     """Run `solver` (a key of SOLVERS) on all pairs and judge it.
 
@@ -329,10 +333,10 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run the policy rollout eagerly (default: torch.compile the model "
                              "and actor after a warm-up; compile time is reported apart)")
     parser.add_argument("--policy-matmul", choices=sorted(MATMUL_DTYPES), default="bfloat16",
-                        help="dtype of the policy's MLP layers (default bfloat16: a 1.4x faster "
-                             "rollout on CPUs with AMX / AVX-512 BF16 and the same success on "
-                             "the default set, benchmarks/bench_policy.py; the rest stays "
-                             "float32)")
+                        help="dtype of the MLP actor's layers (default bfloat16: a 1.3-1.4x "
+                             "faster rollout on CPUs with AMX / AVX-512 BF16 and the same "
+                             "success on the default set, benchmarks/bench_policy.py; the rest "
+                             "stays float32, and so does the paper's actor)")
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:

@@ -98,7 +98,10 @@ class Policy:
     def __init__(self, actor: torch.nn.Module, spec: ActorSpec, config: dict, path: Path | None):
         self.actor = actor.eval()
         self.spec, self.config, self.path = spec, config, path
-        self.device, self.dtype = torch.device("cpu"), torch.float32  # of its inputs
+        first = next(iter([*actor.parameters(), *actor.buffers()]), None)
+        # the device and dtype the actor's inputs are cast to (Policy.to changes both)
+        self.device = first.device if first is not None else torch.device("cpu")
+        self.dtype = first.dtype if first is not None else torch.float32
 
     def to(self, device: torch.device | str, dtype: torch.dtype = torch.float32) -> Policy:
         self.actor.to(device=device, dtype=dtype)

@@ -117,17 +117,20 @@ def build_parser() -> argparse.ArgumentParser:
 # --- logging --------------------------------------------------------------------------------
 class CsvLog:
     """Append-only CSV that survives crashes (flushed per write); on resume it is cut back to
-    the rows the checkpoint knows about."""
+    the rows the checkpoint knows about, re-laid out by column name under `header` (a log
+    written by older code may lack a column: `fill` gives its value, e.g. weights = live)."""
 
-    def __init__(self, path: Path, header: list[str], keep_rows: int | None = None):
+    def __init__(self, path: Path, header: list[str], keep_rows: int | None = None,
+                 fill: dict[str, str] | None = None):
         self.path, self.header = path, header
         if keep_rows is not None and path.exists():
             with open(path, newline="") as f:
-                rows = list(csv.reader(f))[1:keep_rows + 1]
+                rows = list(csv.DictReader(f))[:keep_rows]
             with open(path, "w", newline="") as f:
-                w = csv.writer(f)
-                w.writerow(header)
-                w.writerows(rows)
+                w = csv.DictWriter(f, fieldnames=header, extrasaction="ignore")
+                w.writeheader()
+                w.writerows([{**(fill or {}), **{k: v for k, v in r.items() if v is not None}}
+                             for r in rows])
         elif not path.exists() or keep_rows is None:
             with open(path, "w", newline="") as f:
                 csv.writer(f).writerow(header)
@@ -186,7 +189,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
         validation_log = CsvLog(run_dir / "validation.csv",
                                 ["updates", "weights", "success_1cm", "success_2cm",
                                  "median_error_mm", "any_violation", "wall_s"],
-                                keep_rows=validation_rows if resume else None)
+                                keep_rows=validation_rows if resume else None,
+                                fill={"weights": "live"})  # logs from before the average
     best_path = run_dir / "policy_best.pt"
 
     validated_at = -1

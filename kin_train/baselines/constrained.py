@@ -134,6 +134,43 @@ class ConstrainedIK:
         return dq * (cfg.trust_region / biggest.clamp_min(cfg.trust_region))
 
     @torch.no_grad()
+    def line_search(self, q: torch.Tensor, dq: torch.Tensor, goals: torch.Tensor,
+                    hands: torch.Tensor, margin: torch.Tensor, depth: torch.Tensor):
+        """Backtracking along `dq (R, 13)` from valid `q (R, 13)` with goals and current hands
+        `(R, 6)`, margins `(R,)` and pair depths `(R, P)`: per row the first fraction of
+        `line_search` whose configuration is valid and closer to the goals. The first fraction
+        is tried for every row, the remaining ones stacked into one model call for the rows it
+        rejected (the result is that of a sequential search; two calls instead of one per
+        fraction). Returns `accepted (R,)` and the new q, hands, margin and depth (unchanged
+        where not accepted)."""
+        m = self.model
+        q, hands, margin, depth = q.clone(), hands.clone(), margin.clone(), depth.clone()
+        e = goals - hands
+        sq_err = (e * e).sum(-1)
+        accepted = torch.zeros(q.shape[0], dtype=torch.bool, device=q.device)
+        fracs = list(self.cfg.line_search)
+        for group in (fracs[:1], fracs[1:]):
+            todo = (~accepted).nonzero().squeeze(-1)
+            if todo.numel() == 0 or not group:
+                break
+            f = torch.tensor(group, dtype=q.dtype, device=q.device)  # (F,)
+            qc = clip_to_limits(q[todo][None] + f[:, None, None] * dq[todo][None],
+                                m.lower, m.upper).reshape(-1, q.shape[1])  # (F * T, 13)
+            sc = m(qc)
+            hc = sc.hands.reshape(len(group), -1, 6)
+            ec = goals[todo][None] - hc
+            ok = (self.valid(sc.margin, sc.pair_depth).reshape(len(group), -1)
+                  & ((ec * ec).sum(-1) < sq_err[todo][None]))  # (F, T)
+            hit = ok.any(0)
+            first = ok.to(torch.uint8).argmax(0)  # the first passing fraction of each row
+            sel = (first * todo.shape[0] + torch.arange(todo.shape[0], device=q.device))[hit]
+            rows = todo[hit]
+            q[rows], hands[rows] = qc[sel], hc.reshape(-1, 6)[sel]
+            margin[rows], depth[rows] = sc.margin[sel], sc.pair_depth[sel]
+            accepted[rows] = True
+        return accepted, q, hands, margin, depth
+
+    @torch.no_grad()
     def solve(self, q_start: torch.Tensor, goals: torch.Tensor, record_path: bool = True,
               max_iters: int | None = None) -> SolveResult:
         """Solve N pairs from `q_start (N, 13)` to `goals (N, 2, 3)`.
@@ -163,33 +200,11 @@ class ConstrainedIK:
                 break
             qa, ea = q[idx], goals[idx] - hands[idx]
             dq = self.step_direction(qa, ea, margin[idx], depth[idx], mu[idx])
-            sq_err = (ea * ea).sum(-1)
-            accepted = torch.zeros(idx.shape[0], dtype=torch.bool, device=m.device)
-            # Backtracking: the first fraction for every row, then the remaining ones stacked
-            # into one model call for the rows it rejected (the first fraction that passes
-            # wins, as in a sequential search; two calls instead of one per fraction).
-            fracs = list(cfg.line_search)
-            for group in (fracs[:1], fracs[1:]):
-                todo = (~accepted).nonzero().squeeze(-1)
-                if todo.numel() == 0 or not group:
-                    break
-                f = torch.tensor(group, dtype=m.dtype, device=m.device)  # (F,)
-                qc = clip_to_limits(qa[todo][None] + f[:, None, None] * dq[todo][None],
-                                    m.lower, m.upper)  # (F, T, 13)
-                sc = m(qc.reshape(-1, qc.shape[-1]))
-                hc = sc.hands.reshape(len(group), -1, 6)
-                ec = goals[idx[todo]][None] - hc
-                ok = (self.valid(sc.margin, sc.pair_depth).reshape(len(group), -1)
-                      & ((ec * ec).sum(-1) < sq_err[todo][None]))  # (F, T)
-                hit = ok.any(0)
-                first = ok.to(torch.uint8).argmax(0)  # index of the first passing fraction
-                t_rows = torch.arange(todo.shape[0], device=m.device)
-                sel = (first * todo.shape[0] + t_rows)[hit]  # rows of the stacked batch
-                rows = idx[todo[hit]]
-                q[rows] = qc.reshape(-1, qc.shape[-1])[sel]
-                hands[rows] = hc.reshape(-1, 6)[sel]
-                margin[rows], depth[rows] = sc.margin[sel], sc.pair_depth[sel]
-                accepted[todo[hit]] = True
+            accepted, q_new, h_new, m_new, d_new = self.line_search(
+                qa, dq, goals[idx], hands[idx], margin[idx], depth[idx])
+            rows = idx[accepted]
+            q[rows], hands[rows] = q_new[accepted], h_new[accepted]
+            margin[rows], depth[rows] = m_new[accepted], d_new[accepted]
             n_acc = int(accepted.sum())
             accepted_total += n_acc
             rejected_total += idx.numel() - n_acc

@@ -162,3 +162,33 @@ def test_mink_solves_an_easy_pair(model64):
     r = MinkIK(model64).solve(q_start, goals)
     assert not r.batched and r.time_per_pair_s.shape == (1,)
     assert (model64(r.q_final).hands - goals).norm(dim=-1).max() < 1e-3
+
+
+def test_stacked_line_search_equals_a_sequential_one(model64):
+    """ConstrainedIK.line_search picks, per row, the first fraction that is valid and closer to
+    the goals, as trying the fractions one by one does. Goals at q + c dq make different
+    fractions the first to pass (c = 0.05: only 1/8; c < 0: none)."""
+    ik = ConstrainedIK(model64)
+    g = torch.Generator().manual_seed(5)
+    q, _, _ = sample_valid(model64, 60, g, ik.min_margin + 1e-3)
+    dq = (torch.rand(q.shape, generator=g, dtype=q.dtype) - 0.5) * 0.6
+    c = torch.tensor([0.8, 0.3, 0.1, 0.05, -0.1], dtype=q.dtype).repeat(12)[:, None]
+    s = model64(q)
+    goals = model64(q + c * dq).hands.reshape(-1, 6)
+    hands = s.hands.reshape(-1, 6)
+    acc, q_new, h_new, m_new, d_new = ik.line_search(q, dq, goals, hands, s.margin, s.pair_depth)
+    # sequential reference
+    ref_acc = torch.zeros(len(q), dtype=torch.bool)
+    ref_q, ref_frac = q.clone(), torch.zeros(len(q), dtype=q.dtype)
+    for frac in ik.cfg.line_search:
+        qc = torch.minimum(torch.maximum(q + frac * dq, model64.lower), model64.upper)
+        sc = model64(qc)
+        closer = ((goals - sc.hands.reshape(-1, 6)) ** 2).sum(-1) < ((goals - hands) ** 2).sum(-1)
+        ok = ik.valid(sc.margin, sc.pair_depth) & closer & ~ref_acc
+        ref_q[ok], ref_frac[ok], ref_acc = qc[ok], frac, ref_acc | ok
+    assert torch.equal(acc, ref_acc)
+    torch.testing.assert_close(q_new, ref_q, rtol=0, atol=0)
+    torch.testing.assert_close(h_new[acc], model64(q_new[acc]).hands.reshape(-1, 6))
+    torch.testing.assert_close(m_new[~acc], s.margin[~acc], rtol=0, atol=0)
+    # the cases the stacking must get right: later fractions first, and rows with none
+    assert {0.5, 0.125}.issubset(set(ref_frac[ref_acc].tolist())) and (~ref_acc).any()

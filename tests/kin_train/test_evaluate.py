@@ -130,6 +130,20 @@ def test_policy_cli_writes_results_that_round_trip(tmp_path, goal_file, tiny_pol
         np.testing.assert_array_equal(arrays2[k], v)
 
 
+def test_paper_actor_policies_evaluate_in_float32(tmp_path, goal_file):
+    """The default bfloat16 matmuls apply to the MLP actor only: a paper-actor policy (the
+    `paper` preset's) still evaluates, in float32, and the info says so."""
+    path = tmp_path / "paper.pt"
+    spec = ActorSpec(kind="paper", hidden=(32, 16))
+    save_policy(path, build_actor(spec), spec, {})
+    out = tmp_path / "res" / "paper"
+    rc = evaluate.main(["--goals", str(goal_file), "--out", str(out), "--checkpoint", str(path),
+                        "--steps", "2", "--limit", "3", "--no-compile"])
+    assert rc == 0
+    summary, _ = evaluate.load_evaluation(out)
+    assert summary["info"]["policy_matmul"] == "float32"
+
+
 def test_solver_cli_and_refine_near_goal(tmp_path, goal_file):
     rc = evaluate.main(["--goals", str(goal_file), "--out", str(tmp_path / "c"), "--solver",
                         "refine-near-goal"])

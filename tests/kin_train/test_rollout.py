@@ -81,7 +81,11 @@ def test_bfloat16_matmuls_change_only_the_mlp_layers(tmp_path):
     obs = env.set_state(torch.as_tensor(q), torch.as_tensor(g))
     a32 = policy(obs)
     policy.set_matmul_dtype(torch.bfloat16)
+    seen = {}
+    policy.actor.dls.register_forward_hook(lambda m, i, o: seen.__setitem__("dls", o.dtype))
+    policy.actor.net[0].register_forward_hook(lambda m, i, o: seen.__setitem__("layer", o.dtype))
     a16 = policy(obs)
+    assert seen == {"dls": torch.float32, "layer": torch.bfloat16}  # autocast on the MLP only
     assert policy.actor.net[0].weight.dtype == torch.float32
     assert a16.dtype == torch.float32
     assert not torch.equal(a16, a32)

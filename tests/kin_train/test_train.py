@@ -334,6 +334,24 @@ def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
     assert any(not torch.equal(v, last["actor_state"][k]) for k, v in best["actor_state"].items())
 
 
+def test_csv_log_resume_relays_old_rows_by_name(tmp_path):
+    """On resume a log written without a column (validation.csv before the weight average) is
+    cut to the checkpoint's rows and re-laid out by column name, the new column filled."""
+    import csv
+
+    from kin_train.train import CsvLog
+
+    path = tmp_path / "validation.csv"
+    path.write_text("updates,success_1cm,wall_s\n50,0.25,9.5\n100,0.5,19.0\n150,0.1,28.0\n")
+    log = CsvLog(path, ["updates", "weights", "success_1cm", "wall_s"], keep_rows=2,
+                 fill={"weights": "live"})
+    log.write([{"updates": 150, "weights": "ema", "success_1cm": 0.75, "wall_s": 30.0}])
+    log.close()
+    rows = list(csv.DictReader(open(path)))
+    assert [(r["updates"], r["weights"], r["success_1cm"]) for r in rows] == [
+        ("50", "live", "0.25"), ("100", "live", "0.5"), ("150", "ema", "0.75")]
+
+
 def test_validator_on_a_standing_still_policy():
     """A policy that never moves: valid starts stay valid (no violation), no goal is reached,
     and the median error is the start-to-goal distance of the worse hand."""
