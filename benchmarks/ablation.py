@@ -59,16 +59,17 @@ def transfer(policy_path: Path, out: Path, pairs: int) -> dict:
     from an earlier call when it ran on the same policy file and pairs)."""
     goals = Path("runs/transfer_goals.npz")
     done = out.with_suffix(".json")
+    res = None
     if done.is_file() and done.stat().st_mtime > policy_path.stat().st_mtime:
         res = json.loads(done.read_text())
-        if res["pairs"] == pairs and Path(res["goal_file"]) == goals:
-            return {"dynamic_success": res["dynamic_success_rate"], "falls": res["falls"],
-                    "kinematic_success_transfer": res["kinematic_success_rate"]}
-    cmd = [sys.executable, "-m", "dyn_test.transfer", "--goals", str(goals), "--generate-goals",
-           "--out", str(out), "--checkpoint", str(policy_path), "--episodes", str(pairs),
-           "--quiet", "--snapshots", "0"]
-    subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
-    res = json.loads(out.with_suffix(".json").read_text())
+        if res["pairs"] != pairs or Path(res["goal_file"]) != goals:
+            res = None
+    if res is None:
+        cmd = [sys.executable, "-m", "dyn_test.transfer", "--goals", str(goals),
+               "--generate-goals", "--out", str(out), "--checkpoint", str(policy_path),
+               "--episodes", str(pairs), "--quiet", "--snapshots", "0"]
+        subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL)
+        res = json.loads(done.read_text())
     return {"dynamic_success": res["dynamic_success_rate"], "falls": res["falls"],
             "kinematic_success_transfer": res["kinematic_success_rate"]}
 

@@ -104,10 +104,12 @@ def plot_validation(run_dir: Path) -> Path:
         rows = list(csv.DictReader(f))
     if not rows:
         raise ValueError(f"{run_dir / 'validation.csv'} has no rows")
+    for r in rows:  # logs from before the weight average have no weights column
+        r["weights"] = r.get("weights") or "live"
     fig, ax = plt.subplots(figsize=(7, 4))
-    weights = list(dict.fromkeys(r.get("weights") or "live" for r in rows))  # logs before EMA
+    weights = list(dict.fromkeys(r["weights"] for r in rows))
     for wi, w in enumerate(weights):
-        sel = [r for r in rows if (r.get("weights") or "live") == w]
+        sel = [r for r in rows if r["weights"] == w]
         upd = np.array([int(r["updates"]) for r in sel])
         for ki, (key, label) in enumerate((("success_1cm", "within 1 cm"),
                                            ("success_2cm", "within 2 cm"))):
@@ -117,7 +119,7 @@ def plot_validation(run_dir: Path) -> Path:
     b = max(rows, key=lambda r: float(r["success_1cm"]))
     ax.scatter([int(b["updates"])], [100 * float(b["success_1cm"])], s=80, facecolors="none",
                edgecolors="k", zorder=3,
-               label=f"kept policy ({b.get('weights') or 'live'}, update {b['updates']})")
+               label=f"kept policy ({b['weights']}, update {b['updates']})")
     ax.set_xlabel("update")
     ax.set_ylabel("validation success (%)")
     ax.set_ylim(0, 100)

@@ -9,6 +9,7 @@ This module is what `dyn_test` and evaluation import; it has no training code.
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import os
 import tempfile
@@ -98,7 +99,7 @@ class Policy:
     def __init__(self, actor: torch.nn.Module, spec: ActorSpec, config: dict, path: Path | None):
         self.actor = actor.eval()
         self.spec, self.config, self.path = spec, config, path
-        first = next(iter([*actor.parameters(), *actor.buffers()]), None)
+        first = next(itertools.chain(actor.parameters(), actor.buffers()), None)
         # the device and dtype the actor's inputs are cast to (Policy.to changes both)
         self.device = first.device if first is not None else torch.device("cpu")
         self.dtype = first.dtype if first is not None else torch.float32

@@ -270,11 +270,12 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
     if validator is not None:
         validate()
     save()
-    atomic_torch_save(trainer.policy(), run_dir / "policy_last.pt")
+    last = trainer.policy()
+    atomic_torch_save(last, run_dir / "policy_last.pt")
     if validator is not None and best_path.exists():
         os.replace(best_path, run_dir / "policy.pt")
     else:
-        atomic_torch_save(trainer.policy(), run_dir / "policy.pt")
+        atomic_torch_save(last, run_dir / "policy.pt")
     episodes.close()
     if updates_log:
         updates_log.close()
