@@ -185,6 +185,25 @@ class ReachEnv:
         self.q, self.goals, self.obs = self.q.detach(), self.goals.detach(), self.obs.detach()
         self.episode_return = self.episode_return.detach()
 
+    def replace_rows(self, rows: torch.Tensor, q: torch.Tensor, state: KinematicState,
+                     reward: torch.Tensor) -> torch.Tensor:
+        """Overwrite the configurations of `rows (R,)` after a step with `q (R, 13)` and their
+        model `state` (e.g. a safety shield's shortened steps): q, state, observation and the
+        episode return follow. `reward (N,)` is the step's reward; returns it with the rows'
+        rewards recomputed at their new configurations."""
+        cfg = self.cfg
+        goals = self.goals[rows]
+        dist = (state.hands - goals).norm(dim=-1)
+        unstable = state.margin < cfg.min_margin
+        new_reward = sum(reward_terms(dist, state.collided | unstable, cfg).values())
+        self.q = self.q.index_copy(0, rows, q)
+        self.state = KinematicState(*(getattr(self.state, name).index_copy(0, rows, getattr(state, name))
+                                      for name in KinematicState.__dataclass_fields__))
+        obs = build_observation(q, state.hands, goals, state.collided, unstable, state.spine_top)
+        self.obs = self.obs.index_copy(0, rows, obs)
+        self.episode_return = self.episode_return.index_add(0, rows, new_reward - reward[rows])
+        return reward.index_copy(0, rows, new_reward)
+
     # --- stepping -------------------------------------------------------------------------
     def integrate(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """q + v * dt with v = clip(action, -1, 1) * velocity limit, clipped to joint limits."""

@@ -44,8 +44,10 @@ from kin_train.rollout import InputError
 
 #: name -> description (the table's legend).
 SOLVERS: dict[str, str] = {
-    "policy": "learned policy, batched kinematic rollout (150 control steps)",
-    "policy+refine": "learned policy for its first 100 steps, then kin_train.refine on the "
+    "policy": "learned policy, batched kinematic rollout (150 control steps), as trained",
+    "policy+shield": "the same rollout through kin_train.shield: a step that would leave the "
+                     "valid set is shortened (1/2, 1/4, 1/8 or 0 of it)",
+    "policy+refine": "shielded policy for its first 100 steps, then kin_train.refine on the "
                      "configurations it reached",
     "dls": "(a) damped least squares on the 6x13 hand Jacobian, clipped to joint limits; "
            "stability and collision ignored",
@@ -57,7 +59,7 @@ SOLVERS: dict[str, str] = {
                         "(valid draws): a stand-in for a policy's final states",
     "refine-start": "kin_train.refine alone from q_start (its short iteration budget)",
 }
-POLICY_SOLVERS = ("policy", "policy+refine")
+POLICY_SOLVERS = ("policy", "policy+shield", "policy+refine")
 MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 #: Policy steps before refinement in `policy+refine` (without --steps): by then the policy has
 #: done what it can (default set, the policy of runs/ema-desync: 92.2 % within 1 mm after
@@ -136,12 +138,13 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
 
 
 def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
-                    matmul: str = "bfloat16"):
+                    matmul: str = "bfloat16", shield: bool = False):
     """Roll the policy out on all pairs at once. With `compile`, the kinematic model and the
     actor run under torch.compile; a 2-step warm-up on the same batch pays the one-off
     compilation first, reported separately as `compile_time_s` (not in the per-pair time).
     `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype; other
-    actors, e.g. the paper's, always run in float32, and the info says so)."""
+    actors, e.g. the paper's, always run in float32, and the info says so). `shield`: through
+    kin_train.shield (the info counts the steps it shortened)."""
     from kin_train.rollout import rollout
 
     path = Path(checkpoint) if checkpoint is not None else default_policy_path()
@@ -155,15 +158,19 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
     if compile:
         policy.actor = torch.compile(policy.actor, dynamic=False)
         t0 = time.perf_counter()
-        rollout(policy, q_start, goals, steps=2, model=model32)
+        rollout(policy, q_start, goals, steps=2, model=model32, shield=shield)
         compile_time = time.perf_counter() - t0
     t0 = time.perf_counter()
-    traj = rollout(policy, q_start, goals, steps=steps, model=model32)
+    traj = rollout(policy, q_start, goals, steps=steps, model=model32, shield=shield)
     elapsed = time.perf_counter() - t0
     q_path = traj.q.detach().cpu().double()
-    return q_path, elapsed, {"checkpoint": str(path), "steps": int(q_path.shape[0] - 1),
-                             "compiled": compile, "compile_time_s": round(compile_time, 2),
-                             "policy_matmul": matmul}
+    info = {"checkpoint": str(path), "steps": int(q_path.shape[0] - 1), "compiled": compile,
+            "compile_time_s": round(compile_time, 2), "policy_matmul": matmul,
+            "shield": shield}
+    if shield:
+        info |= {"shielded_steps": int(traj.shielded.sum()),
+                 "shielded_pairs": int(traj.shielded.any(0).sum())}
+    return q_path, elapsed, info
 
 
 def run_solver(
@@ -196,7 +203,7 @@ def run_solver(
         if steps is None and solver == "policy+refine":
             steps = REFINE_AFTER_STEPS
         q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, compile_policy,
-                                                policy_matmul)
+                                                policy_matmul, shield=solver != "policy")
         iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
         if solver == "policy+refine":
             _, rinfo = refine(q_path[-1], g, model64, record_path=True)

@@ -21,6 +21,7 @@ import robot
 from kin_train.env import EnvConfig, ReachEnv
 from kin_train.model import KinematicModel
 from kin_train.policy import Policy, load_policy
+from kin_train.shield import SafetyShield, ShieldConfig
 
 PolicyLike = Callable[[torch.Tensor], torch.Tensor] | str | Path
 
@@ -37,6 +38,8 @@ class Trajectory:
     unstable: torch.Tensor  # (T+1, N) bool: margin below the configured minimum
     reward: torch.Tensor  # (T, N)
     dist: torch.Tensor  # (T+1, N, 2) per-hand distance to its goal, m
+    shielded: torch.Tensor  # (T, N) bool: the safety shield shortened that step (all False
+    #                          without a shield)
 
     @property
     def violation(self) -> torch.Tensor:
@@ -96,10 +99,13 @@ def rollout(
     model: KinematicModel | None = None,
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
+    shield: bool = False,
 ) -> Trajectory:
     """Roll N start configurations `q_start (N, 13)` towards `goals (N, 2, 3)` for `steps`
     (default: the episode length, 150) with `policy`, all at once. Episodes are not cut short
-    by violations: they are recorded so that the whole trajectory can be judged."""
+    by violations: they are recorded so that the whole trajectory can be judged. With
+    `shield`, a `kin_train.shield.SafetyShield` shortens every step that would leave the
+    valid set (so a valid start gives a valid path); `Trajectory.shielded` marks those."""
     q, g = validate_inputs(q_start, goals, "rollout")
     act = as_policy(policy)
     if isinstance(act, Policy):
@@ -112,17 +118,29 @@ def rollout(
     if model is None:
         model = KinematicModel(device=device, dtype=dtype)
     env = ReachEnv(cfg, torch.Generator(model.device).manual_seed(0), model=model)
+    safety = SafetyShield(model, ShieldConfig(min_margin=cfg.min_margin)) if shield else None
     obs = env.set_state(q, g)
     state = env.state
     qs, hands, margins, collided = [env.q], [state.hands], [state.margin], [state.collided]
-    rewards = []
+    rewards, shielded = [], []
+    stayed = None
     for _ in range(steps):
-        obs, r, _, _, info = env.step(act(obs))
+        q_prev, state_prev = env.q, env.state
+        obs, r, _, _, _ = env.step(act(obs))
+        cut = torch.zeros(n, dtype=torch.bool, device=env.device)
+        if safety is not None:
+            rows, q_safe, state_safe, stayed = safety.correct(q_prev, state_prev, env.q,
+                                                               env.state, hold=stayed)
+            if rows.numel():
+                r = env.replace_rows(rows, q_safe, state_safe, r)
+                obs = env.obs
+                cut[rows] = True
         qs.append(env.q)
         hands.append(env.state.hands)
-        margins.append(info["margin"])
-        collided.append(info["collided"])
+        margins.append(env.state.margin)
+        collided.append(env.state.collided)
         rewards.append(r)
+        shielded.append(cut)
     hands_t = torch.stack(hands)
     margin_t = torch.stack(margins)
     return Trajectory(
@@ -130,4 +148,5 @@ def rollout(
         collided=torch.stack(collided), unstable=margin_t < cfg.min_margin,
         reward=torch.stack(rewards) if rewards else torch.zeros(0, n),
         dist=(hands_t - env.goals[None]).norm(dim=-1),
+        shielded=torch.stack(shielded) if shielded else torch.zeros(0, n, dtype=torch.bool),
     )

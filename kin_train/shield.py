@@ -1,0 +1,121 @@
+"""A safety shield for policy rollouts: no step may leave the valid set.
+
+The learned policy keeps the ZMP inside and the boxes apart on most paths, but not on all
+(about 1 % of evaluation paths touch a collision). A shield is the usual deployment answer: it
+lets the policy's step through when the next configuration is valid and otherwise shortens
+it. For a row whose proposed next configuration q' = q + dq is invalid (ZMP margin below
+`min_margin + eps` or any box pair deeper than `-eps`), the fractions q + f dq, f in
+`fractions` (largest first, ending with 0 = stay), are checked in one model call and the
+largest valid one is taken. Staying at a valid q is always valid, so a path that starts valid
+stays valid at every step, by induction. The buffer `eps` keeps a float32 check on the safe
+side of the float64 judge.
+
+Only the rows the env flags are re-evaluated (they are rare). Their number varies from step
+to step: an eager model takes them as they are (but pays its fixed cost of ~7 ms per call); a
+torch.compile'd model gets them padded to a fixed bucket, so one compiled graph (built on the
+shield's first use) serves every step without recompiling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from kin_train.model import KinematicModel, KinematicState
+
+
+@dataclass(frozen=True)
+class ShieldConfig:
+    """Settings of `SafetyShield`."""
+
+    min_margin: float = 0.01
+    """Smallest ZMP stability margin (m) of a valid configuration (EnvConfig.min_margin)."""
+    eps: float = 1e-5
+    """Extra buffer (m) on the margin and on box depths (as kin_train.refine's line search)."""
+    fractions: tuple[float, ...] = (0.5, 0.25, 0.125, 0.0)
+    """Step fractions tried, largest first; the last must be 0 (stay)."""
+
+    def __post_init__(self) -> None:
+        if not self.fractions or self.fractions[-1] != 0.0:
+            raise ValueError("ShieldConfig.fractions must end with 0.0 (stay where it is)")
+        if any(b >= a for a, b in zip(self.fractions, self.fractions[1:])):
+            raise ValueError("ShieldConfig.fractions must be strictly decreasing")
+
+
+class SafetyShield:
+    """Shortens steps that would leave the valid set (see the module docstring)."""
+
+    def __init__(self, model: KinematicModel, config: ShieldConfig | None = None,
+                 bucket: int = 64):
+        self.model = model
+        self.cfg = config or ShieldConfig()
+        self.bucket = bucket
+        if model.compiled:  # compile the padded call now, not in the middle of a rollout
+            self._evaluate(torch.zeros(1, model.lower.shape[-1], dtype=model.dtype,
+                                       device=model.device))
+
+    def _evaluate(self, q: torch.Tensor) -> KinematicState:
+        """The model's state at `q (M, 13)`, padded to multiples of `bucket` rows when the
+        model is compiled."""
+        if not self.model.compiled:
+            return self.model.eager(q)
+        m, b = q.shape[0], self.bucket
+        parts = []
+        for i in range(0, m, b):
+            chunk = q[i:i + b]
+            pad = chunk[:1].expand(b - chunk.shape[0], -1)
+            parts.append(self.model(torch.cat([chunk, pad])))
+        return KinematicState(*(torch.cat([getattr(p, name) for p in parts])[:m]
+                                for name in _FIELDS))
+
+    def valid(self, state: KinematicState) -> torch.Tensor:
+        """(N,) bool: stable with the buffered margin and every box pair apart by eps."""
+        eps = self.cfg.eps
+        return (state.margin >= self.cfg.min_margin + eps) & (state.pair_depth.amax(-1) <= -eps)
+
+    @torch.no_grad()
+    def correct(self, q_prev: torch.Tensor, state_prev: KinematicState, q_next: torch.Tensor,
+                state_next: KinematicState, hold: torch.Tensor | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, KinematicState, torch.Tensor]:
+        """Check the proposed steps `q_prev (N, 13) -> q_next (N, 13)` (`state_prev`,
+        `state_next`: the model's states there) and shorten the invalid ones.
+
+        `hold (N,)` bool marks rows to put back at q_prev unchecked: a row that stayed put
+        sees the same observation again, so a deterministic policy proposes the same
+        (invalid) step, and re-checking it would only cost a model call.
+
+        Returns `rows (R,)` (long: the rows changed), their configurations `q (R, 13)` and
+        states (R rows), and `stayed (N,)` bool: the rows now back at q_prev (pass it as the
+        next step's `hold`). R is 0 when every step is valid."""
+        bad = ~self.valid(state_next)
+        held = torch.zeros_like(bad) if hold is None else hold & bad
+        check = (bad & ~held).nonzero().squeeze(1)
+        keep = held.nonzero().squeeze(1)
+        stayed = held.clone()
+        parts = [(keep, q_prev[keep], _take(state_prev, keep))]
+        if check.numel():
+            f = torch.tensor(self.cfg.fractions, dtype=q_prev.dtype, device=q_prev.device)
+            q0, dq = q_prev[check], q_next[check] - q_prev[check]
+            cand = (q0[None] + f[:, None, None] * dq[None]).reshape(-1, q0.shape[1])  # (F R, 13)
+            states = self._evaluate(cand)
+            n_r = check.numel()
+            ok = self.valid(states).reshape(-1, n_r)
+            ok[-1] = True  # staying put is the last resort (valid whenever q_prev was)
+            pick = ok.to(torch.int8).argmax(0)  # the first (largest) valid fraction per row
+            flat = pick * n_r + torch.arange(n_r, device=pick.device)
+            parts.append((check, cand[flat], _take(states, flat)))
+            stayed[check] = pick == len(self.cfg.fractions) - 1
+        rows = torch.cat([p[0] for p in parts])
+        q = torch.cat([p[1] for p in parts])
+        state = KinematicState(*(torch.cat([getattr(p[2], name) for p in parts])
+                                 for name in _FIELDS))
+        return rows, q, state, stayed
+
+
+_FIELDS = tuple(KinematicState.__dataclass_fields__)
+
+
+def _take(state: KinematicState, index: torch.Tensor) -> KinematicState:
+    """The rows `index` of every field of `state`."""
+    return KinematicState(*(getattr(state, name)[index] for name in _FIELDS))

@@ -1,0 +1,126 @@
+"""The safety shield: valid paths from valid starts, untouched valid steps, largest safe step."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+from dyn_test.scripted import JointTargetPolicy
+from kin_train.env import EnvConfig, ReachEnv, reward_terms
+from kin_train.metrics import evaluate_path
+from kin_train.observation import build_observation
+from kin_train.rollout import rollout
+from kin_train.shield import SafetyShield, ShieldConfig
+
+J = list(robot.UPPER_BODY_JOINTS)
+GOALS = np.array([[0.10, 0.15, 0.50], [0.10, -0.15, 0.50]])
+
+
+def _q(**angles) -> np.ndarray:
+    q = robot.UPPER_BODY_STANDING.copy()
+    for name, value in angles.items():
+        q[J.index(name)] = value
+    return q
+
+
+#: forearm into the torso (a self-collision) and a deep forward lean (ZMP past the toes)
+COLLIDE = _q(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)
+LEAN = _q(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
+STILL = robot.UPPER_BODY_STANDING
+
+
+def _run(model, shield: bool, steps: int = 60):
+    q = np.stack([robot.UPPER_BODY_STANDING] * 3)
+    targets = torch.as_tensor(np.stack([COLLIDE, LEAN, STILL]))
+
+    def policy(obs):  # each row drives towards its own target
+        acts = [JointTargetPolicy(t, speed=0.5)(obs[i:i + 1]) for i, t in enumerate(targets)]
+        return torch.cat(acts)
+
+    return rollout(policy, q, np.stack([GOALS] * 3), steps=steps, model=model,
+                   dtype=model.dtype, shield=shield)
+
+
+def test_shield_keeps_a_colliding_and_a_toppling_motion_valid(model64):
+    free = _run(model64, shield=False)
+    assert free.collided[:, 0].any() and free.unstable[:, 1].any()  # the motions do violate
+    safe = _run(model64, shield=True)
+    # judged independently on the whole path: no step unstable or colliding
+    states = evaluate_path(model64, safe.q, safe.goals)
+    assert not (states.collided | states.unstable).any()
+    assert not safe.violation.any()
+    assert safe.shielded[:, 0].any() and safe.shielded[:, 1].any()
+    assert not safe.shielded[:, 2].any()
+    # the shield only touches invalid steps: up to the first shortened one, paths are equal
+    for row in (0, 1):
+        first = int(safe.shielded[:, row].nonzero()[0, 0])
+        torch.testing.assert_close(safe.q[:first + 1, row], free.q[:first + 1, row],
+                                   rtol=0, atol=0)
+        assert not torch.equal(safe.q[first + 1, row], free.q[first + 1, row])
+    torch.testing.assert_close(safe.q[:, 2], free.q[:, 2], rtol=0, atol=0)
+    # the colliding row still moves until it is close to contact, it does not freeze at once
+    assert (safe.q[-1, 0] - safe.q[0, 0]).abs().max() > 0.3
+
+
+def test_correct_takes_the_largest_valid_fraction(model64):
+    """Against a row-by-row search over the fractions on the same model."""
+    cfg = ShieldConfig(fractions=(0.75, 0.5, 0.25, 0.1, 0.0))
+    shield = SafetyShield(model64, cfg)
+    gen = torch.Generator().manual_seed(3)
+    q_prev = torch.as_tensor(np.stack([STILL] * 6))
+    direction = torch.as_tensor(np.stack([COLLIDE, LEAN] * 3)) - q_prev
+    scale = torch.rand(6, 1, generator=gen, dtype=torch.float64) * 1.5 + 0.3
+    q_next = q_prev + scale * direction
+    rows, q, state, stayed = shield.correct(q_prev, model64(q_prev), q_next, model64(q_next))
+    bad = (~shield.valid(model64(q_next))).nonzero().squeeze(1)
+    assert torch.equal(rows.sort().values, bad) and bad.numel() >= 3
+    for k, r in enumerate(rows.tolist()):
+        expected = 0.0
+        for f in cfg.fractions:
+            if shield.valid(model64(q_prev[r:r + 1] + f * (q_next[r:r + 1] - q_prev[r:r + 1])))[0]:
+                expected = f
+                break
+        torch.testing.assert_close(q[k], q_prev[r] + expected * (q_next[r] - q_prev[r]))
+        torch.testing.assert_close(state.margin[k], model64(q[k:k + 1]).margin[0])
+        assert bool(stayed[r]) == (expected == 0.0)
+    # held rows go back to q_prev without a model call; valid rows are never touched
+    hold = torch.zeros(6, dtype=torch.bool)
+    hold[bad[0]] = True
+    fine = [r for r in range(6) if r not in bad.tolist()]
+    if fine:
+        hold[fine[0]] = True  # a held row whose step is valid is let through
+    rows2, q2, _, stayed2 = shield.correct(q_prev, model64(q_prev), q_next, model64(q_next), hold)
+    k = int((rows2 == bad[0]).nonzero()[0, 0])
+    torch.testing.assert_close(q2[k], q_prev[bad[0]], rtol=0, atol=0)
+    assert stayed2[bad[0]] and torch.equal(rows2.sort().values, bad)
+
+
+def test_replace_rows_matches_a_fresh_state(model64):
+    cfg = EnvConfig(num_envs=4, auto_reset=False, pool_size=8)
+    env = ReachEnv(cfg, torch.Generator().manual_seed(0), model=model64)
+    q = torch.as_tensor(np.stack([STILL, COLLIDE, LEAN, STILL]))
+    goals = torch.as_tensor(np.stack([GOALS] * 4))
+    env.set_state(q, goals)
+    obs, reward, *_ = env.step(torch.full((4, 13), 0.3, dtype=torch.float64))
+    rows = torch.tensor([2, 0])
+    q_new = q[rows]
+    new = env.replace_rows(rows, q_new, model64(q_new), reward)
+    s = model64(q_new)
+    unstable = s.margin < cfg.min_margin
+    expected_obs = build_observation(q_new, s.hands, goals[rows], s.collided, unstable, s.spine_top)
+    torch.testing.assert_close(env.obs[rows], expected_obs)
+    torch.testing.assert_close(env.q[rows], q_new)
+    torch.testing.assert_close(env.state.margin[rows], s.margin)
+    dist = (s.hands - goals[rows]).norm(dim=-1)
+    expected_r = sum(reward_terms(dist, s.collided | unstable, cfg).values())
+    torch.testing.assert_close(new[rows], expected_r)
+    torch.testing.assert_close(new[[1, 3]], reward[[1, 3]])
+    torch.testing.assert_close(env.episode_return, new)
+
+
+@pytest.mark.parametrize("fractions", [(0.5, 0.25), (0.25, 0.5, 0.0), ()])
+def test_bad_fractions_are_rejected(fractions):
+    with pytest.raises(ValueError, match="fractions"):
+        ShieldConfig(fractions=fractions)
