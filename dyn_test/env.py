@@ -13,7 +13,9 @@ One control step (robot.CONTROL_DT, 25 physics steps of 2 ms):
      [-1, 1] times each joint's velocity limit is the commanded joint velocity v; the target
      is integrated as in the kinematic env, q_target += v * dt clipped to the joint limits
      (`ReachTask.integrate`, tested equal to `kin_train.env.ReachEnv.integrate`). Optionally
-     (`DynConfig.accel_limit`, off by default) v may change by at most a_max * dt per period.
+     (`DynConfig.accel_limit`, off by default) v may change by at most a_max * dt per period,
+     and a ZMP governor (`DynConfig.zmp_governor`, off by default; `dyn_test.governor`) may
+     shorten the period's step where its momentum ZMP would come too close to the edge.
   2. `HumanoidPhysics.step`: 25 mj_steps. Before each, `ReachTask._substep_control` writes the
      upper-body servo commands: the target moving at v through the period (it reaches q_target
      at the period's end), plus velocity and gravity feedforward offsets (see `DynConfig`);
@@ -55,6 +57,7 @@ from dyn_test.contacts import (
     foot_forces,
     support_polygon,
 )
+from dyn_test.governor import GovernorConfig, ZMPGovernor
 from dyn_test.scene import SceneConfig, SceneIndex, build_model, set_standing
 from kin_train.env import EnvConfig, reward_terms
 from kin_train.observation import ACT_DIM, build_observation
@@ -115,6 +118,11 @@ class DynConfig:
     ramp_targets: bool = True
     """Move the servo targets at the commanded velocity within each control period (True), or
     jump them to q_target at the period's start (False)."""
+    zmp_governor: GovernorConfig | None = None
+    """The controller's ZMP governor (`dyn_test.governor`): each period's commanded step is
+    shortened where its momentum ZMP would keep less than min_margin + buffer (None = off)."""
+    governor_compile: bool = False
+    """torch.compile the governor's model call (pays off over many episodes)."""
     terminate_on_fall: bool = True
     """End the episode at a fall (nothing is gained by simulating the robot on the floor)."""
 
@@ -257,6 +265,8 @@ class ReachTask(base.Task):
         self._ff = np.zeros(ACT_DIM)
         self._inv_kp = np.zeros(ACT_DIM)
         self._upper_dof = np.zeros(0, dtype=int)
+        self.governor = None if self.cfg.zmp_governor is None else \
+            ZMPGovernor(self.cfg.zmp_governor, compile=self.cfg.governor_compile)
 
     # --- episode set-up -------------------------------------------------------------------
     def set_episode(self, q_start: np.ndarray, goals: np.ndarray) -> None:
@@ -294,6 +304,8 @@ class ReachTask(base.Task):
         self._q_prev = q0.copy()
         self._v = np.zeros(ACT_DIM)
         self._period = 0
+        if self.governor is not None:
+            self.governor.reset(q0)
         mujoco.mj_forward(m, d)
         with physics.check_invalid_state():
             physics.settle(self.cfg.settle_time, self.cfg.gravity_ramp)
@@ -325,6 +337,8 @@ class ReachTask(base.Task):
             dv = self.cfg.accel_limit * self._dt
             v = np.clip(v, self._v - dv, self._v + dv)
         self.q_target = np.clip(self.q_target + v * self._dt, self._lower, self._upper)
+        if self.governor is not None:
+            self.q_target = self.governor(self._q_prev, self.q_target)[0]
         self._v = (self.q_target - self._q_prev) / self._dt  # what was applied (limits too)
 
     def _substep_control(self, data: mujoco.MjData, k: int, nstep: int) -> None:

@@ -1,0 +1,103 @@
+"""The controller's ZMP governor: untouched slow motions, the largest safe fraction, and a
+fast lean that it keeps from toppling the robot under MuJoCo dynamics."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+from dyn_test.env import DynConfig, make_environment
+from dyn_test.episode import run_episode
+from dyn_test.governor import GovernorConfig, ZMPGovernor
+from dyn_test.scripted import JointTargetPolicy
+from kin_train.dynamics import MomentumZMP
+
+J = list(robot.UPPER_BODY_JOINTS)
+GOALS = np.array([[0.10, 0.15, 0.50], [0.10, -0.15, 0.50]])
+
+
+def _q(**angles) -> np.ndarray:
+    q = robot.UPPER_BODY_STANDING.copy()
+    for name, value in angles.items():
+        q[J.index(name)] = value
+    return q
+
+
+LEAN = _q(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)  # ZMP past the toes
+
+
+def _path(target: np.ndarray, steps: int, speed: float) -> np.ndarray:
+    """Configurations from standing towards `target`, each joint at most `speed` rad/step."""
+    q = [robot.UPPER_BODY_STANDING.copy()]
+    for _ in range(steps):
+        q.append(q[-1] + np.clip(target - q[-1], -speed, speed))
+    return np.array(q)
+
+
+def test_a_slow_motion_passes_unchanged_and_margins_match_momentum_zmp(model64):
+    path = _path(_q(l_shoulder_y=-0.8, r_shoulder_y=-0.5), 20, 0.004)
+    gov = ZMPGovernor()
+    gov.reset(path[0])
+    ref = MomentumZMP(model64, robot.CONTROL_DT)
+    ref.restart(torch.as_tensor(path[:1]))
+    for a, b in zip(path, path[1:]):
+        q, f, margin = gov(a, b)
+        assert f == 1.0
+        np.testing.assert_allclose(q, b, rtol=0, atol=1e-15)
+        np.testing.assert_allclose(margin, float(ref.step(torch.as_tensor(b[None]))[1][0]),
+                                   atol=1e-12)
+    assert gov.slowed == 0
+
+
+def test_a_fast_lean_takes_the_largest_fraction_that_keeps_the_margin(model64):
+    """Each period against a search of the same fractions with a MomentumZMP copy."""
+    cfg = GovernorConfig(buffer=0.003)
+    gov = ZMPGovernor(cfg)
+    path = _path(LEAN, 40, 0.06)
+    gov.reset(path[0])
+    q_cmd = path[0]
+    taken = []
+    for b in path[1:]:
+        state = [x.clone() for x in (gov.zmp.p1, gov.zmp.R1, gov.zmp.c1, gov.zmp.L1, gov.zmp.Pz1)]
+        margins = []
+        for f in cfg.fractions:
+            cand = torch.as_tensor(q_cmd + f * (b - q_cmd))[None]
+            margins.append(float(gov.zmp._step(cand, *state)[1][0]))
+        margins = np.array(margins)
+        expected = int(np.argmax(margins))
+        for thr in (cfg.min_margin + cfg.buffer, cfg.min_margin):
+            if (margins >= thr).any():
+                expected = int(np.argmax(margins >= thr))
+                break
+        q_new, f, m = gov(q_cmd, b)
+        assert f == cfg.fractions[expected]
+        assert m == pytest.approx(margins[expected], abs=1e-12)
+        taken.append(f)
+        q_cmd = q_new
+    assert gov.slowed > 0 and min(taken) < 1.0  # the lean is fast enough to be slowed
+
+
+@pytest.mark.parametrize("kwargs", [dict(buffer=-0.001), dict(fractions=(0.5, 0.25)),
+                                    dict(fractions=(1.0, 0.5, 0.75)), dict(fractions=())])
+def test_bad_settings_are_rejected(kwargs):
+    with pytest.raises(ValueError, match="GovernorConfig"):
+        GovernorConfig(**kwargs)
+
+
+def test_governor_keeps_a_toppling_fast_lean_standing(kin_pairs):
+    """A fast torso lean towards a posture that is statically stable (margin ~5 cm) topples
+    the robot under MuJoCo at full speed; the same command through the governor does not."""
+    target = _q(abs_y=0.3, bust_y=0.3)
+    policy = JointTargetPolicy(target, speed=1.0, gain=1.0)
+    fell = {}
+    for governed in (False, True):
+        cfg = DynConfig(zmp_governor=GovernorConfig() if governed else None)
+        env, task = make_environment(cfg, seed=0, pairs=kin_pairs)
+        r = run_episode(env, task, policy, robot.UPPER_BODY_STANDING, GOALS, steps=40)
+        assert not r.diverged
+        fell[governed] = r.fell
+        if governed:
+            assert task.governor.slowed > 0
+    assert fell == {False: True, True: False}
