@@ -38,8 +38,8 @@ class Trajectory:
     unstable: torch.Tensor  # (T+1, N) bool: margin below the configured minimum
     reward: torch.Tensor  # (T, N)
     dist: torch.Tensor  # (T+1, N, 2) per-hand distance to its goal, m
-    shielded: torch.Tensor  # (T, N) bool: the safety shield shortened that step (all False
-    #                          without a shield)
+    shielded: torch.Tensor  # (T, N) bool: the safety shield shortened or held that step (all
+    #                          False without a shield)
 
     @property
     def violation(self) -> torch.Tensor:
@@ -123,18 +123,21 @@ def rollout(
     state = env.state
     qs, hands, margins, collided = [env.q], [state.hands], [state.margin], [state.collided]
     rewards, shielded = [], []
-    stayed = None
+    held = torch.zeros(n, dtype=torch.bool, device=env.device)  # sent back by the shield
     for _ in range(steps):
-        q_prev, state_prev = env.q, env.state
-        obs, r, _, _, _ = env.step(act(obs))
-        cut = torch.zeros(n, dtype=torch.bool, device=env.device)
+        q_prev = env.q
+        action = act(obs)
+        if safety is not None:  # a held row's observation is unchanged: it would repeat
+            action = action.masked_fill(held[:, None], 0.0)
+        obs, r, _, _, _ = env.step(action)
+        cut = held.clone()
         if safety is not None:
-            rows, q_safe, state_safe, stayed = safety.correct(q_prev, state_prev, env.q,
-                                                               env.state, hold=stayed)
+            rows, q_safe, state_safe, stayed = safety.correct(q_prev, env.q, env.state)
             if rows.numel():
                 r = env.replace_rows(rows, q_safe, state_safe, r)
                 obs = env.obs
                 cut[rows] = True
+                held |= stayed
         qs.append(env.q)
         hands.append(env.state.hands)
         margins.append(env.state.margin)

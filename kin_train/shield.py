@@ -75,42 +75,32 @@ class SafetyShield:
         return (state.margin >= self.cfg.min_margin + eps) & (state.pair_depth.amax(-1) <= -eps)
 
     @torch.no_grad()
-    def correct(self, q_prev: torch.Tensor, state_prev: KinematicState, q_next: torch.Tensor,
-                state_next: KinematicState, hold: torch.Tensor | None = None
+    def correct(self, q_prev: torch.Tensor, q_next: torch.Tensor, state_next: KinematicState
                 ) -> tuple[torch.Tensor, torch.Tensor, KinematicState, torch.Tensor]:
-        """Check the proposed steps `q_prev (N, 13) -> q_next (N, 13)` (`state_prev`,
-        `state_next`: the model's states there) and shorten the invalid ones.
+        """Check the proposed steps `q_prev (N, 13) -> q_next (N, 13)` (`state_next`: the
+        model's state at q_next) and shorten the invalid ones.
 
-        `hold (N,)` bool marks rows to put back at q_prev unchecked: a row that stayed put
-        sees the same observation again, so a deterministic policy proposes the same
-        (invalid) step, and re-checking it would only cost a model call.
-
-        Returns `rows (R,)` (long: the rows changed), their configurations `q (R, 13)` and
-        states (R rows), and `stayed (N,)` bool: the rows now back at q_prev (pass it as the
-        next step's `hold`). R is 0 when every step is valid."""
+        Returns `rows (R,)` (long: the rows shortened), their configurations `q (R, 13)` and
+        states (R rows), and `stayed (N,)` bool: the rows sent back to q_prev. A row that stayed
+        sees the same observation again, so a deterministic policy would propose the same
+        invalid step: `rollout` gives such rows a zero action from then on, which needs no
+        check. R is 0 when every step is valid."""
         bad = ~self.valid(state_next)
-        held = torch.zeros_like(bad) if hold is None else hold & bad
-        check = (bad & ~held).nonzero().squeeze(1)
-        keep = held.nonzero().squeeze(1)
-        stayed = held.clone()
-        parts = [(keep, q_prev[keep], _take(state_prev, keep))]
-        if check.numel():
-            f = torch.tensor(self.cfg.fractions, dtype=q_prev.dtype, device=q_prev.device)
-            q0, dq = q_prev[check], q_next[check] - q_prev[check]
-            cand = (q0[None] + f[:, None, None] * dq[None]).reshape(-1, q0.shape[1])  # (F R, 13)
-            states = self._evaluate(cand)
-            n_r = check.numel()
-            ok = self.valid(states).reshape(-1, n_r)
-            ok[-1] = True  # staying put is the last resort (valid whenever q_prev was)
-            pick = ok.to(torch.int8).argmax(0)  # the first (largest) valid fraction per row
-            flat = pick * n_r + torch.arange(n_r, device=pick.device)
-            parts.append((check, cand[flat], _take(states, flat)))
-            stayed[check] = pick == len(self.cfg.fractions) - 1
-        rows = torch.cat([p[0] for p in parts])
-        q = torch.cat([p[1] for p in parts])
-        state = KinematicState(*(torch.cat([getattr(p[2], name) for p in parts])
-                                 for name in _FIELDS))
-        return rows, q, state, stayed
+        stayed = torch.zeros_like(bad)
+        rows = bad.nonzero().squeeze(1)
+        if rows.numel() == 0:
+            return rows, q_next[:0], _take(state_next, rows), stayed
+        f = torch.tensor(self.cfg.fractions, dtype=q_prev.dtype, device=q_prev.device)
+        q0, dq = q_prev[rows], q_next[rows] - q_prev[rows]
+        cand = (q0[None] + f[:, None, None] * dq[None]).reshape(-1, q0.shape[1])  # (F R, 13)
+        states = self._evaluate(cand)
+        n_r = rows.numel()
+        ok = self.valid(states).reshape(-1, n_r)
+        ok[-1] = True  # staying put is the last resort (valid whenever q_prev was)
+        pick = ok.to(torch.int8).argmax(0)  # the first (largest) valid fraction per row
+        flat = pick * n_r + torch.arange(n_r, device=pick.device)
+        stayed[rows] = pick == len(self.cfg.fractions) - 1
+        return rows, cand[flat], _take(states, flat), stayed
 
 
 _FIELDS = tuple(KinematicState.__dataclass_fields__)

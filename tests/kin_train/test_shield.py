@@ -73,7 +73,7 @@ def test_correct_takes_the_largest_valid_fraction(model64):
     direction = torch.as_tensor(np.stack([COLLIDE, LEAN] * 3)) - q_prev
     scale = torch.rand(6, 1, generator=gen, dtype=torch.float64) * 1.5 + 0.3
     q_next = q_prev + scale * direction
-    rows, q, state, stayed = shield.correct(q_prev, model64(q_prev), q_next, model64(q_next))
+    rows, q, state, stayed = shield.correct(q_prev, q_next, model64(q_next))
     bad = (~shield.valid(model64(q_next))).nonzero().squeeze(1)
     assert torch.equal(rows.sort().values, bad) and bad.numel() >= 3
     for k, r in enumerate(rows.tolist()):
@@ -85,16 +85,7 @@ def test_correct_takes_the_largest_valid_fraction(model64):
         torch.testing.assert_close(q[k], q_prev[r] + expected * (q_next[r] - q_prev[r]))
         torch.testing.assert_close(state.margin[k], model64(q[k:k + 1]).margin[0])
         assert bool(stayed[r]) == (expected == 0.0)
-    # held rows go back to q_prev without a model call; valid rows are never touched
-    hold = torch.zeros(6, dtype=torch.bool)
-    hold[bad[0]] = True
-    fine = [r for r in range(6) if r not in bad.tolist()]
-    if fine:
-        hold[fine[0]] = True  # a held row whose step is valid is let through
-    rows2, q2, _, stayed2 = shield.correct(q_prev, model64(q_prev), q_next, model64(q_next), hold)
-    k = int((rows2 == bad[0]).nonzero()[0, 0])
-    torch.testing.assert_close(q2[k], q_prev[bad[0]], rtol=0, atol=0)
-    assert stayed2[bad[0]] and torch.equal(rows2.sort().values, bad)
+    assert not stayed[~torch.isin(torch.arange(6), bad)].any()
 
 
 def test_replace_rows_matches_a_fresh_state(model64):
