@@ -49,6 +49,9 @@ SOLVERS: dict[str, str] = {
                      "valid set is shortened (1/2, 1/4, 1/8 or 0 of it)",
     "policy+refine": "shielded policy for its first 100 steps, then kin_train.refine on the "
                      "configurations it reached",
+    "hybrid": "policy+refine, then the pairs it leaves over 1 mm re-planned from q_start by "
+              "(b), capped at 30 iterations (kin_train.fallback); the path that ends closer "
+              "is kept",
     "dls": "(a) damped least squares on the 6x13 hand Jacobian, clipped to joint limits; "
            "stability and collision ignored",
     "constrained": "(b) constrained IK: batched QP with linearised ZMP-margin and box-depth "
@@ -59,7 +62,7 @@ SOLVERS: dict[str, str] = {
                         "(valid draws): a stand-in for a policy's final states",
     "refine-start": "kin_train.refine alone from q_start (its short iteration budget)",
 }
-POLICY_SOLVERS = ("policy", "policy+shield", "policy+refine")
+POLICY_SOLVERS = ("policy", "policy+shield", "policy+refine", "hybrid")
 MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 #: Policy steps before refinement in `policy+refine` (without --steps): by then the policy has
 #: done what it can (default set, the policy of runs/ema-desync: 92.2 % within 1 mm after
@@ -200,12 +203,13 @@ def run_solver(
     n = q0.shape[0]
 
     if solver in POLICY_SOLVERS:
-        if steps is None and solver == "policy+refine":
+        refined = solver in ("policy+refine", "hybrid")
+        if steps is None and refined:
             steps = REFINE_AFTER_STEPS
         q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, compile_policy,
                                                 policy_matmul, shield=solver != "policy")
         iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
-        if solver == "policy+refine":
+        if refined:
             _, rinfo = refine(q_path[-1], g, model64, record_path=True)
             q_path = torch.cat([q_path, rinfo["path"][1:]])
             iterations = iterations + rinfo["iterations"]
@@ -213,6 +217,12 @@ def run_solver(
                      "refine": rinfo["config"],
                      "refine_invalid_start": int(rinfo["invalid_start"].sum())}
             elapsed += rinfo["time_s"]
+        if solver == "hybrid":
+            from kin_train.fallback import with_fallback
+
+            q_path, iterations, finfo = with_fallback(q_path, iterations, q0, g, model64)
+            info["fallback"] = finfo
+            elapsed += finfo["time_s"]
         return _judge(solver, model64, q_path, g, iterations, elapsed, info=info)
 
     if solver == "dls":

@@ -41,8 +41,8 @@ from kin_train.policy import CheckpointError, atomic_write_bytes, atomic_write_j
 from kin_train.rollout import InputError
 
 DEFAULT_RUN_DIR = Path("runs/eval")
-DEFAULT_SOLVERS = ("policy", "policy+shield", "policy+refine", "dls", "constrained", "mink",
-                   "refine-near-goal", "refine-start")
+DEFAULT_SOLVERS = ("policy", "policy+shield", "policy+refine", "hybrid", "dls", "constrained",
+                   "mink", "refine-near-goal", "refine-start")
 
 
 def _solver_list(text: str) -> list[str]:
