@@ -115,3 +115,22 @@ def test_replace_rows_matches_a_fresh_state(model64):
 def test_bad_fractions_are_rejected(fractions):
     with pytest.raises(ValueError, match="fractions"):
         ShieldConfig(fractions=fractions)
+
+
+def test_padded_evaluation_equals_the_eager_model(model64):
+    """With a compiled model the shield pads its rows to whole buckets; the padded path (taken
+    here on a copy flagged compiled, without paying for a compilation) returns exactly the
+    model's states of the rows asked for."""
+    import copy
+
+    from kin_train.model import KinematicState
+
+    flagged = copy.copy(model64)
+    flagged.compiled = True
+    shield = SafetyShield(flagged, bucket=8)
+    gen = torch.Generator().manual_seed(1)
+    lo, hi = model64.lower, model64.upper
+    q = lo + (hi - lo) * torch.rand(19, 13, generator=gen, dtype=torch.float64)
+    got, expected = shield._evaluate(q), model64.eager(q)
+    for name in KinematicState.__dataclass_fields__:
+        torch.testing.assert_close(getattr(got, name), getattr(expected, name), rtol=0, atol=0)
