@@ -15,7 +15,8 @@ One control step (robot.CONTROL_DT, 25 physics steps of 2 ms):
      (`ReachTask.integrate`, tested equal to `kin_train.env.ReachEnv.integrate`). Optionally
      (`DynConfig.accel_limit`, off by default) v may change by at most a_max * dt per period,
      and a ZMP governor (`DynConfig.zmp_governor`, off by default; `dyn_test.governor`) may
-     shorten the period's step where its momentum ZMP would come too close to the edge.
+     then shorten the period's step where its momentum ZMP would come too close to the edge
+     (so with both, v can change by more than a_max * dt where the governor acts).
   2. `HumanoidPhysics.step`: 25 mj_steps. Before each, `ReachTask._substep_control` writes the
      upper-body servo commands: the target moving at v through the period (it reaches q_target
      at the period's end), plus velocity and gravity feedforward offsets (see `DynConfig`);
@@ -265,8 +266,8 @@ class ReachTask(base.Task):
         self._ff = np.zeros(ACT_DIM)
         self._inv_kp = np.zeros(ACT_DIM)
         self._upper_dof = np.zeros(0, dtype=int)
-        self.governor = None if self.cfg.zmp_governor is None else \
-            ZMPGovernor(self.cfg.zmp_governor, compile=self.cfg.governor_compile)
+        self.governor = None if self.cfg.zmp_governor is None else ZMPGovernor(
+            self.cfg.zmp_governor, self.cfg.min_margin, compile=self.cfg.governor_compile)
 
     # --- episode set-up -------------------------------------------------------------------
     def set_episode(self, q_start: np.ndarray, goals: np.ndarray) -> None:

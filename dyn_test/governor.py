@@ -38,8 +38,6 @@ class GovernorConfig:
     """Extra margin (m) over min_margin that the commanded motion's momentum ZMP must keep; it
     covers the robot's tracking of the commanded motion (MomentumZMP vs MuJoCo's CoP of the
     same motion: 1.3 mm median, 5 mm worst, benchmarks/momentum_zmp_check.py)."""
-    min_margin: float = EnvConfig().min_margin
-    """The stability margin (m) the task judges by."""
     fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
     """Fractions of the commanded step tried, largest first. Without 0: the governor slows
     the motion but never stops it, because under the model every start from rest is a
@@ -47,7 +45,7 @@ class GovernorConfig:
     stop would hold a robot at rest for good."""
 
     def __post_init__(self) -> None:
-        if self.buffer < 0:
+        if not self.buffer >= 0:  # also rejects NaN
             raise ValueError(f"GovernorConfig.buffer must be >= 0, got {self.buffer}")
         f = self.fractions
         if not f or f[0] != 1.0 or any(b >= a for a, b in zip(f, f[1:])) or f[-1] < 0:
@@ -57,18 +55,21 @@ class GovernorConfig:
 class ZMPGovernor:
     """Scales each period's commanded step so that its momentum ZMP keeps a margin."""
 
-    def __init__(self, config: GovernorConfig | None = None, compile: bool = False):
+    def __init__(self, config: GovernorConfig | None = None,
+                 min_margin: float = EnvConfig().min_margin, compile: bool = False):
         self.cfg = config or GovernorConfig()
+        self.min_margin = float(min_margin)  # the stability margin the task judges by (m)
         self.model = KinematicModel(dtype=torch.float64)
         self.zmp = MomentumZMP(self.model, robot.CONTROL_DT, compile=compile)
         self.fractions = torch.tensor(self.cfg.fractions, dtype=torch.float64)
-        self.threshold = self.cfg.min_margin + self.cfg.buffer
+        self.threshold = self.min_margin + self.cfg.buffer
         self.slowed = 0  # periods slowed since the last reset
+        self.short = 0  # periods where no fraction kept min_margin (the best one was taken)
 
     def reset(self, q: np.ndarray) -> None:
         """At rest at the commanded configuration `q (13,)` (an episode's start)."""
         self.zmp.restart(torch.as_tensor(np.asarray(q, dtype=float))[None])
-        self.slowed = 0
+        self.slowed = self.short = 0
 
     @torch.no_grad()
     def __call__(self, q_prev: np.ndarray, q_next: np.ndarray) -> tuple[np.ndarray, float, float]:
@@ -76,6 +77,8 @@ class ZMPGovernor:
         instead (13,), the fraction taken and its momentum ZMP margin (m). Advances the
         momentum state by the step taken."""
         z = self.zmp
+        if z.p1 is None:
+            raise RuntimeError("ZMPGovernor: call reset(q) at the start of an episode")
         a = torch.as_tensor(np.asarray(q_prev, dtype=float))
         b = torch.as_tensor(np.asarray(q_next, dtype=float))
         cand = a[None] + self.fractions[:, None] * (b - a)[None]  # (F, 13)
@@ -83,11 +86,12 @@ class ZMPGovernor:
         state = [x.expand(f, *x.shape[1:]) for x in (z.p1, z.R1, z.c1, z.L1, z.Pz1)]
         _, margin, *after = z._step(cand, *state)
         i = int(margin.argmax())
-        for threshold in (self.threshold, self.cfg.min_margin):
+        for threshold in (self.threshold, self.min_margin):
             ok = margin >= threshold
             if bool(ok.any()):
                 i = int(ok.to(torch.int8).argmax())  # the largest fraction that keeps it
                 break
         z.p1, z.R1, z.c1, z.L1, z.Pz1 = (x[i:i + 1].clone() for x in after)
         self.slowed += i > 0
+        self.short += bool(margin[i] < self.min_margin)
         return cand[i].numpy(), float(self.fractions[i]), float(margin[i])

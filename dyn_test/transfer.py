@@ -176,7 +176,7 @@ def run(args) -> dict:
         raise UsageError(f"--start-ramp must be >= 0, got {args.start_ramp}")
     if args.steps is not None and args.steps < 1:
         raise UsageError(f"--steps must be at least 1, got {args.steps}")
-    if args.governor_buffer < 0:
+    if not args.governor_buffer >= 0:  # also rejects NaN
         raise UsageError(f"--governor-buffer must be >= 0, got {args.governor_buffer}")
     governor = None if args.no_governor else GovernorConfig(buffer=args.governor_buffer)
     cfg = DynConfig(accel_limit=args.accel_limit, start_ramp=args.start_ramp,
@@ -202,6 +202,7 @@ def run(args) -> dict:
         dyn.append(dynamic_record(r, wall, margin))
         if task.governor is not None:
             dyn[-1]["governor_slowed_steps"] = task.governor.slowed
+            dyn[-1]["governor_short_steps"] = task.governor.short
         results.append(r)
     dyn_s = time.perf_counter() - t1
 

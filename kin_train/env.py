@@ -51,7 +51,9 @@ class EnvConfig:
     retry_failed: float = 0.0
     """Probability that an environment whose episode ended without success starts its next
     episode from the same start configuration and goals (a curriculum on the pairs the policy
-    fails: far misses get trained on again; 0 = every episode draws a fresh pair)."""
+    fails: far misses get trained on again; 0 = every episode draws a fresh pair). Retries are
+    not capped: a pair is tried 1 / (1 - p) times on average while it fails, so training
+    statistics over episodes lean towards the failed pairs."""
     desync_start: bool = False
     """Start the first episodes at random step counts in [0, episode_length), so that the N
     environments are not all in the same phase of their episodes (steadier batches)."""
@@ -179,7 +181,7 @@ class ReachEnv:
         unstable = self.state.margin < self.cfg.min_margin
         self.obs = build_observation(self.q, self.state.hands, self.goals, self.state.collided,
                                      unstable, self.state.spine_top)
-        self._q0, self._obs0 = self.q, self.obs
+        self._q0, self._obs0 = self.q.detach(), self.obs.detach()
         return self.obs
 
     def state_dict(self) -> dict:
@@ -206,8 +208,12 @@ class ReachEnv:
         """Overwrite the configurations of `rows (R,)` after a step with `q (R, 13)` and their
         model `state` (e.g. a safety shield's shortened steps): q, state, observation and the
         episode return follow. `reward (N,)` is the step's reward; returns it with the rows'
-        rewards recomputed at their new configurations."""
+        rewards recomputed at their new configurations. Only without auto-reset (as in
+        `kin_train.rollout`): with it, `step` has already started new episodes in finished
+        rows, and the step's done flags and info stay those of the unreplaced step."""
         cfg = self.cfg
+        if cfg.auto_reset:
+            raise RuntimeError("ReachEnv.replace_rows needs EnvConfig(auto_reset=False)")
         goals = self.goals[rows]
         dist = (state.hands - goals).norm(dim=-1)
         unstable = state.margin < cfg.min_margin

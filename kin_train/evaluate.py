@@ -46,12 +46,13 @@ from kin_train.rollout import InputError
 SOLVERS: dict[str, str] = {
     "policy": "learned policy, batched kinematic rollout (150 control steps), as trained",
     "policy+shield": "the same rollout through kin_train.shield: a step that would leave the "
-                     "valid set is shortened (1/2, 1/4, 1/8 or 0 of it)",
+                     "valid set is shortened (1/2, 1/4, 1/8 of it) or not taken, and a row "
+                     "sent back stays there",
     "policy+refine": "shielded policy for its first 100 steps, then kin_train.refine on the "
                      "configurations it reached",
-    "hybrid": "policy+refine, then the pairs it leaves over 1 mm re-planned from q_start by "
-              "(b), capped at 30 iterations (kin_train.fallback); the path that ends closer "
-              "is kept",
+    "hybrid": "policy+refine, then the pairs it leaves over 1 mm (or invalid) re-planned from "
+              "q_start by (b), capped at 30 iterations (kin_train.fallback); the path that "
+              "ends valid and closer is kept (replaced rows count (b)'s iterations)",
     "dls": "(a) damped least squares on the 6x13 hand Jacobian, clipped to joint limits; "
            "stability and collision ignored",
     "constrained": "(b) constrained IK: batched QP with linearised ZMP-margin and box-depth "
@@ -66,8 +67,9 @@ POLICY_SOLVERS = ("policy", "policy+shield", "policy+refine", "hybrid")
 MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 #: Policy steps before refinement in `policy+refine` (without --steps): by then the policy has
 #: done what it can (default set, the policy of runs/ema-desync: 92.2 % within 1 mm after
-#: refinement from step 100, 92.1 % from step 150), and the last third of the rollout is a
-#: third of its time.
+#: refinement from step 100, 92.1 % from step 150; the shipped policy, shielded: 91.6 % from
+#: step 100, 91.3 % from 80, 90.7 % from 60), and the last third of the rollout is a third of
+#: its time.
 REFINE_AFTER_STEPS = 100
 NEAR_GOAL_SIGMA = 0.03  # rad
 
@@ -147,7 +149,8 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
     compilation first, reported separately as `compile_time_s` (not in the per-pair time).
     `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype; other
     actors, e.g. the paper's, always run in float32, and the info says so). `shield`: through
-    kin_train.shield (the info counts the steps it shortened)."""
+    kin_train.shield (the info counts the pairs it touched, the steps it shortened or held,
+    and the pairs it holds at the end)."""
     from kin_train.rollout import rollout
 
     path = Path(checkpoint) if checkpoint is not None else default_policy_path()
@@ -172,7 +175,8 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
             "shield": shield}
     if shield:
         info |= {"shielded_steps": int(traj.shielded.sum()),
-                 "shielded_pairs": int(traj.shielded.any(0).sum())}
+                 "shielded_pairs": int(traj.shielded.any(0).sum()),
+                 "held_pairs": int(traj.held.sum())}
     return q_path, elapsed, info
 
 
@@ -383,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="which solver to evaluate (default: policy)")
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="policy rollout steps (default: the episode length, 150; "
-                        "policy+refine: 100 steps, then refinement)")
+                        "policy+refine and hybrid: 100 steps, then refinement)")
     parser.add_argument("--limit", type=positive_int, default=None,
                         help="evaluate only the first N pairs")
     parser.add_argument("--sigma", type=float, default=NEAR_GOAL_SIGMA,

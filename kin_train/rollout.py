@@ -40,6 +40,8 @@ class Trajectory:
     dist: torch.Tensor  # (T+1, N, 2) per-hand distance to its goal, m
     shielded: torch.Tensor  # (T, N) bool: the safety shield shortened or held that step (all
     #                          False without a shield)
+    held: torch.Tensor  # (N,) bool: rows the shield holds at the end (sent back to where they
+    #                     were, then given zero actions; see kin_train.shield)
 
     @property
     def violation(self) -> torch.Tensor:
@@ -105,7 +107,8 @@ def rollout(
     (default: the episode length, 150) with `policy`, all at once. Episodes are not cut short
     by violations: they are recorded so that the whole trajectory can be judged. With
     `shield`, a `kin_train.shield.SafetyShield` shortens every step that would leave the
-    valid set (so a valid start gives a valid path); `Trajectory.shielded` marks those."""
+    valid set (so a valid start gives a valid path); `Trajectory.shielded` marks those. The
+    shield's hold assumes a deterministic, memoryless policy (see kin_train.shield)."""
     q, g = validate_inputs(q_start, goals, "rollout")
     act = as_policy(policy)
     if isinstance(act, Policy):
@@ -152,4 +155,5 @@ def rollout(
         reward=torch.stack(rewards) if rewards else torch.zeros(0, n),
         dist=(hands_t - env.goals[None]).norm(dim=-1),
         shielded=torch.stack(shielded) if shielded else torch.zeros(0, n, dtype=torch.bool),
+        held=held,
     )

@@ -10,6 +10,14 @@ largest valid one is taken. Staying at a valid q is always valid, so a path that
 stays valid at every step, by induction. The buffer `eps` keeps a float32 check on the safe
 side of the float64 judge.
 
+What it guarantees, and what it costs: validity at every control step (the same sampled steps
+the evaluation judges; a box could still pass through another between two steps) under the
+quasi-static ZMP (the momentum ZMP is the dynamic test's governor's business). A row sent back
+to where it was sees the same observation again, so a deterministic, memoryless policy (the
+learned actors are) proposes the same invalid step for ever: `rollout` holds such rows with a
+zero action from then on. On the default evaluation set the shield touches 11 of 1000 rollouts
+and 9 of them end held, short of their goals: it buys safety, not success.
+
 Only the rows the env flags are re-evaluated (they are rare). Their number varies from step
 to step: an eager model takes them as they are (but pays its fixed cost of ~7 ms per call); a
 torch.compile'd model gets them padded to a fixed bucket, so one compiled graph (built on the
@@ -37,6 +45,10 @@ class ShieldConfig:
     """Step fractions tried, largest first; the last must be 0 (stay)."""
 
     def __post_init__(self) -> None:
+        if not self.eps >= 0:
+            raise ValueError(f"ShieldConfig.eps must be >= 0, got {self.eps}")
+        if any(not 0.0 <= f < 1.0 for f in self.fractions):
+            raise ValueError("ShieldConfig.fractions must lie in [0, 1)")
         if not self.fractions or self.fractions[-1] != 0.0:
             raise ValueError("ShieldConfig.fractions must end with 0.0 (stay where it is)")
         if any(b >= a for a, b in zip(self.fractions, self.fractions[1:])):
@@ -48,6 +60,8 @@ class SafetyShield:
 
     def __init__(self, model: KinematicModel, config: ShieldConfig | None = None,
                  bucket: int = 64):
+        if bucket < 1:
+            raise ValueError(f"SafetyShield: bucket must be >= 1, got {bucket}")
         self.model = model
         self.cfg = config or ShieldConfig()
         self.bucket = bucket

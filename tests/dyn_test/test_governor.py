@@ -67,7 +67,7 @@ def test_a_fast_lean_takes_the_largest_fraction_that_keeps_the_margin(model64):
             margins.append(float(gov.zmp._step(cand, *state)[1][0]))
         margins = np.array(margins)
         expected = int(np.argmax(margins))
-        for thr in (cfg.min_margin + cfg.buffer, cfg.min_margin):
+        for thr in (gov.min_margin + cfg.buffer, gov.min_margin):
             if (margins >= thr).any():
                 expected = int(np.argmax(margins >= thr))
                 break
@@ -79,7 +79,13 @@ def test_a_fast_lean_takes_the_largest_fraction_that_keeps_the_margin(model64):
     assert gov.slowed > 0 and min(taken) < 1.0  # the lean is fast enough to be slowed
 
 
-@pytest.mark.parametrize("kwargs", [dict(buffer=-0.001), dict(fractions=(0.5, 0.25)),
+def test_a_call_before_reset_is_a_clear_error():
+    with pytest.raises(RuntimeError, match="reset"):
+        ZMPGovernor()(robot.UPPER_BODY_STANDING, robot.UPPER_BODY_STANDING)
+
+
+@pytest.mark.parametrize("kwargs", [dict(buffer=-0.001), dict(buffer=float("nan")),
+                                    dict(fractions=(0.5, 0.25)),
                                     dict(fractions=(1.0, 0.5, 0.75)), dict(fractions=())])
 def test_bad_settings_are_rejected(kwargs):
     with pytest.raises(ValueError, match="GovernorConfig"):

@@ -193,5 +193,15 @@ def test_retry_failed_restarts_failed_episodes_from_the_same_pair(model64):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     first, second = episode_starts(0.0)
     assert not torch.equal(first[0], second[0]) and not torch.equal(first[1], second[1])
+    # a success is never retried: goals at the start hands are reached at once
+    cfg = EnvConfig(num_envs=2, episode_length=2, pool_size=64, retry_failed=1.0)
+    env = ReachEnv(cfg, torch.Generator().manual_seed(5), model=model64)
+    q0 = env.q.clone()
+    env.set_state(q0, model64(q0).hands)
+    zero = torch.zeros(2, 13, dtype=torch.float64)
+    for _ in range(2):
+        *_, truncated, info = env.step(zero)
+    assert truncated.all() and info["reached"].all()
+    assert not torch.equal(env.q, q0)
     with pytest.raises(ValueError, match="retry_failed"):
         EnvConfig(retry_failed=1.5)

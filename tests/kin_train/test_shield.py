@@ -43,16 +43,19 @@ def _run(model, shield: bool, steps: int = 60):
                    dtype=model.dtype, shield=shield)
 
 
-def test_shield_keeps_a_colliding_and_a_toppling_motion_valid(model64):
-    free = _run(model64, shield=False)
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_shield_keeps_a_colliding_and_a_toppling_motion_valid(request, model64, dtype):
+    """In float64 and in float32 (the evaluation's rollout dtype), judged in float64."""
+    model = request.getfixturevalue(f"model{dtype[-2:]}")
+    free = _run(model, shield=False)
     assert free.collided[:, 0].any() and free.unstable[:, 1].any()  # the motions do violate
-    safe = _run(model64, shield=True)
+    safe = _run(model, shield=True)
     # judged independently on the whole path: no step unstable or colliding
-    states = evaluate_path(model64, safe.q, safe.goals)
+    states = evaluate_path(model64, safe.q.double(), safe.goals.double())
     assert not (states.collided | states.unstable).any()
     assert not safe.violation.any()
     assert safe.shielded[:, 0].any() and safe.shielded[:, 1].any()
-    assert not safe.shielded[:, 2].any()
+    assert not safe.shielded[:, 2].any() and not safe.held[2]
     # the shield only touches invalid steps: up to the first shortened one, paths are equal
     for row in (0, 1):
         first = int(safe.shielded[:, row].nonzero()[0, 0])
@@ -111,10 +114,22 @@ def test_replace_rows_matches_a_fresh_state(model64):
     torch.testing.assert_close(env.episode_return, new)
 
 
-@pytest.mark.parametrize("fractions", [(0.5, 0.25), (0.25, 0.5, 0.0), ()])
-def test_bad_fractions_are_rejected(fractions):
-    with pytest.raises(ValueError, match="fractions"):
-        ShieldConfig(fractions=fractions)
+@pytest.mark.parametrize("kwargs", [dict(fractions=(0.5, 0.25)), dict(fractions=(0.25, 0.5, 0.0)),
+                                    dict(fractions=()), dict(fractions=(1.5, 0.0)),
+                                    dict(eps=-1e-5), dict(eps=float("nan"))])
+def test_bad_settings_are_rejected(kwargs):
+    with pytest.raises(ValueError, match="ShieldConfig"):
+        ShieldConfig(**kwargs)
+
+
+def test_bad_bucket_and_replace_rows_with_auto_reset_are_rejected(model64):
+    with pytest.raises(ValueError, match="bucket"):
+        SafetyShield(model64, bucket=0)
+    env = ReachEnv(EnvConfig(num_envs=2, pool_size=8), torch.Generator().manual_seed(0),
+                   model=model64)
+    q = env.q[:1]
+    with pytest.raises(RuntimeError, match="auto_reset"):
+        env.replace_rows(torch.tensor([0]), q, model64(q), torch.zeros(2, dtype=torch.float64))
 
 
 def test_padded_evaluation_equals_the_eager_model(model64):
