@@ -51,19 +51,13 @@ def refine(
     q_in = q.detach()
     result = solver.solve(q_in, goals, record_path=record_path)
     q_out = result.q_final.to(q_in.device, q_in.dtype)
-    with torch.no_grad():
-        g = goals.to(model.device, model.dtype)
-        s0 = model(q_in.to(model.device, model.dtype))
-        s1 = model(result.q_final.to(model.device, model.dtype))
-        before = (s0.hands - g).norm(dim=-1).amax(-1)
-        after = (s1.hands - g).norm(dim=-1).amax(-1)
-        invalid = ~solver.valid(s0.margin, s0.pair_depth)
+    after = result.error_final  # the solver's own bookkeeping: no extra model calls
     info = {
         "iterations": result.iterations,
-        "error_before": before.cpu(),
-        "error_after": after.cpu(),
-        "converged": (after < cfg.tol).cpu(),
-        "invalid_start": invalid.cpu(),
+        "error_before": result.error_start,
+        "error_after": after,
+        "converged": after < cfg.tol,
+        "invalid_start": ~result.valid_start,
         "time_s": result.solve_time_s,
         "config": result.info,
     }

@@ -21,6 +21,9 @@ class SolveResult:
     batched: bool  # True: all rows solved at once; time per pair = solve_time_s / N
     time_per_pair_s: torch.Tensor | None = None  # (N,) when solved pair by pair
     info: dict = field(default_factory=dict)  # solver parameters and counters (JSON-able)
+    error_start: torch.Tensor | None = None  # (N,) larger hand error at the start, m (CPU)
+    error_final: torch.Tensor | None = None  # (N,) the same at the end
+    valid_start: torch.Tensor | None = None  # (N,) bool: the start passed the solver's test
 
     @property
     def q_final(self) -> torch.Tensor:

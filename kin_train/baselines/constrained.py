@@ -65,6 +65,12 @@ class ConstrainedConfig:
     """Safety margin (m) on the stability margin and on pair depths for accepting a step."""
     line_search: tuple[float, ...] = (1.0, 0.5, 0.25, 0.125)
     """Step fractions tried in order."""
+    line_search_rows: int = 512
+    """Up to this many candidate rows (fractions x rows searched), every fraction goes into one
+    model call; above it the first fraction is tried alone first. An eager model call costs
+    about the same up to a few hundred rows, so late iterations, with few rows left, make one
+    call instead of two; early ones, with many rows, avoid evaluating fractions most rows do not
+    need. The result is the same either way."""
     stall_iters: int = 20
     """A row whose error has not improved by stall_tol in this many iterations stops."""
     stall_tol: float = 1e-6
@@ -138,18 +144,21 @@ class ConstrainedIK:
                     hands: torch.Tensor, margin: torch.Tensor, depth: torch.Tensor):
         """Backtracking along `dq (R, 13)` from valid `q (R, 13)` with goals and current hands
         `(R, 6)`, margins `(R,)` and pair depths `(R, P)`: per row the first fraction of
-        `line_search` whose configuration is valid and closer to the goals. The first fraction
-        is tried for every row, the remaining ones stacked into one model call for the rows it
-        rejected (the result is that of a sequential search; two calls instead of one per
-        fraction). Returns `accepted (R,)` and the new q, hands, margin and depth (unchanged
-        where not accepted)."""
+        `line_search` whose configuration is valid and closer to the goals. With more than
+        `line_search_rows` candidates the first fraction is tried for every row, the remaining
+        ones stacked into one model call for the rows it rejected; otherwise all fractions go
+        into one call (the result is that of a sequential search either way). Returns
+        `accepted (R,)` and the new q, hands, margin and depth (unchanged where not
+        accepted)."""
         m = self.model
         q, hands, margin, depth = q.clone(), hands.clone(), margin.clone(), depth.clone()
         e = goals - hands
         sq_err = (e * e).sum(-1)
         accepted = torch.zeros(q.shape[0], dtype=torch.bool, device=q.device)
         fracs = list(self.cfg.line_search)
-        for group in (fracs[:1], fracs[1:]):
+        groups = [fracs] if len(fracs) * q.shape[0] <= self.cfg.line_search_rows \
+            else [fracs[:1], fracs[1:]]
+        for group in groups:
             todo = (~accepted).nonzero().squeeze(-1)
             if todo.numel() == 0 or not group:
                 break
@@ -186,6 +195,7 @@ class ConstrainedIK:
         s = m(q)
         hands, margin, depth = s.hands.reshape(n, 6), s.margin, s.pair_depth
         err = (goals - hands).reshape(n, 2, 3).norm(dim=-1).amax(-1)
+        err_start = err.clone()
         mu = torch.full((n,), cfg.damping, dtype=m.dtype, device=m.device)
         best = err.clone()
         since_best = torch.zeros(n, dtype=torch.long, device=m.device)
@@ -227,7 +237,9 @@ class ConstrainedIK:
                 "invalid_start": int((~valid_start).sum())}
         info["line_search"] = list(cfg.line_search)
         q_path = stack_path(path) if record_path else q[None].detach().cpu().double()
-        return SolveResult(q_path, iterations.cpu(), elapsed, batched=True, info=info)
+        return SolveResult(q_path, iterations.cpu(), elapsed, batched=True, info=info,
+                           error_start=err_start.cpu(), error_final=err.cpu(),
+                           valid_start=valid_start.cpu())
 
 
 def solve_constrained(q_start: torch.Tensor, goals: torch.Tensor, model: KinematicModel,

@@ -164,11 +164,13 @@ def test_mink_solves_an_easy_pair(model64):
     assert (model64(r.q_final).hands - goals).norm(dim=-1).max() < 1e-3
 
 
-def test_stacked_line_search_equals_a_sequential_one(model64):
+@pytest.mark.parametrize("rows", [0, 512])
+def test_stacked_line_search_equals_a_sequential_one(model64, rows):
     """ConstrainedIK.line_search picks, per row, the first fraction that is valid and closer to
-    the goals, as trying the fractions one by one does. Goals at q + c dq make different
-    fractions the first to pass (c = 0.05: only 1/8; c < 0: none)."""
-    ik = ConstrainedIK(model64)
+    the goals, as trying the fractions one by one does, with the first fraction tried alone
+    first (rows = 0) or all fractions in one call (240 candidates <= 512). Goals at q + c dq
+    make different fractions the first to pass (c = 0.05: only 1/8; c < 0: none)."""
+    ik = ConstrainedIK(model64, ConstrainedConfig(line_search_rows=rows))
     g = torch.Generator().manual_seed(5)
     q, _, _ = sample_valid(model64, 60, g, ik.min_margin + 1e-3)
     dq = (torch.rand(q.shape, generator=g, dtype=q.dtype) - 0.5) * 0.6
