@@ -37,6 +37,7 @@ from kin_train.evaluate import (
 )
 from kin_train.goals import DEFAULT_EVAL_PATH, default_eval_set
 from kin_train.model import KinematicModel
+from kin_train.plots import plot_success_vs_tolerance
 from kin_train.policy import CheckpointError, atomic_write_bytes, atomic_write_json, default_policy_path
 from kin_train.rollout import InputError
 
@@ -98,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
                 notes.append(f"{exc}: skipped refine-near-goal")
                 print(f"note: {exc}: skipping refine-near-goal", file=sys.stderr)
                 solvers.remove("refine-near-goal")
-        rows, summaries = [], []
+        rows, summaries, curves = [], [], {}
         started = machine_info()
         for solver in solvers:
             t0 = time.perf_counter()
@@ -110,16 +111,21 @@ def main(argv: list[str] | None = None) -> int:
             extra = {"goal_file": str(goals_path), "limit": args.limit, "wall_time_s": wall}
             save_evaluation(args.run_dir / name, ev, extra)
             rows.append((solver, ev.metrics))
+            curves[solver] = (ev.arrays["dist_final"], ev.arrays["violation"].any(0))
             summaries.append({**ev.summary(), **extra})
             print(f"{solver}: success {ev.metrics['success_rate']:.1%}, "
                   f"{ev.metrics['time_per_pair_ms']:.2f} ms/pair ({wall:.1f} s with judging)",
                   file=sys.stderr)
         finished = machine_info()
         table = format_table(rows)
+        figure = plot_success_vs_tolerance(
+            curves, args.run_dir / "success_vs_tolerance.png",
+            f"Success against tolerance ({len(q_start)} pairs of {goals_path.name})")
         md = [
             f"# Evaluation on {goals_path} ({len(q_start)} pairs)", "",
             f"Command: `{command}`", "",
             table, "",
+            f"![success against tolerance]({figure.name})", "",
             "Success: both hands within the tolerance at the end and no step of the trajectory "
             "unstable (ZMP margin below "
             "0.01 m) or in self-collision. Every solver iteration counts as a trajectory step. "

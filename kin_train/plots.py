@@ -1,4 +1,4 @@
-"""The paper's training figures for a run directory.
+"""The paper's training figures for a run directory (and the evaluation's success curves).
 
     python -m kin_train.plots runs/<name>        # writes fig4_reward.png, fig5_error.png
 
@@ -131,6 +131,40 @@ def plot_validation(run_dir: Path) -> Path:
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def success_curve(dist_final: np.ndarray, violated: np.ndarray, tolerances: np.ndarray
+                  ) -> np.ndarray:
+    """Fraction of pairs solved at each tolerance (m): both hands within it at the end
+    (`dist_final (N, 2)`, m) and no violation on the path (`violated (N,)` bool)."""
+    worst = np.asarray(dist_final).max(axis=1)
+    ok = ~np.asarray(violated, dtype=bool)
+    return ((worst[None, :] < np.asarray(tolerances)[:, None]) & ok[None, :]).mean(axis=1)
+
+
+def plot_success_vs_tolerance(curves: dict[str, tuple[np.ndarray, np.ndarray]], path: Path,
+                              title: str = "") -> Path:
+    """One line per solver: `success_curve` from 0.01 mm to 30 cm (log scale), the 1 mm and
+    1 cm tolerances marked. `curves`: solver -> (dist_final (N, 2), violated (N,))."""
+    import matplotlib.pyplot as plt
+
+    tol = np.logspace(-5, np.log10(0.3), 200)
+    fig, ax = plt.subplots(figsize=(8.5, 4.2))
+    for i, (solver, (dist, violated)) in enumerate(curves.items()):
+        ax.semilogx(tol * 1e3, 100 * success_curve(dist, violated, tol), lw=1.6,
+                    color=f"C{i}", ls="-" if i % 2 == 0 else "--", label=solver)
+    for t in (1.0, 10.0):
+        ax.axvline(t, color="0.5", lw=0.8, ls=":")
+    ax.set_xlabel("tolerance: larger hand error at the end (mm)")
+    ax.set_ylabel("pairs solved with a clean path (%)")
+    ax.set_ylim(0, 100)
+    ax.set_title(title or "Success against tolerance")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="center left", bbox_to_anchor=(1.01, 0.5), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
 
 
 def main(argv: list[str] | None = None) -> int:

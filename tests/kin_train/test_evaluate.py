@@ -237,6 +237,19 @@ def test_evaluate_all_skips_missing_policy(tmp_path, goal_file, monkeypatch, cap
     assert [r["solver"] for r in results["results"]] == ["dls", "refine-near-goal"]
     assert results["n_pairs"] == 4 and results["notes"]
     assert (run / "dls.npz").is_file() and (run / "refine-near-goal.json").is_file()
+    assert (run / "success_vs_tolerance.png").stat().st_size > 0
+    assert "success_vs_tolerance.png" in md
+
+
+def test_success_curve_counts_tolerance_and_path():
+    """Pairs with larger hand errors 0.5 mm, 5 mm, 50 mm, and one at 0.1 mm whose path
+    violated: 1/4 solved at 1 mm, 2/4 at 1 cm, 3/4 at 10 cm, never the violating one."""
+    from kin_train.plots import success_curve
+
+    dist = np.array([[0.0005, 0.0001], [0.002, 0.005], [0.05, 0.01], [0.0001, 0.0001]])
+    violated = np.array([False, False, False, True])
+    got = success_curve(dist, violated, np.array([1e-4, 1e-3, 1e-2, 0.1]))
+    np.testing.assert_allclose(got, [0.0, 0.25, 0.5, 0.75])
 
 
 def test_evaluate_all_rejects_unknown_solver(capsys):
