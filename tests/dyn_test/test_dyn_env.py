@@ -13,16 +13,9 @@ from dyn_test.episode import run_episode
 from dyn_test.scripted import JointTargetPolicy, ZeroPolicy
 from kin_train.env import EnvConfig, ReachEnv
 from kin_train.observation import OBS_DIM
+from tests.poses import GOALS, pose
 
 J = list(robot.UPPER_BODY_JOINTS)
-GOALS = np.array([[0.10, 0.15, 0.50], [0.10, -0.15, 0.50]])
-
-
-def _q(**angles) -> np.ndarray:
-    q = robot.UPPER_BODY_STANDING.copy()
-    for name, value in angles.items():
-        q[J.index(name)] = value
-    return q
 
 
 def test_zero_velocity_keeps_the_robot_standing_for_5_s(dyn_env):
@@ -42,7 +35,7 @@ def test_zero_velocity_keeps_the_robot_standing_for_5_s(dyn_env):
 
 def test_forearm_driven_into_the_torso_is_a_self_collision(dyn_env):
     env, task = dyn_env
-    target = _q(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)
+    target = pose(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)
     r = run_episode(env, task, JointTargetPolicy(target, speed=0.3), robot.UPPER_BODY_STANDING,
                     GOALS, steps=40)
     assert not r.collided[0]  # the start is free
@@ -56,7 +49,7 @@ def test_forearm_driven_into_the_torso_is_a_self_collision(dyn_env):
 
 def test_torso_leaning_far_forward_is_a_fall_or_instability(dyn_env):
     env, task = dyn_env
-    target = _q(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
+    target = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
     r = run_episode(env, task, JointTargetPolicy(target, speed=1.0), robot.UPPER_BODY_STANDING,
                     GOALS, steps=60)
     assert not r.unstable[0]
@@ -68,7 +61,7 @@ def test_torso_leaning_far_forward_is_a_fall_or_instability(dyn_env):
 def test_fall_is_detected_and_ends_the_episode(dyn_env):
     """A hard, fast lean past the toes topples the robot: reported as a fall."""
     env, task = dyn_env
-    target = _q(abs_y=0.9, bust_y=0.7, l_shoulder_y=-3.0, r_shoulder_y=-3.0)
+    target = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-3.0, r_shoulder_y=-3.0)
     r = run_episode(env, task, JointTargetPolicy(target, speed=1.0, gain=1.0),
                     robot.UPPER_BODY_STANDING, GOALS, steps=80)
     assert r.fell and r.fall_step is not None and r.steps == r.fall_step < 80
@@ -79,7 +72,7 @@ def test_observation_equals_the_kinematic_envs_at_the_same_state(dyn_env, model6
     """After settling, the MuJoCo observation equals kin_train's env set to the measured joint
     angles: same layout and code path; hands and spine agree up to the stance's sag."""
     env, task = dyn_env
-    q0 = _q(abs_y=0.2, l_shoulder_y=-0.8, r_shoulder_x=-0.6, r_elbow_y=-1.0)
+    q0 = pose(abs_y=0.2, l_shoulder_y=-0.8, r_shoulder_x=-0.6, r_elbow_y=-1.0)
     task.set_episode(q0, GOALS)
     obs = env.reset().observation["observation"]
     assert obs.shape == (OBS_DIM,)
@@ -102,7 +95,7 @@ def test_stability_flag_agrees_with_the_kinematic_env_near_the_edge(dyn_env, mod
     """A lean whose quasi-static ZMP is inside the polygon but closer than min_margin to its
     edge stands, and both environments flag it unstable."""
     env, task = dyn_env
-    q0 = _q(abs_y=0.75, bust_y=0.3, l_shoulder_y=-1.5, r_shoulder_y=-1.5)
+    q0 = pose(abs_y=0.75, bust_y=0.3, l_shoulder_y=-1.5, r_shoulder_y=-1.5)
     margin = float(model64(torch.as_tensor(q0)[None]).margin[0])
     assert 0.0 < margin < EnvConfig().min_margin
     r = run_episode(env, task, ZeroPolicy(), q0, GOALS, steps=10)
@@ -141,7 +134,7 @@ def test_cop_equals_momentum_balance(dyn_env):
 
     original = env.physics.monitor
     recording = Recording(original.model, original.idx, original.sets)
-    target = _q(abs_y=0.5, abs_x=0.3, l_shoulder_y=-1.2, r_shoulder_y=-0.6)
+    target = pose(abs_y=0.5, abs_x=0.3, l_shoulder_y=-1.2, r_shoulder_y=-0.6)
     policy = JointTargetPolicy(target, speed=0.5)
     task.set_episode(robot.UPPER_BODY_STANDING, GOALS)
     env.physics.monitor = recording
@@ -166,7 +159,7 @@ def test_cop_equals_momentum_balance(dyn_env):
 
 def test_same_seed_same_episode_and_seed_matters(kin_pairs):
     cfg = DynConfig(start_noise=0.02)
-    q0, policy = _q(l_shoulder_y=-0.5), JointTargetPolicy(_q(l_shoulder_y=-1.0), speed=0.5)
+    q0, policy = pose(l_shoulder_y=-0.5), JointTargetPolicy(pose(l_shoulder_y=-1.0), speed=0.5)
 
     def run(seed):
         env, task = make_environment(cfg, seed=seed, pairs=kin_pairs)
@@ -217,7 +210,7 @@ def test_jacobian_controller_reaches_a_gentle_goal_under_dynamics(dyn_env, model
     from dyn_test.scripted import JacobianPolicy
 
     env, task = dyn_env
-    q_goal = _q(l_shoulder_y=-0.6, l_elbow_y=-0.6, r_shoulder_y=-0.3, r_shoulder_x=-0.4)
+    q_goal = pose(l_shoulder_y=-0.6, l_elbow_y=-0.6, r_shoulder_y=-0.3, r_shoulder_x=-0.4)
     goals = model64(torch.as_tensor(q_goal)[None]).hands[0].numpy()
     policy = JacobianPolicy(gain=0.1, max_action=0.1, model=model64)
     r = run_episode(env, task, policy, robot.UPPER_BODY_STANDING, goals, steps=80)
@@ -232,7 +225,7 @@ def test_commanded_zmp_static_steady_and_onset(scene_model, model64):
     from dyn_test.analysis import CommandedZMP
 
     cz = CommandedZMP(scene_model)
-    q0 = _q(abs_y=0.3, l_shoulder_y=-0.7)
+    q0 = pose(abs_y=0.3, l_shoulder_y=-0.7)
     still = np.repeat(q0[None], 4, axis=0)
     zmp, margin = cz(still)
     kin = model64(torch.as_tensor(still))
@@ -284,7 +277,7 @@ def test_start_ramp_scales_the_first_periods(kin_pairs):
     """With start_ramp = 4 a constant command moves the servo targets by k/4 of v*dt in
     periods k = 1..4 and by v*dt afterwards (the kinematic contract)."""
     env, task = make_environment(DynConfig(start_ramp=4), seed=0, pairs=kin_pairs)
-    q0 = _q(l_shoulder_y=-0.5)
+    q0 = pose(l_shoulder_y=-0.5)
     task.set_episode(q0, GOALS)
     env.reset()
     action = np.zeros(13)

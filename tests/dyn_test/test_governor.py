@@ -13,19 +13,9 @@ from dyn_test.episode import run_episode
 from dyn_test.governor import GovernorConfig, ZMPGovernor
 from dyn_test.scripted import JointTargetPolicy
 from kin_train.dynamics import MomentumZMP
+from tests.poses import GOALS, pose
 
-J = list(robot.UPPER_BODY_JOINTS)
-GOALS = np.array([[0.10, 0.15, 0.50], [0.10, -0.15, 0.50]])
-
-
-def _q(**angles) -> np.ndarray:
-    q = robot.UPPER_BODY_STANDING.copy()
-    for name, value in angles.items():
-        q[J.index(name)] = value
-    return q
-
-
-LEAN = _q(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)  # ZMP past the toes
+LEAN = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)  # ZMP past the toes
 
 
 def _path(target: np.ndarray, steps: int, speed: float) -> np.ndarray:
@@ -37,7 +27,7 @@ def _path(target: np.ndarray, steps: int, speed: float) -> np.ndarray:
 
 
 def test_a_slow_motion_passes_unchanged_and_margins_match_momentum_zmp(model64):
-    path = _path(_q(l_shoulder_y=-0.8, r_shoulder_y=-0.5), 20, 0.004)
+    path = _path(pose(l_shoulder_y=-0.8, r_shoulder_y=-0.5), 20, 0.004)
     gov = ZMPGovernor()
     gov.reset(path[0])
     ref = MomentumZMP(model64, robot.CONTROL_DT)
@@ -95,7 +85,7 @@ def test_bad_settings_are_rejected(kwargs):
 def test_governor_keeps_a_toppling_fast_lean_standing(kin_pairs):
     """A fast torso lean towards a posture that is statically stable (margin ~5 cm) topples
     the robot under MuJoCo at full speed; the same command through the governor does not."""
-    target = _q(abs_y=0.3, bust_y=0.3)
+    target = pose(abs_y=0.3, bust_y=0.3)
     policy = JointTargetPolicy(target, speed=1.0, gain=1.0)
     fell = {}
     for governed in (False, True):

@@ -13,21 +13,11 @@ from kin_train.metrics import evaluate_path
 from kin_train.observation import build_observation
 from kin_train.rollout import rollout
 from kin_train.shield import SafetyShield, ShieldConfig
-
-J = list(robot.UPPER_BODY_JOINTS)
-GOALS = np.array([[0.10, 0.15, 0.50], [0.10, -0.15, 0.50]])
-
-
-def _q(**angles) -> np.ndarray:
-    q = robot.UPPER_BODY_STANDING.copy()
-    for name, value in angles.items():
-        q[J.index(name)] = value
-    return q
-
+from tests.poses import GOALS, pose
 
 #: forearm into the torso (a self-collision) and a deep forward lean (ZMP past the toes)
-COLLIDE = _q(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)
-LEAN = _q(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
+COLLIDE = pose(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)
+LEAN = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
 STILL = robot.UPPER_BODY_STANDING
 
 
