@@ -97,3 +97,20 @@ def test_governor_keeps_a_toppling_fast_lean_standing(kin_pairs):
         if governed:
             assert task.governor.slowed > 0
     assert fell == {False: True, True: False}
+
+
+def test_compiled_governor_equals_the_eager_one():
+    """The transfer CLI runs the governor compiled: same fractions and margins as eager."""
+    path = _path(LEAN, 12, 0.06)
+    results = []
+    for compiled in (False, True):
+        gov = ZMPGovernor(compile=compiled)
+        gov.reset(path[0])
+        q_cmd, out = path[0], []
+        for b in path[1:]:
+            q_cmd, f, m = gov(q_cmd, b)
+            out.append((f, m))
+        results.append(out)
+    assert [f for f, _ in results[0]] == [f for f, _ in results[1]]
+    np.testing.assert_allclose([m for _, m in results[0]], [m for _, m in results[1]],
+                               rtol=0, atol=1e-9)
