@@ -9,7 +9,8 @@ torch.compile (after a warm-up that pays the compilation), one thread — the ev
 `policy` row. The anchor is the float32 rollout; the bfloat16 one (`Policy.set_matmul_dtype`,
 autocast around the MLP only) is reported as its ratio, with both success rates so that the
 speed is not bought with accuracy; the third row is the bfloat16 rollout through
-`kin_train.shield` (the evaluation's `policy+shield` row).
+`kin_train.shield` (the evaluation's `policy+shield` row), the fourth the same with the
+shield's projection onto the linearised constraints (`ShieldConfig(project=True)`).
 """
 
 from __future__ import annotations
@@ -29,10 +30,11 @@ from kin_train.metrics import from_trajectory, success_summary
 from kin_train.model import KinematicModel
 from kin_train.policy import default_policy_path, load_policy
 from kin_train.rollout import rollout
+from kin_train.shield import ShieldConfig
 
 
 def bench(checkpoint: Path, q_start, goals, matmul: torch.dtype | None, repeats: int,
-          shield: bool = False) -> dict:
+          shield: bool | ShieldConfig = False) -> dict:
     policy = load_policy(checkpoint)
     if matmul is not None:
         policy.set_matmul_dtype(matmul)
@@ -61,18 +63,21 @@ def main() -> None:
     torch.set_num_threads(1)
     checkpoint = args.checkpoint or default_policy_path()
     q_start, goals = load_pairs(default_eval_set(), args.pairs)
+    variants = (("float32", None, False), ("bfloat16", torch.bfloat16, False),
+                ("bfloat16 + shield", torch.bfloat16, True),
+                ("bfloat16 + projecting shield", torch.bfloat16, ShieldConfig(project=True)))
     rows = {name: bench(checkpoint, q_start, goals, dtype, args.repeats, shield)
-            for name, dtype, shield in (("float32", None, False), ("bfloat16", torch.bfloat16, False),
-                                        ("bfloat16 + shield", torch.bfloat16, True))}
+            for name, dtype, shield in variants}
     ratio = rows["float32"]["ms_per_pair"] / rows["bfloat16"]["ms_per_pair"]
     shield_cost = rows["bfloat16 + shield"]["ms_per_pair"] / rows["bfloat16"]["ms_per_pair"]
     print(f"policy {checkpoint}, {len(q_start)} pairs, 150 steps, 1 thread, "
           f"{platform.machine()}, torch {torch.__version__}")
-    print("| MLP matmuls | ms / pair | success 1 cm | success 2 cm | median error (mm) |")
-    print("|---|---|---|---|---|")
+    print("| MLP matmuls | ms / pair | success 1 cm | success 2 cm | median error (mm) | "
+          "paths with a violation |")
+    print("|---|---|---|---|---|---|")
     for name, r in rows.items():
         print(f"| {name} | {r['ms_per_pair']:.3f} | {r['success_1cm']:.1%} | "
-              f"{r['success_2cm']:.1%} | {r['median_error_mm']:.2f} |")
+              f"{r['success_2cm']:.1%} | {r['median_error_mm']:.2f} | {r['any_violation']:.1%} |")
     print(f"bfloat16 speed-up over float32 (same run): {ratio:.2f}x; "
           f"the shield's time factor: {shield_cost:.2f}x")
     if args.out:

@@ -101,7 +101,7 @@ def rollout(
     model: KinematicModel | None = None,
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
-    shield: bool = False,
+    shield: bool | ShieldConfig = False,
 ) -> Trajectory:
     """Roll N start configurations `q_start (N, 13)` towards `goals (N, 2, 3)` for `steps`
     (default: the episode length, 150) with `policy`, all at once. Episodes are not cut short
@@ -121,7 +121,11 @@ def rollout(
     if model is None:
         model = KinematicModel(device=device, dtype=dtype)
     env = ReachEnv(cfg, torch.Generator(model.device).manual_seed(0), model=model)
-    safety = SafetyShield(model, ShieldConfig(min_margin=cfg.min_margin)) if shield else None
+    safety = None
+    if shield:
+        shield_cfg = shield if isinstance(shield, ShieldConfig) else ShieldConfig()
+        safety = SafetyShield(model, replace(shield_cfg, min_margin=cfg.min_margin),
+                              step_bound=model.velocity_limit * cfg.dt)
     obs = env.set_state(q, g)
     state = env.state
     qs, hands, margins, collided = [env.q], [state.hands], [state.margin], [state.collided]

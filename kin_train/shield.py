@@ -43,6 +43,12 @@ class ShieldConfig:
     """Extra buffer (m) on the margin and on box depths (as kin_train.refine's line search)."""
     fractions: tuple[float, ...] = (0.5, 0.25, 0.125, 0.0)
     """Step fractions tried, largest first; the last must be 0 (stay)."""
+    project: bool = False
+    """Replace an invalid step first by its projection onto the linearised constraints at the
+    previous configuration (the step closest to it that keeps the ZMP margin, the closest box
+    pairs and the joint and velocity limits: `ConstrainedIK.project`), and try the projected
+    step whole and then its fractions: the row slides along the constraint instead of
+    stopping short."""
 
     def __post_init__(self) -> None:
         if not self.eps >= 0:
@@ -59,12 +65,21 @@ class SafetyShield:
     """Shortens steps that would leave the valid set (see the module docstring)."""
 
     def __init__(self, model: KinematicModel, config: ShieldConfig | None = None,
-                 bucket: int = 64):
+                 bucket: int = 64, step_bound: torch.Tensor | None = None):
+        """`step_bound (13,)`: the largest joint change per step (velocity limit x dt), which a
+        projected step must respect too."""
         if bucket < 1:
             raise ValueError(f"SafetyShield: bucket must be >= 1, got {bucket}")
         self.model = model
         self.cfg = config or ShieldConfig()
         self.bucket = bucket
+        self.step_bound = step_bound
+        self._ik = None
+        if self.cfg.project:
+            from kin_train.baselines.constrained import ConstrainedConfig, ConstrainedIK
+
+            self._ik = ConstrainedIK(model, ConstrainedConfig(min_margin=self.cfg.min_margin,
+                                                              eps=self.cfg.eps))
         if model.compiled:  # compile the padded call now, not in the middle of a rollout
             self._evaluate(torch.zeros(1, model.lower.shape[-1], dtype=model.dtype,
                                        device=model.device))
@@ -104,8 +119,13 @@ class SafetyShield:
         rows = bad.nonzero().squeeze(1)
         if rows.numel() == 0:
             return rows, q_next[:0], _take(state_next, rows), stayed
-        f = torch.tensor(self.cfg.fractions, dtype=q_prev.dtype, device=q_prev.device)
+        fractions = self.cfg.fractions
         q0, dq = q_prev[rows], q_next[rows] - q_prev[rows]
+        if self._ik is not None:
+            s0 = self._evaluate(q0)
+            dq = self._ik.project(q0, dq, s0.margin, s0.pair_depth, self.step_bound)
+            fractions = (1.0, *fractions)
+        f = torch.tensor(fractions, dtype=q_prev.dtype, device=q_prev.device)
         cand = (q0[None] + f[:, None, None] * dq[None]).reshape(-1, q0.shape[1])  # (F R, 13)
         states = self._evaluate(cand)
         n_r = rows.numel()
@@ -113,7 +133,7 @@ class SafetyShield:
         ok[-1] = True  # staying put is the last resort (valid whenever q_prev was)
         pick = ok.to(torch.int8).argmax(0)  # the first (largest) valid fraction per row
         flat = pick * n_r + torch.arange(n_r, device=pick.device)
-        stayed[rows] = pick == len(self.cfg.fractions) - 1
+        stayed[rows] = pick == len(fractions) - 1
         return rows, cand[flat], _take(states, flat), stayed
 
 

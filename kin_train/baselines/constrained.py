@@ -108,6 +108,36 @@ class ConstrainedIK:
         eps = self.cfg.eps
         return (margin >= self.min_margin + eps) & (depth.amax(-1) <= -eps)
 
+    def constraints(self, q: torch.Tensor, margin: torch.Tensor, depth: torch.Tensor, lin
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The linearised constraints on a step dq at valid `q (N, 13)` (margins `(N,)`, pair
+        depths `(N, P)`, `lin` its Linearization): bounds `lb, ub (N, 13)` (joint limits) and
+        rows `C (N, 1 + k, 13)`, `b (N, 1 + k)` with C dq <= b (ZMP margin, the k closest
+        pairs; b = inf for pairs beyond `activation`). dq = 0 is always feasible."""
+        cfg, m = self.cfg, self.model
+        lb = (m.lower - q).clamp_max(0.0)
+        ub = (m.upper - q).clamp_min(0.0)
+        C = torch.cat([-lin.margin_grad[:, None, :], lin.pair_grad], dim=1)
+        b_margin = cfg.gain * (margin - self.min_margin - cfg.eps - cfg.buffer)
+        b_pairs = cfg.gain * (-lin.pair_depth - cfg.eps - cfg.buffer)
+        b = torch.cat([b_margin[:, None], b_pairs], dim=1).clamp_min(0.0)
+        off = torch.cat([torch.zeros_like(b_margin[:, None], dtype=torch.bool),
+                         lin.pair_depth <= -cfg.activation], dim=1)
+        return lb, ub, C, torch.where(off, torch.inf, b)
+
+    @torch.no_grad()
+    def project(self, q: torch.Tensor, dq: torch.Tensor, margin: torch.Tensor,
+                depth: torch.Tensor, bound: torch.Tensor | None = None) -> torch.Tensor:
+        """The step closest to `dq (N, 13)` (Euclidean, in joint space) that satisfies the
+        linearised constraints at valid `q` (see `constraints`), with |dq_j| <= `bound (13,)`
+        if given: a safety filter's projection (kin_train.shield)."""
+        lin = self.lin.linearize(q, depth, self.cfg.k_pairs, self.cfg.activation)
+        lb, ub, C, b = self.constraints(q, margin, depth, lin)
+        if bound is not None:
+            lb, ub = torch.maximum(lb, -bound), torch.minimum(ub, bound)
+        eye = torch.eye(q.shape[1], dtype=q.dtype, device=q.device).expand(q.shape[0], -1, -1)
+        return solve_qp(eye, -dq, lb, ub, C, b, max_iter=self.cfg.qp_iters).x
+
     @torch.no_grad()
     def step_direction(self, q: torch.Tensor, e: torch.Tensor, margin: torch.Tensor,
                        depth: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
@@ -124,15 +154,7 @@ class ConstrainedIK:
             wj = cfg.posture_weight * f / (m.upper - m.lower) ** 2  # (N, 13)
             H = H + torch.diag_embed(wj)
             c = c - wj * f * cfg.posture_step * (0.5 * (m.lower + m.upper) - q)
-        lb = (m.lower - q).clamp_max(0.0)
-        ub = (m.upper - q).clamp_min(0.0)
-        C = torch.cat([-lin.margin_grad[:, None, :], lin.pair_grad], dim=1)
-        b_margin = cfg.gain * (margin - self.min_margin - cfg.eps - cfg.buffer)
-        b_pairs = cfg.gain * (-lin.pair_depth - cfg.eps - cfg.buffer)
-        b = torch.cat([b_margin[:, None], b_pairs], dim=1).clamp_min(0.0)
-        off = torch.cat([torch.zeros_like(b_margin[:, None], dtype=torch.bool),
-                         lin.pair_depth <= -cfg.activation], dim=1)
-        b = torch.where(off, torch.inf, b)
+        lb, ub, C, b = self.constraints(q, margin, depth, lin)
         dq = solve_qp(H, c, lb, ub, C, b, max_iter=cfg.qp_iters).x
         # Trust region: scale the whole step (the feasible set is convex and holds dq = 0, so
         # the scaled step stays feasible).

@@ -21,7 +21,7 @@ LEAN = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
 STILL = robot.UPPER_BODY_STANDING
 
 
-def _run(model, shield: bool, steps: int = 60):
+def _run(model, shield: bool | ShieldConfig, steps: int = 60):
     q = np.stack([robot.UPPER_BODY_STANDING] * 3)
     targets = torch.as_tensor(np.stack([COLLIDE, LEAN, STILL]))
 
@@ -55,6 +55,40 @@ def test_shield_keeps_a_colliding_and_a_toppling_motion_valid(request, model64, 
     torch.testing.assert_close(safe.q[:, 2], free.q[:, 2], rtol=0, atol=0)
     # the colliding row still moves until it is close to contact, it does not freeze at once
     assert (safe.q[-1, 0] - safe.q[0, 0]).abs().max() > 0.3
+
+
+def test_projection_slides_along_the_constraint(model64):
+    """With `project`, an invalid step is first projected onto the linearised constraints: the
+    colliding and the toppling motions stay valid, are held less, and get at least as close
+    to their targets as when the shield only shortens."""
+    plain = _run(model64, shield=True)
+    slide = _run(model64, shield=ShieldConfig(project=True))
+    states = evaluate_path(model64, slide.q, slide.goals)
+    assert not (states.collided | states.unstable).any()
+    assert slide.held.sum() <= plain.held.sum() and slide.shielded[:, :2].any()
+    targets = torch.as_tensor(np.stack([COLLIDE, LEAN]))
+    gap_plain = (plain.q[-1, :2] - targets).norm(dim=-1)
+    gap_slide = (slide.q[-1, :2] - targets).norm(dim=-1)
+    assert (gap_slide <= gap_plain + 1e-9).all() and (gap_slide < gap_plain - 0.05).any()
+
+
+def test_project_finds_the_closest_feasible_step(model64):
+    """ConstrainedIK.project against its definition on a case with a known answer: far from
+    every constraint the projection of a small step is the step itself; pushed past a joint
+    limit it is clipped there."""
+    from kin_train.baselines.constrained import ConstrainedIK
+
+    ik = ConstrainedIK(model64)
+    q = torch.as_tensor(STILL)[None]
+    s = model64(q)
+    small = torch.full((1, 13), 1e-3, dtype=torch.float64)
+    torch.testing.assert_close(ik.project(q, small, s.margin, s.pair_depth), small)
+    far = torch.zeros(1, 13, dtype=torch.float64)
+    far[0, 0] = 10.0  # way past the first joint's upper limit
+    out = ik.project(q, far, s.margin, s.pair_depth)
+    assert out[0, 0] <= model64.upper[0] - q[0, 0] + 1e-12
+    bound = torch.full((13,), 0.01, dtype=torch.float64)
+    assert ik.project(q, far, s.margin, s.pair_depth, bound).abs().max() <= 0.01 + 1e-12
 
 
 def test_correct_takes_the_largest_valid_fraction(model64):
