@@ -126,6 +126,13 @@ def summarise(dyn: list[dict], kin: list[dict]) -> dict:
                 "instability_source": _counts([r.get("instability_source", "")
                                                for r in records if r.get("instability_source")]),
             })
+            if any("governor_slowed_steps" in r for r in records):  # the ZMP governor was on
+                slowed = [r.get("governor_slowed_steps", 0) for r in records]
+                short = [r.get("governor_short_steps", 0) for r in records]
+                out["governor"] = {"episodes_slowed": int(sum(x > 0 for x in slowed)),
+                                   "slowed_steps": int(sum(slowed)),
+                                   "max_slowed_steps": int(max(slowed)),
+                                   "short_steps": int(sum(short))}
         return out
 
     k_rate = float(k_ok.mean())
@@ -192,6 +199,10 @@ def table(summary: dict) -> str:
         ("diverged", "-", str(summary["diverged"])),
         ("foot slip max (mm)", "-", f(d["foot_slip_mm"]["max"])),
     ]
+    if "governor" in d:
+        g = d["governor"]
+        rows.append(("episodes slowed by the governor", "-",
+                     f"{g['episodes_slowed']} ({g['slowed_steps']} steps)"))
     w0 = max(len(r[0]) for r in rows)
     lines = [f"{'':{w0}}  {'kinematic':>12}  {'dynamic':>12}"]
     lines += [f"{a:{w0}}  {b:>12}  {c:>12}" for a, b, c in rows]

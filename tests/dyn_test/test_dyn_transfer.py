@@ -132,6 +132,13 @@ def test_summary_rates_and_ratio():
     assert s["dynamic"]["final_error_mm"]["left"]["mean"] == pytest.approx(1.0)
     assert s["dynamic"]["unstable_fraction"] == 0.25
     assert "transfer ratio" in table(s)
+    assert "governor" not in s["dynamic"]
+    for r, (slowed, short) in zip(dyn, [(0, 0), (5, 1), (2, 0), (0, 0)], strict=True):
+        r.update(governor_slowed_steps=slowed, governor_short_steps=short)
+    g = summarise(dyn, kin)["dynamic"]["governor"]
+    assert g == {"episodes_slowed": 2, "slowed_steps": 7, "max_slowed_steps": 5,
+                 "short_steps": 1}
+    assert "episodes slowed by the governor" in table(summarise(dyn, kin))
 
 
 def test_renderer_falls_back_to_matplotlib_without_gl(scene_model, monkeypatch):
