@@ -219,8 +219,7 @@ class ReachEnv:
         unstable = state.margin < cfg.min_margin
         new_reward = sum(reward_terms(dist, state.collided | unstable, cfg).values())
         self.q = self.q.index_copy(0, rows, q)
-        self.state = KinematicState(*(getattr(self.state, name).index_copy(0, rows, getattr(state, name))
-                                      for name in KinematicState.__dataclass_fields__))
+        self.state = self.state.index_copy(rows, state)
         obs = build_observation(q, state.hands, goals, state.collided, unstable, state.spine_top)
         self.obs = self.obs.index_copy(0, rows, obs)
         self.episode_return = self.episode_return.index_add(0, rows, new_reward - reward[rows])

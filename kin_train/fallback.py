@@ -25,17 +25,12 @@ import torch
 
 from kin_train.baselines.constrained import ConstrainedConfig, ConstrainedIK
 from kin_train.env import EnvConfig
-from kin_train.model import KinematicModel, KinematicState
+from kin_train.model import KinematicModel
 
 #: The constrained solver's defaults with a budget of 30 iterations: on the 79 rows of the
 #: default set that the (unshielded) policy+refine left over 1 mm, it solved 59 in 30
 #: iterations and 60 in 200, at twice the time.
 FALLBACK_CONFIG = replace(ConstrainedConfig(), max_iters=30)
-
-
-def _valid(state: KinematicState, min_margin: float) -> torch.Tensor:
-    """(N,) bool on the CPU: stable with `min_margin` and collision-free."""
-    return ((state.margin >= min_margin) & ~state.collided).cpu()
 
 
 def _pad(path: torch.Tensor, length: int) -> torch.Tensor:
@@ -71,7 +66,7 @@ def with_fallback(
     with torch.no_grad():
         end = model(q_path[-1].to(model.device, model.dtype))
     err = (end.hands - g).norm(dim=-1).amax(-1).cpu()
-    valid = _valid(end, min_margin)
+    valid = end.valid(min_margin).cpu()
     rows = ((err >= tol) | ~valid).nonzero().squeeze(1)
     info = {"tol_m": tol, "rows": int(rows.numel()), "replaced": 0,
             "config": {"max_iters": cfg.max_iters}}
@@ -82,7 +77,7 @@ def with_fallback(
     with torch.no_grad():
         new_end = model(result.q_final.to(model.device, model.dtype))
     new_err = (new_end.hands - g[rows.to(model.device)]).norm(dim=-1).amax(-1).cpu()
-    better = _valid(new_end, min_margin) & ((new_err < err[rows]) | ~valid[rows])
+    better = new_end.valid(min_margin).cpu() & ((new_err < err[rows]) | ~valid[rows])
     length = max(q_path.shape[0], result.q_path.shape[0])
     out = _pad(q_path, length).clone()
     take = rows[better]

@@ -36,6 +36,37 @@ class KinematicState:
         """(N,) bool: any checked pair overlaps."""
         return (self.pair_depth > 0).any(dim=-1)
 
+    def valid(self, min_margin: float, eps: float = 0.0) -> torch.Tensor:
+        """(N,) bool: see `is_valid`."""
+        return is_valid(self.margin, self.pair_depth, min_margin, eps)
+
+    def take(self, index: torch.Tensor | slice) -> KinematicState:
+        """The rows `index` of every field."""
+        return KinematicState(*(getattr(self, name)[index] for name in _STATE_FIELDS))
+
+    def index_copy(self, rows: torch.Tensor, other: KinematicState) -> KinematicState:
+        """A copy with rows `rows (R,)` of every field replaced by `other`'s (R rows)."""
+        return KinematicState(*(getattr(self, name).index_copy(0, rows, getattr(other, name))
+                                for name in _STATE_FIELDS))
+
+    @staticmethod
+    def cat(states: list[KinematicState]) -> KinematicState:
+        """The states' rows one after the other."""
+        return KinematicState(*(torch.cat([getattr(s, name) for s in states])
+                                for name in _STATE_FIELDS))
+
+
+_STATE_FIELDS = tuple(KinematicState.__dataclass_fields__)
+
+
+def is_valid(margin: torch.Tensor, pair_depth: torch.Tensor, min_margin: float,
+             eps: float = 0.0) -> torch.Tensor:
+    """(N,) bool: stable with `min_margin + eps` (ZMP margins `(N,)`, m) and every checked box
+    pair apart by at least `eps` (depths `(N, P)`). eps = 0 is the evaluation's judgement
+    (margin at least min_margin, no pair overlapping); solvers and the shield accept steps
+    with a small eps > 0, to stay valid under a model of another dtype."""
+    return (margin >= min_margin + eps) & (pair_depth.amax(-1) <= -eps)
+
 
 def support_polygon() -> np.ndarray:
     """Vertices `(V, 2)` (counter-clockwise, world x-y) of the convex hull of both soles in the

@@ -90,7 +90,7 @@ def perturbed_valid(
                                 dtype=model.dtype, device=model.device) * sigma
             cand = torch.minimum(torch.maximum(q_centre[idx] + noise, model.lower), model.upper)
             s = model(cand)
-            ok = (s.margin >= min_margin) & ~s.collided
+            ok = s.valid(min_margin)
             out[idx[ok]] = cand[ok]
             todo[idx[ok]] = False
     return out

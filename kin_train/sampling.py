@@ -38,7 +38,7 @@ def sample_valid(
         q = uniform_configurations(model, max(2 * (n - have), 256), generator)
         with torch.no_grad():
             state = model.eager(q)
-        ok = (state.margin >= min_margin) & ~state.collided
+        ok = state.valid(min_margin)
         qs.append(q[ok])
         hands.append(state.hands[ok])
         spines.append(state.spine_top[ok])

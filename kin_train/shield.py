@@ -95,13 +95,11 @@ class SafetyShield:
             chunk = q[i:i + b]
             pad = chunk[:1].expand(b - chunk.shape[0], -1)
             parts.append(self.model(torch.cat([chunk, pad])))
-        return KinematicState(*(torch.cat([getattr(p, name) for p in parts])[:m]
-                                for name in _FIELDS))
+        return KinematicState.cat(parts).take(slice(0, m))
 
     def valid(self, state: KinematicState) -> torch.Tensor:
         """(N,) bool: stable with the buffered margin and every box pair apart by eps."""
-        eps = self.cfg.eps
-        return (state.margin >= self.cfg.min_margin + eps) & (state.pair_depth.amax(-1) <= -eps)
+        return state.valid(self.cfg.min_margin, self.cfg.eps)
 
     @torch.no_grad()
     def correct(self, q_prev: torch.Tensor, q_next: torch.Tensor, state_next: KinematicState
@@ -118,7 +116,7 @@ class SafetyShield:
         stayed = torch.zeros_like(bad)
         rows = bad.nonzero().squeeze(1)
         if rows.numel() == 0:
-            return rows, q_next[:0], _take(state_next, rows), stayed
+            return rows, q_next[:0], state_next.take(rows), stayed
         fractions = self.cfg.fractions
         q0, dq = q_prev[rows], q_next[rows] - q_prev[rows]
         if self._ik is not None:
@@ -134,12 +132,4 @@ class SafetyShield:
         pick = ok.to(torch.int8).argmax(0)  # the first (largest) valid fraction per row
         flat = pick * n_r + torch.arange(n_r, device=pick.device)
         stayed[rows] = pick == len(fractions) - 1
-        return rows, cand[flat], _take(states, flat), stayed
-
-
-_FIELDS = tuple(KinematicState.__dataclass_fields__)
-
-
-def _take(state: KinematicState, index: torch.Tensor) -> KinematicState:
-    """The rows `index` of every field of `state`."""
-    return KinematicState(*(getattr(state, name)[index] for name in _FIELDS))
+        return rows, cand[flat], states.take(flat), stayed

@@ -36,7 +36,7 @@ from kin_train.baselines.common import SolveResult, clip_to_limits, stack_path
 from kin_train.baselines.kinematics import Linearizer
 from kin_train.baselines.qp import solve_qp
 from kin_train.env import EnvConfig
-from kin_train.model import KinematicModel
+from kin_train.model import KinematicModel, is_valid
 
 
 @dataclass
@@ -105,8 +105,7 @@ class ConstrainedIK:
 
     def valid(self, margin: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         """(N,) bool: the acceptance test (stricter than the evaluation's by eps)."""
-        eps = self.cfg.eps
-        return (margin >= self.min_margin + eps) & (depth.amax(-1) <= -eps)
+        return is_valid(margin, depth, self.min_margin, self.cfg.eps)
 
     def constraints(self, q: torch.Tensor, margin: torch.Tensor, depth: torch.Tensor, lin
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
