@@ -48,11 +48,12 @@ SOLVERS: dict[str, str] = {
     "policy+shield": "the same rollout through kin_train.shield: a step that would leave the "
                      "valid set is shortened (1/2, 1/4, 1/8 of it) or not taken, and a row "
                      "sent back stays there",
-    "policy+refine": "shielded policy for its first 100 steps, then kin_train.refine on the "
+    "policy+refine": "shielded policy for its first 60 steps, then kin_train.refine on the "
                      "configurations it reached",
-    "hybrid": "policy+refine, then the pairs it leaves over 1 mm (or invalid) re-planned from "
-              "q_start by (b), capped at 30 iterations (kin_train.fallback); the path that "
-              "ends valid and closer is kept (replaced rows count (b)'s iterations)",
+    "hybrid": "policy+refine, then for the pairs it leaves over 1 mm (or invalid) goal "
+              "configurations refined from the nearest of 32768 valid postures, reached by a "
+              "straight joint-space segment at the velocity limits whose every step is checked "
+              "(kin_train.fallback; the pool's one-off sampling is not timed)",
     "dls": "(a) damped least squares on the 6x13 hand Jacobian, clipped to joint limits; "
            "stability and collision ignored",
     "constrained": "(b) constrained IK: batched QP with linearised ZMP-margin and box-depth "
@@ -65,12 +66,12 @@ SOLVERS: dict[str, str] = {
 }
 POLICY_SOLVERS = ("policy", "policy+shield", "policy+refine", "hybrid")
 MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
-#: Policy steps before refinement in `policy+refine` (without --steps): by then the policy has
-#: done what it can (default set, the policy of runs/ema-desync: 92.2 % within 1 mm after
-#: refinement from step 100, 92.1 % from step 150; the shipped policy, shielded: 91.6 % from
-#: step 100, 91.3 % from 80, 90.7 % from 60), and the last third of the rollout is a third of
-#: its time.
-REFINE_AFTER_STEPS = 100
+#: Policy steps before refinement in `policy+refine` and `hybrid` (without --steps): by then
+#: the policy has done most of what it can (the shipped policy, shielded, on the default set:
+#: 91.6 % within 1 mm after refinement from step 100, 91.3 % from 80, 90.7 % from 60, at 0.90
+#: vs 0.74 ms per pair), and what it would still do by step 100 the hybrid's fallback does
+#: for less (100.0 % from step 60 and from step 100, 1.43 vs 1.54 ms per pair).
+REFINE_AFTER_STEPS = 60
 NEAR_GOAL_SIGMA = 0.03  # rad
 
 
@@ -222,9 +223,11 @@ def run_solver(
                      "refine_invalid_start": int(rinfo["invalid_start"].sum())}
             elapsed += rinfo["time_s"]
         if solver == "hybrid":
-            from kin_train.fallback import with_fallback
+            from kin_train.fallback import ConfigurationPool, with_fallback
 
-            q_path, iterations, finfo = with_fallback(q_path, iterations, q0, g, model64)
+            pool = ConfigurationPool(model64)  # one-off set-up, like the compile: not timed
+            q_path, iterations, finfo = with_fallback(q_path, iterations, q0, g, model64, pool)
+            finfo["pool_setup_s"] = round(pool.setup_time_s, 2)
             info["fallback"] = finfo
             elapsed += finfo["time_s"]
         return _judge(solver, model64, q_path, g, iterations, elapsed, info=info)
@@ -387,7 +390,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="which solver to evaluate (default: policy)")
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="policy rollout steps (default: the episode length, 150; "
-                        "policy+refine and hybrid: 100 steps, then refinement)")
+                        "policy+refine and hybrid: 60 steps, then refinement)")
     parser.add_argument("--limit", type=positive_int, default=None,
                         help="evaluate only the first N pairs")
     parser.add_argument("--sigma", type=float, default=NEAR_GOAL_SIGMA,

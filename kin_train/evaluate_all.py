@@ -71,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
                         help="policy to evaluate (default: default_policy_path())")
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="policy rollout steps (default: the episode length, 150; "
-                        "policy+refine and hybrid: 100 steps, then refinement)")
+                        "policy+refine and hybrid: 60 steps, then refinement)")
     add_policy_arguments(parser)
     add_threads_argument(parser)
     args = parser.parse_args(argv)

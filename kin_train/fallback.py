@@ -1,36 +1,102 @@
-"""A classical fallback for the pairs a learned solver leaves unsolved.
+"""A global fallback for the pairs a learned solver leaves unsolved: goal configurations from a
+pool of valid postures, reached by a checked straight joint-space segment.
 
-    from kin_train.fallback import with_fallback
-    q_path, iterations, info = with_fallback(q_path, iterations, q_start, goals, model)
+    from kin_train.fallback import ConfigurationPool, with_fallback
+    pool = ConfigurationPool(model)                       # once per robot (about 2 s)
+    q_path, iterations, info = with_fallback(q_path, iterations, q_start, goals, model, pool)
 
-The policy (with refinement) solves most pairs in a fraction of a millisecond each; the pairs
-it misses are mostly far misses where it went around the wrong side of an arm or the torso, and
-the constrained QP IK of `kin_train.baselines.constrained` solves most of those from the start
-configuration. `with_fallback` re-plans exactly those rows: every row whose path ends with a
-hand further than `tol` from its goal, or in an invalid configuration, is solved again from its
-start by the constrained IK (batched over those rows, a capped iteration budget), and the new
-path replaces the old one where it ends valid and either closer to the goals or where the old
-one ended invalid. Only the ends are checked here: the constrained solver's line search keeps
-its paths valid at every step from a valid start, and the paths it is given are assumed valid
-along the way too (the shielded policy's and the refinement's are, by construction). The
-planner decides before anything is executed: the path judged is the one returned.
+The policy (with refinement) solves most pairs in a fraction of a millisecond each; what it
+misses are mostly far misses, where it went around the wrong side of an arm or the torso and
+stalled. Local methods (the constrained QP IK from the start or from the policy's end) fix
+only part of those: they follow the same greedy descent. This fallback does not descend:
+
+1. **Goal configurations.** For every unsolved row, the `k` postures of a pool of valid
+   configurations whose hands are nearest the goals (6-D distance) are refined onto the goals
+   (`kin_train.refine`: constrained Gauss-Newton, valid at every iterate). Those that end
+   within `tol`, valid, are goal configurations.
+2. **Connection.** The straight joint-space segment from the row's end configuration (if it
+   is valid), else from its start, to a goal configuration, discretised so that no joint
+   moves more than one control step at its velocity limit (`velocity_limit * dt`, what one
+   policy action can do). It is accepted if every point on it is valid (ZMP margin at least
+   `min_margin + eps`, every checked box pair apart by `eps`), the test the evaluation
+   applies to every step. Candidates are tried nearest (fewest steps) first, from the end
+   before from the start; one batched model call per round.
+
+An accepted segment is appended to the row's path (from its end) or replaces the path (from
+its start); rows with no valid segment keep theirs. Only the ends of the given paths are
+checked: they are assumed valid along the way (the shielded policy's and the refinement's are,
+by construction). The planner decides before anything is executed: the path judged is the one
+returned.
 """
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import replace
+from dataclasses import dataclass
 
 import torch
 
-from kin_train.baselines.constrained import ConstrainedConfig, ConstrainedIK
+import robot
 from kin_train.env import EnvConfig
 from kin_train.model import KinematicModel
+from kin_train.refine import refine
+from kin_train.sampling import sample_valid
 
-#: The constrained solver's defaults with a budget of 30 iterations: on the 79 rows of the
-#: default set that the (unshielded) policy+refine left over 1 mm, it solved 59 in 30
-#: iterations and 60 in 200, at twice the time.
-FALLBACK_CONFIG = replace(ConstrainedConfig(), max_iters=30)
+#: Pool size: with 32768 postures the nearest ones are 5-10 cm from hard goal pairs, and the
+#: refinement brings at least one of 4 onto the goals for every unsolved pair of the default
+#: set (sampling them takes about 2 s in float64, once).
+POOL_SIZE = 32768
+#: Pool ranks tried per stage: the 8 nearest postures for every unsolved row, then the 9th to
+#: 32nd for the rows the first stage leaves (on the default set after 60 policy steps and the
+#: refinement: 92 of 93 rows, then 1 of 1).
+NEIGHBOURS = (8, 32)
+#: Refinement iterations from a pool posture onto the goals (they start 5-10 cm away; the
+#: refinement's own 12 reach 0.1 % more goal configurations at 1.5x the time).
+GOAL_REFINE_ITERS = 8
+
+
+class ConfigurationPool:
+    """Valid configurations `q (P, 13)` and their hand positions `hands (P, 2, 3)` (world
+    frame, m), sampled once with a fixed seed on `model` (its dtype and device)."""
+
+    def __init__(self, model: KinematicModel, size: int = POOL_SIZE, seed: int = 0,
+                 min_margin: float | None = None):
+        if size < 1:
+            raise ValueError(f"ConfigurationPool: size must be positive, got {size}")
+        min_margin = EnvConfig().min_margin if min_margin is None else min_margin
+        t0 = time.perf_counter()
+        generator = torch.Generator(model.device).manual_seed(seed)
+        self.q, self.hands, _ = sample_valid(model, size, generator, min_margin)
+        self.setup_time_s = time.perf_counter() - t0
+
+    def nearest(self, goals: torch.Tensor, k: int) -> torch.Tensor:
+        """The `k` pool configurations `(N, k, 13)` whose hands are nearest `goals (N, 2, 3)`
+        (Euclidean distance over both hands' 6 coordinates), nearest first."""
+        d = torch.cdist(goals.reshape(-1, 6).to(self.hands), self.hands.reshape(-1, 6))
+        idx = d.topk(min(k, d.shape[1]), dim=1, largest=False).indices
+        return self.q[idx]
+
+
+def segment_steps(q_from: torch.Tensor, q_to: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
+    """Steps `(N,)` (at least 1) of straight segments `q_from -> q_to (N, 13)` so that no joint
+    moves more than `step (13,)` per step."""
+    return ((q_to - q_from).abs() / step).amax(-1).ceil().clamp_min(1).long()
+
+
+def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tensor,
+                   steps: torch.Tensor, min_margin: float, eps: float) -> torch.Tensor:
+    """Whether every point `q_from + (i / steps) (q_to - q_from)`, i = 1..steps, of each
+    segment `(N, 13)` is valid: `(N,)` bool. All points of all segments in one model call."""
+    seg = torch.repeat_interleave(torch.arange(steps.shape[0], device=steps.device), steps)
+    first = torch.cumsum(steps, 0) - steps
+    i = torch.arange(seg.shape[0], device=steps.device) - first[seg] + 1
+    t = (i.to(q_from.dtype) / steps[seg].to(q_from.dtype))[:, None]
+    points = q_from[seg] + t * (q_to[seg] - q_from[seg])
+    with torch.no_grad():
+        ok = model(points).valid(min_margin, eps)
+    bad = torch.zeros(steps.shape[0], dtype=torch.long, device=steps.device)
+    return bad.index_add_(0, seg, (~ok).long()) == 0
 
 
 def _pad(path: torch.Tensor, length: int) -> torch.Tensor:
@@ -39,50 +105,144 @@ def _pad(path: torch.Tensor, length: int) -> torch.Tensor:
     return path if extra <= 0 else torch.cat([path, path[-1:].expand(extra, -1, -1)])
 
 
+@dataclass
+class _Segments:
+    """The chosen segment per row: `found (R,)`, `from_end (R,)`, `q_from`, `q_to (R, 13)`,
+    `steps (R,)`; rows not found have arbitrary values."""
+
+    found: torch.Tensor
+    from_end: torch.Tensor
+    q_from: torch.Tensor
+    q_to: torch.Tensor
+    steps: torch.Tensor
+
+
+def _connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
+             q_start: torch.Tensor, goals: torch.Tensor, seeds: torch.Tensor, tol: float,
+             min_margin: float, eps: float) -> tuple[_Segments, torch.Tensor]:
+    """Steps 1 and 2 of the module docstring for R rows: `q_end`, `q_start (R, 13)`, `end_ok
+    (R,)`, `goals (R, 2, 3)`, pool `seeds (R, k, 13)` (float64, CPU). Returns the segments and
+    which rows have at least one goal configuration `(R,)`."""
+    r, k = seeds.shape[:2]
+    dev, dt = model.device, model.dtype
+    q_goal, rinfo = refine(seeds.reshape(-1, 13).to(dev, dt),
+                           goals.to(dev, dt).repeat_interleave(k, 0), model, max_iters=GOAL_REFINE_ITERS)
+    reached = ((rinfo["error_after"] < tol) & ~rinfo["invalid_start"]).reshape(r, k)
+    q_goal = q_goal.reshape(r, k, 13).to("cpu", torch.float64)
+    # candidates (origin, goal configuration): from the end first (if valid), then from the
+    # start; fewest steps first within each
+    step = (model.velocity_limit * robot.CONTROL_DT).to("cpu", torch.float64)
+    cand_from = torch.stack([q_end, q_start], 1)[:, :, None].expand(r, 2, k, 13).reshape(r, -1, 13)
+    cand_to = q_goal[:, None].expand(r, 2, k, 13).reshape(r, -1, 13)
+    cand_steps = segment_steps(cand_from, cand_to, step)  # (R, 2k)
+    usable = torch.cat([reached & end_ok[:, None], reached], 1)
+    key = cand_steps.double() + (torch.arange(2 * k) >= k).double() * 1e6
+    order = torch.where(usable, key, math.inf).argsort(1)
+    # the first choice of every row in one model call, then all the other candidates of the
+    # rows it leaves in a second (a few rows with many candidates: one call, not one per rank)
+    chosen = torch.full((r,), -1, dtype=torch.long)
+    ok_sorted = torch.zeros(r, 2 * k, dtype=torch.bool)
+    for ranks in (slice(0, 1), slice(1, None)):
+        rr, jj = (usable.gather(1, order) & (chosen < 0)[:, None])[:, ranks].nonzero().unbind(1)
+        if rr.numel() == 0:
+            continue
+        jj = jj + ranks.start
+        c = order[rr, jj]
+        ok_sorted[rr, jj] = segments_valid(
+            model, cand_from[rr, c].to(dev, dt), cand_to[rr, c].to(dev, dt),
+            cand_steps[rr, c].to(dev), min_margin, eps).cpu()
+        first = ok_sorted.float().argmax(1)  # the best-ranked valid candidate
+        found = ok_sorted.any(1) & (chosen < 0)
+        chosen[found] = order[found, first[found]]
+    c = chosen.clamp_min(0)
+    rows = torch.arange(r)
+    segments = _Segments(chosen >= 0, chosen < k, cand_from[rows, c], cand_to[rows, c],
+                         cand_steps[rows, c])
+    return segments, reached.any(1)
+
+
 def with_fallback(
     q_path: torch.Tensor,
     iterations: torch.Tensor,
     q_start: torch.Tensor,
     goals: torch.Tensor,
     model: KinematicModel,
+    pool: ConfigurationPool | None = None,
     tol: float = 1e-3,
-    config: ConstrainedConfig | None = None,
+    neighbours: tuple[int, ...] = NEIGHBOURS,
     min_margin: float | None = None,
+    eps: float = 1e-5,
 ) -> tuple[torch.Tensor, torch.Tensor, dict]:
     """Re-plan the rows of `q_path (T+1, N, 13)` (float64, CPU; `iterations (N,)` its steps
-    per row) that end further than `tol` (m) from `goals (N, 2, 3)`, from `q_start (N, 13)`,
-    with the constrained IK on `model`. Valid: ZMP margin at least `min_margin` (default
-    EnvConfig's) and no box pair overlapping, as the evaluation judges.
+    per row) that end further than `tol` (m) from `goals (N, 2, 3)` or invalid, as the module
+    docstring describes. `q_start (N, 13)`: where each path starts; `pool`: built on `model`
+    if not given (its setup time is in the info, not in `time_s`). `neighbours`: increasing
+    pool ranks per stage: (8, 32) tries the 8 nearest postures for every row, then the 9th to
+    32nd for the rows still without a segment.
 
     Returns the new path `(T'+1, N, 13)`, iterations `(N,)` and info: `rows` (how many were
-    re-planned), `replaced` (how many paths were replaced), `time_s` (the whole fallback,
-    including the check) and the solver's settings."""
-    cfg = config or FALLBACK_CONFIG
+    re-planned), `replaced` (paths that now end at a goal configuration), `from_end` /
+    `from_start` (where their segments start), `goal_configs` (rows with at least one goal
+    configuration), `per_stage` (rows replaced per stage), `segment_steps_max`, `time_s` (the
+    whole fallback, including the checks) and `pool_setup_s`."""
     min_margin = EnvConfig().min_margin if min_margin is None else min_margin
-    t0 = time.perf_counter()
     if not tol > 0:
         raise ValueError(f"with_fallback: tol must be positive, got {tol}")
-    g = goals.to(model.device, model.dtype)
+    ranks = (0, *neighbours)
+    if any(b <= a for a, b in zip(ranks, ranks[1:])):
+        raise ValueError(f"with_fallback: neighbours must be positive and increasing, got "
+                         f"{neighbours}")
+    t0 = time.perf_counter()
     with torch.no_grad():
         end = model(q_path[-1].to(model.device, model.dtype))
-    err = (end.hands - g).norm(dim=-1).amax(-1).cpu()
-    valid = end.valid(min_margin).cpu()
-    rows = ((err >= tol) | ~valid).nonzero().squeeze(1)
-    info = {"tol_m": tol, "rows": int(rows.numel()), "replaced": 0,
-            "config": {"max_iters": cfg.max_iters}}
-    if rows.numel() == 0:
-        info["time_s"] = time.perf_counter() - t0
-        return q_path, iterations, info
-    result = ConstrainedIK(model, cfg).solve(q_start[rows], goals[rows])
-    with torch.no_grad():
-        new_end = model(result.q_final.to(model.device, model.dtype))
-    new_err = (new_end.hands - g[rows.to(model.device)]).norm(dim=-1).amax(-1).cpu()
-    better = new_end.valid(min_margin).cpu() & ((new_err < err[rows]) | ~valid[rows])
-    length = max(q_path.shape[0], result.q_path.shape[0])
-    out = _pad(q_path, length).clone()
-    take = rows[better]
-    out[:, take] = _pad(result.q_path, length)[:, better].to(out.dtype)
-    iterations = iterations.clone()
-    iterations[take] = result.iterations[better]
-    info.update(replaced=int(better.sum()), time_s=time.perf_counter() - t0)
+    end_ok = end.valid(min_margin, eps).cpu()
+    err = (end.hands - goals.to(end.hands)).norm(dim=-1).amax(-1).cpu()
+    rows = ((err >= tol) | ~end_ok).nonzero().squeeze(1)
+    info = {"tol_m": tol, "neighbours": list(neighbours), "rows": int(rows.numel()),
+            "replaced": 0, "from_end": 0, "from_start": 0, "goal_configs": 0, "per_stage": [],
+            "segment_steps_max": 0, "pool_setup_s": 0.0}
+    if rows.numel() and pool is None:  # a one-off set-up, reported apart from time_s
+        pool = ConfigurationPool(model, min_margin=min_margin)
+        info["pool_setup_s"] = pool.setup_time_s
+        t0 += pool.setup_time_s
+    out, iterations = q_path, iterations.clone()
+    has_goal = torch.zeros(rows.numel(), dtype=torch.bool)
+    todo = torch.arange(rows.numel())
+    for lo, hi in zip(ranks, ranks[1:]):
+        if todo.numel() == 0:
+            break
+        cols = rows[todo]
+        seeds = pool.nearest(goals[cols].to(pool.hands), hi)[:, lo:].to("cpu", torch.float64)
+        seg, reached = _connect(model, q_path[-1, cols], end_ok[cols], q_start[cols].double(),
+                                goals[cols].double(), seeds, tol, min_margin, eps)
+        has_goal[todo] |= reached
+        out, iterations = _append(out, iterations, cols, seg)
+        info["per_stage"].append(int(seg.found.sum()))
+        info["from_end"] += int((seg.found & seg.from_end).sum())
+        info["from_start"] += int((seg.found & ~seg.from_end).sum())
+        if seg.found.any():
+            info["segment_steps_max"] = max(info["segment_steps_max"],
+                                            int(seg.steps[seg.found].max()))
+        todo = todo[~seg.found]
+    info |= {"replaced": info["from_end"] + info["from_start"],
+             "goal_configs": int(has_goal.sum()), "time_s": time.perf_counter() - t0}
     return out, iterations, info
+
+
+def _append(q_path: torch.Tensor, iterations: torch.Tensor, cols: torch.Tensor,
+            seg: _Segments) -> tuple[torch.Tensor, torch.Tensor]:
+    """The paths with the found segments: appended after the row's last step (origin: its
+    end) or right after its start (origin: the start; the old path is dropped)."""
+    if not seg.found.any():
+        return q_path, iterations
+    begin = torch.where(seg.from_end, iterations[cols], 0)
+    length = max(q_path.shape[0], int((begin + seg.steps)[seg.found].max()) + 1)
+    out = _pad(q_path, length).clone()
+    iterations = iterations.clone()
+    for j in seg.found.nonzero().squeeze(1).tolist():
+        col, b, n = int(cols[j]), int(begin[j]), int(seg.steps[j])
+        t = torch.arange(1, n + 1, dtype=torch.float64)[:, None] / n
+        out[b + 1:b + n + 1, col] = seg.q_from[j] + t * (seg.q_to[j] - seg.q_from[j])
+        out[b + n + 1:, col] = seg.q_to[j]
+        iterations[col] = b + n
+    return out, iterations

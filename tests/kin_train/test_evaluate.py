@@ -144,6 +144,22 @@ def test_paper_actor_policies_evaluate_in_float32(tmp_path, goal_file):
     assert summary["info"]["policy_matmul"] == "float32"
 
 
+def test_hybrid_solves_what_an_untrained_policy_leaves(tmp_path, goal_file, tiny_policy):
+    """The hybrid row on an untrained policy: the fallback re-plans the rows left over 1 mm
+    and every path stays valid; the row's time includes the fallback's."""
+    out = tmp_path / "res" / "hybrid"
+    rc = evaluate.main(["--goals", str(goal_file), "--out", str(out), "--checkpoint",
+                        str(tiny_policy), "--solver", "hybrid", "--steps", "3", "--limit", "6",
+                        "--no-compile"])
+    assert rc == 0
+    summary, arrays = evaluate.load_evaluation(out)
+    fb = summary["info"]["fallback"]
+    assert fb["rows"] == int((~arrays["success_1mm"]).sum()) + fb["replaced"]
+    assert fb["replaced"] >= 1 and fb["pool_setup_s"] > 0
+    assert summary["metrics"]["violation_path"]["any"] == 0.0
+    assert arrays["success_1mm"].sum() >= fb["replaced"]
+
+
 def test_solver_cli_and_refine_near_goal(tmp_path, goal_file):
     rc = evaluate.main(["--goals", str(goal_file), "--out", str(tmp_path / "c"), "--solver",
                         "refine-near-goal"])

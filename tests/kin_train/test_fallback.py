@@ -1,65 +1,120 @@
-"""The classical fallback: only unsolved rows are re-planned, and only a closer end replaces."""
+"""The global fallback: only unsolved rows are re-planned, every added step is checked and
+within one control step of motion, and rows it cannot connect keep their paths."""
 
 from __future__ import annotations
 
-from dataclasses import replace
-
+import pytest
 import torch
 
-from kin_train.baselines.constrained import solve_constrained
-from kin_train.fallback import FALLBACK_CONFIG, with_fallback
+import robot
+from kin_train.fallback import ConfigurationPool, segment_steps, segments_valid, with_fallback
 from kin_train.goals import generate_goal_set
 from kin_train.metrics import evaluate_path
 
+MIN_MARGIN, EPS = 0.01, 1e-5
 
-def _pairs(model, n=6):
-    pairs = generate_goal_set(n=n, seed=11, model=model)
+
+@pytest.fixture(scope="module")
+def pool(model64):
+    return ConfigurationPool(model64, size=4096, seed=3)
+
+
+def _pairs(model, n=6, seed=11):
+    pairs = generate_goal_set(n=n, seed=seed, model=model)
     return (torch.as_tensor(pairs["q_start"], dtype=torch.float64),
             torch.as_tensor(pairs["goals"], dtype=torch.float64),
             torch.as_tensor(pairs["q_goal"], dtype=torch.float64))
 
 
-def test_unsolved_rows_get_the_constrained_path(model64):
+def _step(model):
+    return (model.velocity_limit * robot.CONTROL_DT).double()
+
+
+def test_nearest_is_a_sort_of_the_pool_by_hand_distance(pool):
+    goals = pool.hands[:5] + 0.03
+    near = pool.nearest(goals, 3)
+    d = (pool.hands.reshape(1, -1, 6) - goals.reshape(-1, 1, 6)).norm(dim=-1)
+    torch.testing.assert_close(near, pool.q[d.argsort(1)[:, :3]])
+
+
+def test_segment_check_equals_a_point_by_point_check(model64, pool):
+    # segments between random pool postures: some cross a collision or an unstable posture
+    gen = torch.Generator().manual_seed(0)
+    a = pool.q[torch.randint(0, 4096, (40,), generator=gen)]
+    b = pool.q[torch.randint(0, 4096, (40,), generator=gen)]
+    steps = segment_steps(a, b, _step(model64))
+    got = segments_valid(model64, a, b, steps, MIN_MARGIN, EPS)
+    ref = []
+    for j in range(40):
+        t = torch.arange(1, int(steps[j]) + 1, dtype=torch.float64)[:, None] / steps[j]
+        ref.append(bool(model64(a[j] + t * (b[j] - a[j])).valid(MIN_MARGIN, EPS).all()))
+    assert got.tolist() == ref
+    assert 0 < sum(ref) < 40  # both outcomes occur: the check can fail
+    # no joint moves more than one control step at its velocity limit
+    assert ((b - a).abs() / steps[:, None] <= _step(model64) + 1e-12).all()
+
+
+def test_unsolved_rows_get_checked_segments_to_goal_configurations(model64, pool):
     q0, g, q_goal = _pairs(model64)
-    # a "solver" that solved rows 0-2 exactly (it ended at their goal configurations, in 3
-    # steps) and left rows 3-5 at their starts
+    # a "solver" that solved rows 0-2 exactly (ended at their goal configurations in 2 steps)
+    # and left rows 3-5 at their starts
     solved = torch.arange(6) < 3
     path = torch.stack([q0, q0, torch.where(solved[:, None], q_goal, q0)])
     its = torch.full((6,), 2)
-    out, iterations, info = with_fallback(path, its, q0, g, model64)
-    assert info["rows"] == 3 and info["replaced"] >= 1
-    ref = solve_constrained(q0[3:], g[3:], model64, FALLBACK_CONFIG)
-    n = ref.q_path.shape[0]
-    torch.testing.assert_close(out[:3, :3], path[:, :3])  # solved rows untouched ...
-    torch.testing.assert_close(out[-1, :3], q_goal[:3])  # ... and held at their end
-    err_before = (model64(q0[3:]).hands - g[3:]).norm(dim=-1).amax(-1)
-    err_ref = (model64(ref.q_final).hands - g[3:]).norm(dim=-1).amax(-1)
-    for k in range(3):
-        row = 3 + k
-        if err_ref[k] < err_before[k]:
-            torch.testing.assert_close(out[:n, row], ref.q_path[:, k])
-            assert iterations[row] == ref.iterations[k]
-        else:
-            torch.testing.assert_close(out[-1, row], q0[row])
+    out, iterations, info = with_fallback(path, its, q0, g, model64, pool)
+    assert info["rows"] == 3 and info["replaced"] == 3 and info["pool_setup_s"] == 0.0
+    torch.testing.assert_close(out[:3, :3], path[:, :3], rtol=0, atol=0)  # solved: untouched
+    torch.testing.assert_close(out[-1, :3], q_goal[:3], rtol=0, atol=0)
+    # the unsolved rows keep their old path up to its end (their ends are valid), then move
+    # at most one velocity step per step to a configuration within 1 mm of the goals
+    torch.testing.assert_close(out[:3, 3:], path[:, 3:], rtol=0, atol=0)
+    assert info["from_end"] == 3
+    motion = (out[1:, 3:] - out[:-1, 3:]).abs()
+    assert (motion <= _step(model64) + 1e-12).all()
     states = evaluate_path(model64, out, g, iterations)
     assert not (states.collided | states.unstable).any()
+    err = (model64(out[-1]).hands - g).norm(dim=-1).amax(-1)
+    assert (err < 1e-3).all()
+    assert (iterations[3:] > 2).all() and (iterations[:3] == 2).all()
+    torch.testing.assert_close(out[iterations, torch.arange(6)], out[-1])
 
 
-def test_a_worse_fallback_keeps_the_original_path(model64):
+def test_an_invalid_end_is_replanned_from_the_start(model64, pool):
     q0, g, q_goal = _pairs(model64, n=2)
-    # both rows end close to (not at) their goal: the fallback with no iterations ends at the
-    # start, further away, so nothing is replaced
-    near = q0 + 0.9 * (q_goal - q0)
-    path = torch.stack([q0, near])
-    out, iterations, info = with_fallback(path, torch.ones(2, dtype=torch.long), q0, g, model64,
-                                          config=replace(FALLBACK_CONFIG, max_iters=0))
-    assert info["rows"] == 2 and info["replaced"] == 0
-    torch.testing.assert_close(out, path, rtol=0, atol=0)
-    assert iterations.tolist() == [1, 1]
+    bad = q0.clone()
+    bad[:, 0] += 10.0  # far outside the joint limits: not a valid configuration to leave from
+    path = torch.stack([q0, bad])
+    out, iterations, info = with_fallback(path, torch.ones(2, dtype=torch.long), q0, g,
+                                          model64, pool)
+    assert info["rows"] == 2 and info["from_end"] == 0
+    assert info["from_start"] == info["replaced"] >= 1
+    for row in range(2):
+        if iterations[row] != 1:  # re-planned: the bad end is gone from the path
+            torch.testing.assert_close(out[0, row], q0[row])
+            assert not (out[:, row] == bad[row]).all(-1).any()
 
 
-def test_nothing_to_do_returns_the_path_unchanged(model64):
+def test_rows_with_no_goal_configuration_keep_their_paths(model64, pool):
+    q0, g, _ = _pairs(model64, n=2)
+    far = g + torch.tensor([5.0, 0.0, 0.0], dtype=torch.float64)  # out of reach
+    path = torch.stack([q0, q0])
+    out, iterations, info = with_fallback(path, torch.ones(2, dtype=torch.long), q0, far,
+                                          model64, pool, neighbours=(2,))
+    assert info["rows"] == 2 and info["replaced"] == 0 and info["goal_configs"] == 0
+    assert out is path and iterations.tolist() == [1, 1]
+
+
+def test_nothing_to_do_returns_the_path_unchanged(model64, pool):
     q0, g, q_goal = _pairs(model64, n=3)
     path = torch.stack([q0, q_goal])
-    out, iterations, info = with_fallback(path, torch.ones(3, dtype=torch.long), q0, g, model64)
+    out, iterations, info = with_fallback(path, torch.ones(3, dtype=torch.long), q0, g, model64,
+                                          pool)
     assert info["rows"] == 0 and out is path
+
+
+@pytest.mark.parametrize("neighbours", [(0,), (4, 4), (8, 4)])
+def test_bad_neighbour_stages_are_refused(model64, pool, neighbours):
+    q0, g, _ = _pairs(model64, n=1)
+    with pytest.raises(ValueError, match="neighbours"):
+        with_fallback(q0[None], torch.zeros(1, dtype=torch.long), q0, g, model64, pool,
+                      neighbours=neighbours)
