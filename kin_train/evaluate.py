@@ -50,10 +50,11 @@ SOLVERS: dict[str, str] = {
                      "sent back stays there",
     "policy+refine": "shielded policy for its first 60 steps, then kin_train.refine on the "
                      "configurations it reached",
-    "hybrid": "policy+refine, then for the pairs it leaves over 1 mm (or invalid) goal "
-              "configurations refined from the nearest of 32768 valid postures, reached by a "
-              "straight joint-space segment at the velocity limits whose every step is checked "
-              "(kin_train.fallback; the pool's one-off sampling is not timed)",
+    "hybrid": "policy+refine with 6 refinement iterations, then for the pairs it leaves over "
+              "1 mm (or invalid) goal configurations from the nearest of 32768 valid postures "
+              "(DLS), reached by a straight joint-space segment at the velocity limits whose "
+              "every step is checked (kin_train.fallback; the pool's one-off sampling is not "
+              "timed)",
     "dls": "(a) damped least squares on the 6x13 hand Jacobian, clipped to joint limits; "
            "stability and collision ignored",
     "constrained": "(b) constrained IK: batched QP with linearised ZMP-margin and box-depth "
@@ -72,6 +73,10 @@ MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 #: vs 0.74 ms per pair), and what it would still do by step 100 the hybrid's fallback does
 #: for less (100.0 % from step 60 and from step 100, 1.43 vs 1.54 ms per pair).
 REFINE_AFTER_STEPS = 60
+#: Refinement iterations in `hybrid` (policy+refine: kin_train.refine's 12). Rows a short
+#: refinement leaves go to the fallback, which solves them for less: on the default set 6
+#: iterations and the fallback took 0.54 s and solved 100.0 %, 12 took 0.70 s for the same.
+HYBRID_REFINE_ITERS = 6
 NEAR_GOAL_SIGMA = 0.03  # rad
 
 
@@ -215,7 +220,8 @@ def run_solver(
                                                 policy_matmul, shield=solver != "policy")
         iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
         if refined:
-            _, rinfo = refine(q_path[-1], g, model64, record_path=True)
+            _, rinfo = refine(q_path[-1], g, model64, record_path=True,
+                              max_iters=HYBRID_REFINE_ITERS if solver == "hybrid" else None)
             q_path = torch.cat([q_path, rinfo["path"][1:]])
             iterations = iterations + rinfo["iterations"]
             info |= {"policy_time_s": elapsed, "refine_time_s": rinfo["time_s"],

@@ -11,16 +11,17 @@ stalled. Local methods (the constrained QP IK from the start or from the policy'
 only part of those: they follow the same greedy descent. This fallback does not descend:
 
 1. **Goal configurations.** For every unsolved row, the `k` postures of a pool of valid
-   configurations whose hands are nearest the goals (6-D distance) are refined onto the goals
-   (`kin_train.refine`: constrained Gauss-Newton, valid at every iterate). Those that end
-   within `tol`, valid, are goal configurations.
+   configurations whose hands are nearest the goals (6-D distance) are moved onto the goals
+   by damped least squares (`kin_train.baselines.dls`; the IK's own path is not executed, so
+   only its end is checked). Those that end within `tol` and valid are goal configurations.
 2. **Connection.** The straight joint-space segment from the row's end configuration (if it
    is valid), else from its start, to a goal configuration, discretised so that no joint
    moves more than one control step at its velocity limit (`velocity_limit * dt`, what one
    policy action can do). It is accepted if every point on it is valid (ZMP margin at least
    `min_margin + eps`, every checked box pair apart by `eps`), the test the evaluation
-   applies to every step. Candidates are tried nearest (fewest steps) first, from the end
-   before from the start; one batched model call per round.
+   applies to every step. Candidates are ranked from the end before from the start, fewest
+   steps first; the first choice of every row is checked in one batched model call, all the
+   other candidates of the rows it leaves in a second.
 
 An accepted segment is appended to the row's path (from its end) or replaces the path (from
 its start); rows with no valid segment keep theirs. Only the ends of the given paths are
@@ -38,9 +39,9 @@ from dataclasses import dataclass
 import torch
 
 import robot
+from kin_train.baselines.dls import DLSConfig, solve_dls
 from kin_train.env import EnvConfig
 from kin_train.model import KinematicModel
-from kin_train.refine import refine
 from kin_train.sampling import sample_valid
 
 #: Pool size: with 32768 postures the nearest ones are 5-10 cm from hard goal pairs, and the
@@ -48,12 +49,15 @@ from kin_train.sampling import sample_valid
 #: set (sampling them takes about 2 s in float64, once).
 POOL_SIZE = 32768
 #: Pool ranks tried per stage: the 8 nearest postures for every unsolved row, then the 9th to
-#: 32nd for the rows the first stage leaves (on the default set after 60 policy steps and the
-#: refinement: 92 of 93 rows, then 1 of 1).
-NEIGHBOURS = (8, 32)
-#: Refinement iterations from a pool posture onto the goals (they start 5-10 cm away; the
-#: refinement's own 12 reach 0.1 % more goal configurations at 1.5x the time).
-GOAL_REFINE_ITERS = 8
+#: 32nd, then the 33rd to 128th for the rows still left (on the default set after the hybrid's
+#: policy and refinement: 109 of 112 rows, then 2, then 1). A stage costs ~0.05 s.
+NEIGHBOURS = (8, 32, 128)
+#: IK from a pool posture onto the goals: damped least squares, stability and collision
+#: ignored on the way (only the end counts, and it is checked). From postures 5-10 cm away, 12
+#: iterations bring 74 % of them within 1 mm and valid, and every row of the default set gets
+#: one, in 0.05 s for 744 postures; the constrained refinement brings 95 % in 0.3 s (8
+#: iterations), for no more rows solved.
+GOAL_IK = DLSConfig(max_iters=12, tol=1e-4)
 
 
 class ConfigurationPool:
@@ -125,9 +129,12 @@ def _connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
     which rows have at least one goal configuration `(R,)`."""
     r, k = seeds.shape[:2]
     dev, dt = model.device, model.dtype
-    q_goal, rinfo = refine(seeds.reshape(-1, 13).to(dev, dt),
-                           goals.to(dev, dt).repeat_interleave(k, 0), model, max_iters=GOAL_REFINE_ITERS)
-    reached = ((rinfo["error_after"] < tol) & ~rinfo["invalid_start"]).reshape(r, k)
+    g = goals.to(dev, dt).repeat_interleave(k, 0)
+    q_goal = solve_dls(seeds.reshape(-1, 13).to(dev, dt), g, model, GOAL_IK).q_final
+    with torch.no_grad():
+        s = model(q_goal.to(dev, dt))
+    reached = ((s.hands - g).norm(dim=-1).amax(-1) < tol) & s.valid(min_margin, eps)
+    reached = reached.cpu().reshape(r, k)
     q_goal = q_goal.reshape(r, k, 13).to("cpu", torch.float64)
     # candidates (origin, goal configuration): from the end first (if valid), then from the
     # start; fewest steps first within each
@@ -177,8 +184,8 @@ def with_fallback(
     per row) that end further than `tol` (m) from `goals (N, 2, 3)` or invalid, as the module
     docstring describes. `q_start (N, 13)`: where each path starts; `pool`: built on `model`
     if not given (its setup time is in the info, not in `time_s`). `neighbours`: increasing
-    pool ranks per stage: (8, 32) tries the 8 nearest postures for every row, then the 9th to
-    32nd for the rows still without a segment.
+    pool ranks per stage: (8, 32, 128) tries the 8 nearest postures for every row, then the
+    9th to 32nd for the rows still without a segment, then the 33rd to 128th.
 
     Returns the new path `(T'+1, N, 13)`, iterations `(N,)` and info: `rows` (how many were
     re-planned), `replaced` (paths that now end at a goal configuration), `from_end` /
