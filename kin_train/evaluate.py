@@ -50,7 +50,7 @@ SOLVERS: dict[str, str] = {
                      "sent back stays there",
     "policy+refine": "shielded policy for its first 60 steps, then kin_train.refine on the "
                      "configurations it reached",
-    "hybrid": "policy+refine with 6 refinement iterations, then for the pairs it leaves over "
+    "hybrid": "policy+refine with 4 refinement iterations, then for the pairs it leaves over "
               "1 mm (or invalid) goal configurations from the nearest of 32768 valid postures "
               "(DLS), reached by a straight joint-space segment at the velocity limits whose "
               "every step is checked (kin_train.fallback; the pool's one-off sampling is not "
@@ -74,9 +74,11 @@ MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
 #: for less (100.0 % from step 60 and from step 100, 1.43 vs 1.54 ms per pair).
 REFINE_AFTER_STEPS = 60
 #: Refinement iterations in `hybrid` (policy+refine: kin_train.refine's 12). Rows a short
-#: refinement leaves go to the fallback, which solves them for less: on the default set 6
-#: iterations and the fallback took 0.54 s and solved 100.0 %, 12 took 0.70 s for the same.
-HYBRID_REFINE_ITERS = 6
+#: refinement leaves go to the fallback, which solves them for less: on the default set (and
+#: on 1000 other pairs, seed 31337) 4 iterations and the fallback took 0.48 s (0.54 s) and
+#: solved 99.9 % (99.9 %), 6 took 0.54 s (0.63 s) for 100.0 % (99.9 %), 12 took 0.70 s for
+#: 100.0 % on the default set.
+HYBRID_REFINE_ITERS = 4
 NEAR_GOAL_SIGMA = 0.03  # rad
 
 
