@@ -34,10 +34,12 @@ from kin_train.model import KinematicModel
 class GovernorConfig:
     """Settings of `ZMPGovernor`."""
 
-    buffer: float = 0.003
+    buffer: float = 0.008
     """Extra margin (m) over min_margin that the commanded motion's momentum ZMP must keep; it
     covers the robot's tracking of the commanded motion (MomentumZMP vs MuJoCo's CoP of the
-    same motion: 1.3 mm median, 5 mm worst, benchmarks/momentum_zmp_check.py)."""
+    same motion: 1.3 mm median, 5 mm worst, benchmarks/momentum_zmp_check.py) and the servos'
+    response to it. With the shipped policy on the transfer set: transfer ratio 0.91 with 8
+    mm, 0.87 with 3 mm."""
     fractions: tuple[float, ...] = (1.0, 0.75, 0.5, 0.25)
     """Fractions of the commanded step tried, largest first. Without 0: the governor slows
     the motion but never stops it, because under the model every start from rest is a

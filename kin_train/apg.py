@@ -11,11 +11,18 @@ between windows). The surrogate per step and environment is
     + w_c * sum_pairs relu(depth + buffer_c)            self-collision hinge (SAT depth, m)
     + w_d * relu(min_margin + buffer_d - margin_dyn)    dynamic stability hinge (optional)
     + w_a * mean(a^2)                                   smoothness
+    + w_t * sum_j (a_j - a*_j)^2                        teacher (stalled episodes, optional)
 
 `margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
 rollout (kin_train.dynamics; each episode starts at rest). The quasi-static ZMP the env judges
 ignores them; under full dynamics (dyn_test) the robot's centre of pressure does not, so this
 term teaches the policy to change its velocities gently enough that the real CoP stays inside.
+
+The teacher (`Teacher`) addresses what the truncated gradient teaches poorly: far misses where
+the arms would have to go around each other or the torso. An episode still 2 cm from a goal
+after 30 steps gets a goal configuration q*, joined to where it is by a straight joint-space
+segment that is valid at every control step (the evaluation's fallback machinery,
+kin_train.fallback), and a* is the action along that segment until the episode ends.
 
 Stability and self-collision stay hard constraints at evaluation: they are judged by the env's
 flags, as in the paper's reward; the hinges ask for a little clearance beyond them.
@@ -71,6 +78,9 @@ class APGTrainer:
         self.progress = 0.0  # fraction of the run done, set by the loop (drives the lr schedule)
         # Momentum ZMP along the rollouts, only for the dynamic stability hinge (its compile
         # and its extra model pass per step are not paid when the hinge is off).
+        self.teacher: Teacher | None = None
+        if a.w_teacher > 0:
+            self.teacher = Teacher(cfg, self.env.num_envs, device)
         self.zmp: MomentumZMP | None = None
         if a.w_dynamic > 0:
             self.zmp = MomentumZMP(self.model, cfg.env.dt, compile=a.compile)
@@ -87,10 +97,14 @@ class APGTrainer:
             group["lr"] = self._lr()
         obs = env.obs
         total = torch.zeros((), device=env.device)
-        terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "dynamic": 0.0, "action": 0.0}
+        terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "dynamic": 0.0, "action": 0.0,
+                 "teacher": 0.0}
         records: list[dict] = []
+        if self.teacher is not None and self.updates % a.teacher_every == 0:
+            self.teacher.assign(env)
         for _ in range(a.horizon):
             action = self._act(obs)
+            q_before = env.q.detach()
             obs, _, terminated, truncated, info = env.step(action)
             st = env.state
             reach = torch.sqrt(info["dist"] ** 2 + a.reach_eps**2).mean(-1)
@@ -100,6 +114,11 @@ class APGTrainer:
             coll = torch.relu(st.pair_depth + a.collision_buffer).sum(-1)
             act = (action**2).mean(-1)
             step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
+            teach = torch.zeros_like(reach)
+            if self.teacher is not None:
+                teach = self.teacher.loss(action, q_before)
+                step_loss = step_loss + a.w_teacher * teach
+                self.teacher.active &= ~(terminated | truncated)
             dyn = torch.zeros_like(reach)
             if self.zmp is not None:
                 _, margin_dyn = self.zmp.step(info["final_obs"][:, OBS_SLICES["q"]])  # pre-reset
@@ -108,7 +127,7 @@ class APGTrainer:
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
             for k, v in (("reach", reach), ("stability", stab), ("collision", coll),
-                         ("dynamic", dyn), ("action", act)):
+                         ("dynamic", dyn), ("action", act), ("teacher", teach)):
                 terms[k] += float(v.detach().mean()) / a.horizon
             records += self.tracker.collect(info, terminated, truncated)
         loss = total / a.horizon
@@ -138,6 +157,7 @@ class APGTrainer:
             "env": self.env.state_dict(),
             "zmp": self.zmp.state_dict() if self.zmp is not None else None,
             "ema": self.ema.state_dict() if self.ema is not None else None,
+            "teacher": self.teacher.state_dict() if self.teacher is not None else None,
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -155,6 +175,8 @@ class APGTrainer:
                 self.zmp.restart(self.env.q)
         if self.ema is not None:
             self.ema.load_state_dict(sd["ema"] if sd.get("ema") is not None else sd["actor"])
+        if self.teacher is not None and sd.get("teacher") is not None:
+            self.teacher.load_state_dict(sd["teacher"])
 
     def actors(self) -> dict[str, torch.nn.Module]:
         """The weights a validation judges: the live actor and, if kept, its average."""
@@ -162,3 +184,67 @@ class APGTrainer:
 
     def policy(self, weights: str = "live") -> dict:
         return policy_payload(self.actors()[weights], self.spec, to_dict(self.cfg))
+
+
+class Teacher:
+    """Goal configurations for stalled episodes, and the action that heads for them.
+
+    `assign` gives every environment at least `teacher_after` steps into its episode, more than
+    `teacher_dist` from a goal and without a teacher, a goal configuration q* joined to its
+    configuration by a valid straight joint-space segment (the evaluation's fallback,
+    `kin_train.fallback.connect`, on an eager float32 model and its own pool). `loss` is
+    sum_j (a_j - a*_j)^2 per environment `(N,)`, zero where there is no teacher, with a* the
+    step towards q* along the segment at the velocity limits: d = (q* - q) / (v dt), scaled
+    down as a whole to |d|_inf <= 1, so that the motion stays on the checked segment."""
+
+    def __init__(self, cfg: TrainConfig, n: int, device: torch.device):
+        from kin_train.fallback import ConfigurationPool
+
+        self.cfg = cfg
+        self.model = KinematicModel(device=device, dtype=torch.float32, compile=False)
+        self.pool = ConfigurationPool(self.model, cfg.apg.teacher_pool, seed=cfg.seed + 7919,
+                                      min_margin=cfg.env.min_margin)
+        self.q_star = torch.zeros(n, 13, device=device)
+        self.active = torch.zeros(n, dtype=torch.bool, device=device)
+        self.step = self.model.velocity_limit * cfg.env.dt
+        self.assigned = 0
+
+    @torch.no_grad()
+    def assign(self, env: ReachEnv) -> None:
+        from kin_train.fallback import NEIGHBOURS, connect
+
+        a = self.cfg.apg
+        err = env.obs[:, 19:25] - env.obs[:, 13:19]  # goals - hands (OBS_SLICES)
+        dist = err.reshape(-1, 2, 3).norm(dim=-1).amax(-1)
+        rows = ((env.t >= a.teacher_after) & (dist > a.teacher_dist) & ~self.active)
+        rows = rows.nonzero().squeeze(1)
+        if rows.numel() == 0:
+            return
+        q = env.q[rows].detach().to("cpu", torch.float64)
+        goals = env.goals[rows].detach().to("cpu", torch.float64)
+        seeds = self.pool.nearest(goals.float(), NEIGHBOURS[0]).to(torch.float64)
+        ok = torch.ones(rows.numel(), dtype=torch.bool)
+        seg, _ = connect(self.model, q, ok, q, goals, seeds, tol=1e-3,
+                         min_margin=self.cfg.env.min_margin, eps=1e-5)
+        found = seg.found.to(rows.device)
+        self.q_star[rows[found]] = seg.q_to[seg.found].to(self.q_star)
+        self.active[rows[found]] = True
+        self.assigned += int(found.sum())
+
+    def target(self, q: torch.Tensor) -> torch.Tensor:
+        """a* `(N, 13)` at configurations `q (N, 13)`: towards q* along the straight segment,
+        at the velocity limits (the step that lands on q* when it is within one)."""
+        d = (self.q_star - q) / self.step
+        return d / d.abs().amax(-1, keepdim=True).clamp_min(1.0)
+
+    def loss(self, action: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+        """sum_j (a_j - a*_j)^2 `(N,)`, zero where there is no teacher."""
+        return ((action - self.target(q)) ** 2).sum(-1) * self.active.clone()  # active: in place
+
+    def state_dict(self) -> dict:
+        return {"q_star": self.q_star, "active": self.active, "assigned": self.assigned}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.q_star.copy_(sd["q_star"])
+        self.active.copy_(sd["active"])
+        self.assigned = sd["assigned"]

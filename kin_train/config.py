@@ -3,8 +3,9 @@
 Presets:
 - `default`: the analytic policy gradient trainer (`apg`) through short differentiable
   rollouts of the batched kinematic model, with the momentum-ZMP hinge (so that the policy
-  also keeps its balance under full dynamics), a precision term, desynchronised episodes and a
-  weight average: the setting `make train` runs.
+  also keeps its balance under full dynamics), a precision term, desynchronised episodes, a
+  weight average and a teacher for stalled episodes (goal configurations joined by checked
+  straight segments): the setting `make train` runs.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
   actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
 - `paper`: DDPG exactly as the paper describes it (§3.2, Algorithm 1).
@@ -125,6 +126,20 @@ class APGConfig:
     """Keep an exponential moving average of the actor's weights, ema <- d ema + (1 - d)
     actor after every update (0 = off). Validation (validate_every) judges both and keeps the
     better; without validation policy.pt is the live actor."""
+    w_teacher: float = 0.0
+    """Weight of a teacher term sum_j (a_j - a*_j)^2 on stalled episodes (0 = off): every
+    `teacher_every` updates, environments at least `teacher_after` steps into their episode and
+    still `teacher_dist` from a goal get a goal configuration joined to their configuration by
+    a valid straight segment (kin_train.fallback.connect), and until the episode ends a* is the
+    action along that segment at the velocity limits."""
+    teacher_every: int = 8
+    """Updates between teacher assignments."""
+    teacher_after: int = 30
+    """Episode steps before an environment counts as stalled."""
+    teacher_dist: float = 0.02
+    """Hand error (m) above which a stalled environment gets a teacher."""
+    teacher_pool: int = 32768
+    """Valid postures in the teacher's pool (kin_train.fallback.ConfigurationPool)."""
     compile: bool = True
     """torch.compile the kinematic model (faster on CPU after a one-off compile)."""
 
@@ -172,7 +187,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
                 "collision_buffer": 0.01, "stability_buffer": 0.01,
                 "w_dynamic": 100.0, "dynamic_buffer": 0.01, "ema_decay": 0.99,
-                "w_log_reach": 0.01},
+                "w_log_reach": 0.01, "w_teacher": 0.1},
     },
     "td3": {
         "algo": "ddpg",

@@ -121,12 +121,13 @@ class _Segments:
     steps: torch.Tensor
 
 
-def _connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
+def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
              q_start: torch.Tensor, goals: torch.Tensor, seeds: torch.Tensor, tol: float,
              min_margin: float, eps: float) -> tuple[_Segments, torch.Tensor]:
     """Steps 1 and 2 of the module docstring for R rows: `q_end`, `q_start (R, 13)`, `end_ok
     (R,)`, `goals (R, 2, 3)`, pool `seeds (R, k, 13)` (float64, CPU). Returns the segments and
-    which rows have at least one goal configuration `(R,)`."""
+    which rows have at least one goal configuration `(R,)`. Also the trainer's teacher
+    (kin_train.apg, `w_teacher`)."""
     r, k = seeds.shape[:2]
     dev, dt = model.device, model.dtype
     g = goals.to(dev, dt).repeat_interleave(k, 0)
@@ -220,7 +221,7 @@ def with_fallback(
             break
         cols = rows[todo]
         seeds = pool.nearest(goals[cols].to(pool.hands), hi)[:, lo:].to("cpu", torch.float64)
-        seg, reached = _connect(model, q_path[-1, cols], end_ok[cols], q_start[cols].double(),
+        seg, reached = connect(model, q_path[-1, cols], end_ok[cols], q_start[cols].double(),
                                 goals[cols].double(), seeds, tol, min_margin, eps)
         has_goal[todo] |= reached
         out, iterations = _append(out, iterations, cols, seg)

@@ -370,3 +370,48 @@ def test_validator_on_a_standing_still_policy():
     hands = KinematicModel()(v.q_start).hands
     worst = (hands - v.goals).norm(dim=-1).max(-1).values
     assert r.median_error_mm == pytest.approx(float(worst.median()) * 1e3, rel=1e-4)
+
+
+def test_apg_teacher_heads_for_checked_goal_configurations(tmp_path):
+    """w_teacher: stalled environments get a goal configuration within 1 mm of their goals,
+    valid, joined to their configuration by a segment valid at every control step; the target
+    action moves along it at the velocity limits; the term is zero elsewhere; a checkpoint
+    resumes it."""
+    from kin_train.apg import APGTrainer
+    from kin_train.fallback import segment_steps, segments_valid
+    from kin_train.model import KinematicModel
+    from kin_train.policy import atomic_torch_save, safe_torch_load
+
+    cfg = make_config("default", {"env": {"num_envs": 16, "pool_size": 512,
+                                          "desync_start": False},
+                                  "apg": {"horizon": 2, "compile": False, "hidden": (16,),
+                                          "w_dynamic": 0.0, "w_teacher": 0.1,
+                                          "teacher_after": 0, "teacher_pool": 4096}})
+    tr = APGTrainer(cfg)
+    t = tr.teacher
+    t.assign(tr.env)
+    rows = t.active.nonzero().squeeze(1)
+    assert rows.numel() >= 8  # most of 16 fresh pairs are far from their goals
+    m64 = KinematicModel(dtype=torch.float64)
+    q_star, q = t.q_star[rows].double(), tr.env.q[rows].double()
+    s = m64(q_star)
+    assert ((s.hands - tr.env.goals[rows].double()).norm(dim=-1) < 1e-3 + 1e-5).all()
+    assert s.valid(0.01).all()
+    step = (m64.velocity_limit * cfg.env.dt)
+    assert segments_valid(m64, q, q_star, segment_steps(q, q_star, step), 0.01, 0.0).all()
+    target = t.target(tr.env.q)[rows].double()
+    assert target.abs().amax(-1).sub(1.0).abs().max() < 1e-5  # full speed ...
+    direction = (q_star - q) / step
+    torch.testing.assert_close(target * direction.abs().amax(-1, keepdim=True), direction,
+                               atol=1e-4, rtol=1e-4)  # ... along the segment
+    zero = torch.zeros(16, 13)
+    loss = t.loss(zero, tr.env.q)
+    torch.testing.assert_close(loss[rows], (t.target(tr.env.q)[rows] ** 2).sum(-1))
+    assert (loss[~t.active] == 0).all() and (t.loss(t.target(tr.env.q), tr.env.q) == 0).all()
+    _, stats = tr.iterate()
+    assert stats["teacher"] > 0
+    atomic_torch_save(tr.state_dict(), tmp_path / "ck.pt")
+    s1 = [tr.iterate()[1]["loss"] for _ in range(2)]
+    tr2 = APGTrainer(cfg)
+    tr2.load_state_dict(safe_torch_load(tmp_path / "ck.pt"))
+    assert s1 == [tr2.iterate()[1]["loss"] for _ in range(2)]
