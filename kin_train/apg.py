@@ -39,6 +39,7 @@ from kin_train.config import TrainConfig, to_dict
 from kin_train.dynamics import MomentumZMP
 from kin_train.env import ReachEnv
 from kin_train.episodes import EpisodeTracker
+from kin_train.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, build_actor
 from kin_train.observation import OBS_SLICES
@@ -198,8 +199,6 @@ class Teacher:
     down as a whole to |d|_inf <= 1, so that the motion stays on the checked segment."""
 
     def __init__(self, cfg: TrainConfig, n: int, device: torch.device):
-        from kin_train.fallback import ConfigurationPool
-
         self.cfg = cfg
         self.model = KinematicModel(device=device, dtype=torch.float32, compile=False)
         self.pool = ConfigurationPool(self.model, cfg.apg.teacher_pool, seed=cfg.seed + 7919,
@@ -211,8 +210,7 @@ class Teacher:
 
     @torch.no_grad()
     def assign(self, env: ReachEnv) -> None:
-        from kin_train.fallback import NEIGHBOURS, connect
-
+        """Teachers for the stalled environments of `env` that have none."""
         a = self.cfg.apg
         err = env.obs[:, 19:25] - env.obs[:, 13:19]  # goals - hands (OBS_SLICES)
         dist = err.reshape(-1, 2, 3).norm(dim=-1).amax(-1)

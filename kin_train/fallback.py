@@ -44,9 +44,9 @@ from kin_train.env import EnvConfig
 from kin_train.model import KinematicModel
 from kin_train.sampling import sample_valid
 
-#: Pool size: with 32768 postures the nearest ones are 5-10 cm from hard goal pairs, and the
-#: refinement brings at least one of 4 onto the goals for every unsolved pair of the default
-#: set (sampling them takes about 2 s in float64, once).
+#: Pool size: with 32768 postures the nearest ones are 5-10 cm from hard goal pairs, close
+#: enough for the goal IK below to bring at least one of 8 onto the goals for every unsolved
+#: pair of the default set (sampling them takes about 2 s in float64, once).
 POOL_SIZE = 32768
 #: Pool ranks tried per stage: the 8 nearest postures for every unsolved row, then the 9th to
 #: 32nd, then the 33rd to 128th for the rows still left (on the default set after the hybrid's
@@ -110,7 +110,7 @@ def _pad(path: torch.Tensor, length: int) -> torch.Tensor:
 
 
 @dataclass
-class _Segments:
+class Segments:
     """The chosen segment per row: `found (R,)`, `from_end (R,)`, `q_from`, `q_to (R, 13)`,
     `steps (R,)`; rows not found have arbitrary values."""
 
@@ -123,7 +123,7 @@ class _Segments:
 
 def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
              q_start: torch.Tensor, goals: torch.Tensor, seeds: torch.Tensor, tol: float,
-             min_margin: float, eps: float) -> tuple[_Segments, torch.Tensor]:
+             min_margin: float, eps: float) -> tuple[Segments, torch.Tensor]:
     """Steps 1 and 2 of the module docstring for R rows: `q_end`, `q_start (R, 13)`, `end_ok
     (R,)`, `goals (R, 2, 3)`, pool `seeds (R, k, 13)` (float64, CPU). Returns the segments and
     which rows have at least one goal configuration `(R,)`. Also the trainer's teacher
@@ -164,7 +164,7 @@ def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
         chosen[found] = order[found, first[found]]
     c = chosen.clamp_min(0)
     rows = torch.arange(r)
-    segments = _Segments(chosen >= 0, chosen < k, cand_from[rows, c], cand_to[rows, c],
+    segments = Segments(chosen >= 0, chosen < k, cand_from[rows, c], cand_to[rows, c],
                          cand_steps[rows, c])
     return segments, reached.any(1)
 
@@ -238,7 +238,7 @@ def with_fallback(
 
 
 def _append(q_path: torch.Tensor, iterations: torch.Tensor, cols: torch.Tensor,
-            seg: _Segments) -> tuple[torch.Tensor, torch.Tensor]:
+            seg: Segments) -> tuple[torch.Tensor, torch.Tensor]:
     """The paths with the found segments: appended after the row's last step (origin: its
     end) or right after its start (origin: the start; the old path is dropped)."""
     if not seg.found.any():
