@@ -24,10 +24,11 @@ from pathlib import Path
 import torch
 
 # Each APG row adds one mechanism to the row above; the first three have neither the momentum
-# hinge, the desynchronised starts, the weight average nor the precision term of the default
-# preset.
+# hinge, the desynchronised starts, the weight average, the precision term nor the teacher of
+# the default preset.
+_NT = ["--apg.w_teacher", "0"]
 _OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false",
-        "--apg.w_log_reach", "0"]
+        "--apg.w_log_reach", "0", *_NT]
 
 VARIANTS: dict[str, list[str]] = {
     "paper (DDPG, paper networks)": ["--preset", "paper", "--max_episodes", "0"],
@@ -38,11 +39,12 @@ VARIANTS: dict[str, list[str]] = {
     "apg + reach + DLS features": ["--preset", "default", *_OLD],
     "apg + reach + DLS + momentum-ZMP hinge": ["--preset", "default", "--apg.ema_decay", "0",
                                                "--env.desync_start", "false",
-                                               "--apg.w_log_reach", "0"],
+                                               "--apg.w_log_reach", "0", *_NT],
     "+ desynchronised episode starts": ["--preset", "default", "--apg.ema_decay", "0",
-                                        "--apg.w_log_reach", "0"],
-    "+ averaged weights": ["--preset", "default", "--apg.w_log_reach", "0"],
-    "+ precision term (default)": ["--preset", "default"],
+                                        "--apg.w_log_reach", "0", *_NT],
+    "+ averaged weights": ["--preset", "default", "--apg.w_log_reach", "0", *_NT],
+    "+ precision term": ["--preset", "default", *_NT],
+    "+ teacher for stalled episodes (default)": ["--preset", "default"],
 }
 
 
