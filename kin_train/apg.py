@@ -42,7 +42,7 @@ from kin_train.episodes import EpisodeTracker
 from kin_train.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, build_actor
-from kin_train.observation import OBS_SLICES
+from kin_train.observation import OBS_SLICES, split_observation
 from kin_train.policy import policy_payload
 from kin_train.sampling import observation_statistics
 
@@ -105,7 +105,7 @@ class APGTrainer:
             self.teacher.assign(env)
         for _ in range(a.horizon):
             action = self._act(obs)
-            q_before = env.q.detach()
+            q_before = env.q.detach()  # the teacher's a* is taken where the step starts
             obs, _, terminated, truncated, info = env.step(action)
             st = env.state
             reach = torch.sqrt(info["dist"] ** 2 + a.reach_eps**2).mean(-1)
@@ -212,15 +212,16 @@ class Teacher:
     def assign(self, env: ReachEnv) -> None:
         """Teachers for the stalled environments of `env` that have none."""
         a = self.cfg.apg
-        err = env.obs[:, 19:25] - env.obs[:, 13:19]  # goals - hands (OBS_SLICES)
-        dist = err.reshape(-1, 2, 3).norm(dim=-1).amax(-1)
+        o = split_observation(env.obs)
+        hands = torch.stack([o["hand_left"], o["hand_right"]], dim=1)  # before any step too
+        dist = (env.goals - hands).norm(dim=-1).amax(-1)
         rows = ((env.t >= a.teacher_after) & (dist > a.teacher_dist) & ~self.active)
         rows = rows.nonzero().squeeze(1)
         if rows.numel() == 0:
             return
         q = env.q[rows].detach().to("cpu", torch.float64)
         goals = env.goals[rows].detach().to("cpu", torch.float64)
-        seeds = self.pool.nearest(goals.float(), NEIGHBOURS[0]).to(torch.float64)
+        seeds = self.pool.nearest(goals, NEIGHBOURS[0]).to(torch.float64)
         ok = torch.ones(rows.numel(), dtype=torch.bool)
         seg, _ = connect(self.model, q, ok, q, goals, seeds, tol=1e-3,
                          min_margin=self.cfg.env.min_margin, eps=1e-5)

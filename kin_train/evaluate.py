@@ -231,11 +231,11 @@ def run_solver(
                      "refine_invalid_start": int(rinfo["invalid_start"].sum())}
             elapsed += rinfo["time_s"]
         if solver == "hybrid":
-            from kin_train.fallback import ConfigurationPool, with_fallback
+            from kin_train.fallback import with_fallback
 
-            pool = ConfigurationPool(model64)  # one-off set-up, like the compile: not timed
-            q_path, iterations, finfo = with_fallback(q_path, iterations, q0, g, model64, pool)
-            finfo["pool_setup_s"] = round(pool.setup_time_s, 2)
+            # the pool is built only if a row needs it; its one-off sampling, like the
+            # compile, is reported (pool_setup_s) and not in time_s
+            q_path, iterations, finfo = with_fallback(q_path, iterations, q0, g, model64)
             info["fallback"] = finfo
             elapsed += finfo["time_s"]
         return _judge(solver, model64, q_path, g, iterations, elapsed, info=info)

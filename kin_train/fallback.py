@@ -88,15 +88,23 @@ def segment_steps(q_from: torch.Tensor, q_to: torch.Tensor, step: torch.Tensor) 
     return ((q_to - q_from).abs() / step).amax(-1).ceil().clamp_min(1).long()
 
 
-def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tensor,
-                   steps: torch.Tensor, min_margin: float, eps: float) -> torch.Tensor:
-    """Whether every point `q_from + (i / steps) (q_to - q_from)`, i = 1..steps, of each
-    segment `(N, 13)` is valid: `(N,)` bool. All points of all segments in one model call."""
+def segment_points(q_from: torch.Tensor, q_to: torch.Tensor,
+                   steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The points `q_from + (i / steps) (q_to - q_from)`, i = 1..steps, of N segments `(N, 13)`,
+    all segments' in order `(sum(steps), 13)`, and the segment of each point `(sum(steps),)`.
+    The one definition of a segment's path: what is checked is what is executed."""
     seg = torch.repeat_interleave(torch.arange(steps.shape[0], device=steps.device), steps)
     first = torch.cumsum(steps, 0) - steps
     i = torch.arange(seg.shape[0], device=steps.device) - first[seg] + 1
     t = (i.to(q_from.dtype) / steps[seg].to(q_from.dtype))[:, None]
-    points = q_from[seg] + t * (q_to[seg] - q_from[seg])
+    return q_from[seg] + t * (q_to[seg] - q_from[seg]), seg
+
+
+def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tensor,
+                   steps: torch.Tensor, min_margin: float, eps: float) -> torch.Tensor:
+    """Whether every point (`segment_points`) of each segment `(N, 13)` is valid: `(N,)` bool.
+    All points of all segments in one model call."""
+    points, seg = segment_points(q_from, q_to, steps)
     with torch.no_grad():
         ok = model(points).valid(min_margin, eps)
     bad = torch.zeros(steps.shape[0], dtype=torch.long, device=steps.device)
@@ -247,10 +255,11 @@ def _append(q_path: torch.Tensor, iterations: torch.Tensor, cols: torch.Tensor,
     length = max(q_path.shape[0], int((begin + seg.steps)[seg.found].max()) + 1)
     out = _pad(q_path, length).clone()
     iterations = iterations.clone()
-    for j in seg.found.nonzero().squeeze(1).tolist():
+    found = seg.found.nonzero().squeeze(1)
+    points, which = segment_points(seg.q_from[found], seg.q_to[found], seg.steps[found])
+    for k, j in enumerate(found.tolist()):
         col, b, n = int(cols[j]), int(begin[j]), int(seg.steps[j])
-        t = torch.arange(1, n + 1, dtype=torch.float64)[:, None] / n
-        out[b + 1:b + n + 1, col] = seg.q_from[j] + t * (seg.q_to[j] - seg.q_from[j])
+        out[b + 1:b + n + 1, col] = points[which == k].to(out.dtype)
         out[b + n + 1:, col] = seg.q_to[j]
         iterations[col] = b + n
     return out, iterations
