@@ -11,6 +11,7 @@ between windows). The surrogate per step and environment is
     + w_c * sum_pairs relu(depth + buffer_c)            self-collision hinge (SAT depth, m)
     + w_d * relu(min_margin + buffer_d - margin_dyn)    dynamic stability hinge (optional)
     + w_a * mean(a^2)                                   smoothness
+    + w_j * sum_j relu(buffer_j - room_j)               joint-limit hinge (optional, rad)
     + w_t * sum_j (a_j - a*_j)^2                        teacher (stalled episodes, optional)
 
 `margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
@@ -61,7 +62,8 @@ class APGTrainer:
         self.model = KinematicModel(device=device, dtype=torch.float32, compile=a.compile)
         self.env = ReachEnv(cfg.env, self.generator, model=self.model)
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
-                              dls_features=a.dls_features, dls_residual=a.dls_residual)
+                              dls_features=a.dls_features, dls_residual=a.dls_residual,
+                              dls_limits=a.dls_limits)
         self.actor = build_actor(self.spec).to(device)
         # The compiled actor (its DLS features hold a whole FK + Jacobian) shares the eager
         # module's parameters; checkpoints and the shipped policy use the eager module.
@@ -99,7 +101,7 @@ class APGTrainer:
         obs = env.obs
         total = torch.zeros((), device=env.device)
         terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "dynamic": 0.0, "action": 0.0,
-                 "teacher": 0.0}
+                 "limit": 0.0, "teacher": 0.0}
         records: list[dict] = []
         if self.teacher is not None and self.updates % a.teacher_every == 0:
             self.teacher.assign(env)
@@ -115,6 +117,12 @@ class APGTrainer:
             coll = torch.relu(st.pair_depth + a.collision_buffer).sum(-1)
             act = (action**2).mean(-1)
             step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
+            lim = torch.zeros_like(reach)
+            if a.w_limit > 0:
+                q_after = info["final_obs"][:, OBS_SLICES["q"]]  # pre-reset, like info["dist"]
+                room = torch.minimum(q_after - self.model.lower, self.model.upper - q_after)
+                lim = torch.relu(a.limit_buffer - room).sum(-1)
+                step_loss = step_loss + a.w_limit * lim
             teach = torch.zeros_like(reach)
             if self.teacher is not None:
                 teach = self.teacher.loss(action, q_before)
@@ -128,7 +136,7 @@ class APGTrainer:
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
             for k, v in (("reach", reach), ("stability", stab), ("collision", coll),
-                         ("dynamic", dyn), ("action", act), ("teacher", teach)):
+                         ("dynamic", dyn), ("action", act), ("limit", lim), ("teacher", teach)):
                 terms[k] += float(v.detach().mean()) / a.horizon
             records += self.tracker.collect(info, terminated, truncated)
         loss = total / a.horizon

@@ -92,6 +92,8 @@ class APGConfig:
     """Actor input: add the damped-least-squares joint step towards the goals (DLSFeatures)."""
     dls_residual: bool = False
     """Residual actor: action = tanh(network + DLS step) (implies the DLS input)."""
+    dls_limits: bool = False
+    """The DLS input leaves out joints at a limit that its step would push further out."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to lr_final over the run)."""
     lr_final: float = 5e-5
@@ -122,6 +124,12 @@ class APGConfig:
     """Extra dynamic-ZMP margin (m) beyond the hard minimum."""
     w_action: float = 1e-3
     """Weight of the squared action (smoothness)."""
+    w_limit: float = 0.0
+    """Weight of the joint-limit hinge sum_j relu(limit_buffer - distance to the nearer limit)
+    (per rad; 0 = off): the env clamps joints at their limits, where the rollout's gradient
+    through that joint vanishes and far misses end with a joint pressed against a limit."""
+    limit_buffer: float = 0.1
+    """Distance to a joint limit (rad) below which the joint-limit hinge acts."""
     ema_decay: float = 0.0
     """Keep an exponential moving average of the actor's weights, ema <- d ema + (1 - d)
     actor after every update (0 = off). Validation (validate_every) judges both and keeps the

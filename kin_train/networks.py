@@ -47,6 +47,7 @@ class ActorSpec:
     reach_features: bool = False  # mlp only: add goal - hand errors (see ReachFeatures)
     dls_features: bool = False  # mlp only: add the damped-least-squares hint (DLSFeatures)
     dls_residual: bool = False  # mlp only: action = tanh(net + DLS hint), a residual policy
+    dls_limits: bool = False  # mlp only: the DLS hint leaves out joints it would push past a limit
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -56,7 +57,8 @@ class ActorSpec:
         return cls(kind=d["kind"], hidden=tuple(d["hidden"]), dropout=tuple(d.get("dropout", ())),
                    reach_features=bool(d.get("reach_features", False)),
                    dls_features=bool(d.get("dls_features", False)),
-                   dls_residual=bool(d.get("dls_residual", False)))
+                   dls_residual=bool(d.get("dls_residual", False)),
+                   dls_limits=bool(d.get("dls_limits", False)))
 
 
 class PaperActor(nn.Module):
@@ -121,17 +123,34 @@ class DLSFeatures(nn.Module):
     would move both hands towards their goals, dq = J^T (J J^T + damping^2 I)^-1 e, with J the
     (6, 13) hand Jacobian at the observed joint angles (fast FK of the same robot) and e the
     observed goal - hand errors, expressed as the action that takes that step in one control
-    period (dq / (velocity limit * dt)), clipped to [-clip, clip]. Differentiable."""
+    period (dq / (velocity limit * dt)), clipped to [-clip, clip]. Differentiable.
 
-    def __init__(self, damping: float = 0.02, clip: float = 3.0):
+    With `limits`, joints within `limit_eps` rad of a limit that the step would push further
+    out are left out (their Jacobian columns zeroed) and the step is solved again: the hint then
+    says how the other joints reach the goals, where the plain step would push a joint the
+    env's clamp holds still (one pass of the usual clamping loop of IK solvers)."""
+
+    def __init__(self, damping: float = 0.02, clip: float = 3.0, limits: bool = False,
+                 limit_eps: float = 0.02):
         super().__init__()
         import robot
         from kin_train.fk import FastFK, build_chain
 
         self.fk = FastFK(build_chain())
         self.damping, self.clip = damping, clip
+        self.limits, self.limit_eps = limits, limit_eps
         scale = torch.as_tensor(robot.UPPER_BODY_VELOCITY * robot.CONTROL_DT, dtype=torch.float32)
         self.register_buffer("step_scale", scale, persistent=False)
+        self.register_buffer("lower", torch.as_tensor(robot.UPPER_BODY_LOWER, dtype=torch.float32),
+                             persistent=False)
+        self.register_buffer("upper", torch.as_tensor(robot.UPPER_BODY_UPPER, dtype=torch.float32),
+                             persistent=False)
+
+    def _solve(self, J: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
+        """dq (N, 13) = J^T (J J^T + damping^2 I)^-1 err for J (N, 6, 13), err (N, 6)."""
+        A = J @ J.transpose(1, 2) + self.damping**2 * torch.eye(6, dtype=J.dtype,
+                                                                 device=J.device)
+        return (J.transpose(1, 2) @ torch.linalg.solve(A, err.unsqueeze(-1))).squeeze(-1)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         import robot
@@ -140,9 +159,11 @@ class DLSFeatures(nn.Module):
         poses = self.fk(q)
         J = torch.cat([self.fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)
         err = obs[:, 19:25] - obs[:, 13:19]  # (N, 6) goal - hand
-        A = J @ J.transpose(1, 2) + self.damping**2 * torch.eye(6, dtype=obs.dtype,
-                                                                 device=obs.device)
-        dq = (J.transpose(1, 2) @ torch.linalg.solve(A, err.unsqueeze(-1))).squeeze(-1)
+        dq = self._solve(J, err)
+        if self.limits:
+            lo, hi = self.lower.to(q.dtype), self.upper.to(q.dtype)
+            blocked = ((q <= lo + self.limit_eps) & (dq < 0)) | ((q >= hi - self.limit_eps) & (dq > 0))
+            dq = self._solve(J * (~blocked).to(J.dtype).unsqueeze(1), err)
         return (dq / self.step_scale.to(obs.dtype)).clamp(-self.clip, self.clip)
 
 
@@ -156,7 +177,8 @@ class MLPActor(nn.Module):
         super().__init__()
         self.normalizer = ObsNormalizer()
         self.features = ReachFeatures() if spec.reach_features else None
-        self.dls = DLSFeatures() if (spec.dls_features or spec.dls_residual) else None
+        self.dls = DLSFeatures(limits=spec.dls_limits) \
+            if (spec.dls_features or spec.dls_residual) else None
         self.residual = spec.dls_residual
         layers: list[nn.Module] = []
         width = OBS_DIM + (8 if self.features is not None else 0) + (13 if self.dls else 0)

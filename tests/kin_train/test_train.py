@@ -415,3 +415,64 @@ def test_apg_teacher_heads_for_checked_goal_configurations(tmp_path):
     tr2 = APGTrainer(cfg)
     tr2.load_state_dict(safe_torch_load(tmp_path / "ck.pt"))
     assert s1 == [tr2.iterate()[1]["loss"] for _ in range(2)]
+
+
+def test_dls_hint_leaves_out_joints_pushed_past_a_limit():
+    """With limits, a joint at its lower limit that the plain DLS step drives further down gets
+    no motion, and the others equal an independent damped solve without that joint (numpy);
+    away from the limits the hint is the plain one."""
+    import numpy as np
+
+    import robot
+    from kin_train.fk import FastFK, build_chain
+    from kin_train.networks import DLSFeatures
+
+    plain, limited = DLSFeatures(), DLSFeatures(limits=True)
+    lo, hi = robot.UPPER_BODY_LOWER, robot.UPPER_BODY_UPPER
+    q = torch.as_tensor((lo + hi) / 2, dtype=torch.float32)[None].clone()
+    fk = FastFK(build_chain())
+    obs = torch.zeros(1, 30)
+    obs[:, :13] = q
+    obs[:, 19:25] = torch.tensor([[0.03, -0.02, 0.04, -0.03, 0.01, 0.02]])  # err = goal - hand
+    assert torch.equal(limited(obs), plain(obs))  # mid-range: nothing blocked
+
+    j = 1  # abs_x, the joint far misses press most often
+    obs[:, j] = float(lo[j])
+    if plain(obs)[0, j] > 0:  # make the plain step push it out of range
+        obs[:, 19:25] = -obs[:, 19:25]
+    assert plain(obs)[0, j] < 0
+    hint = limited(obs)[0].double()
+    assert hint[j] == 0
+
+    poses = fk(obs[:, :13])
+    J = torch.cat([fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)[0].double().numpy()
+    J[:, j] = 0.0
+    err = obs[0, 19:25].double().numpy()
+    dq = J.T @ np.linalg.solve(J @ J.T + plain.damping**2 * np.eye(6), err)
+    expect = np.clip(dq / (robot.UPPER_BODY_VELOCITY * robot.CONTROL_DT), -3, 3)
+    np.testing.assert_allclose(hint.numpy(), expect, atol=2e-3)
+    assert not torch.allclose(hint.float(), plain(obs)[0])
+
+
+def test_apg_joint_limit_hinge_adds_its_formula():
+    """w_limit adds w * sum_j relu(buffer - room_j) at the step's configuration (same seed:
+    same envs, same first action), and the term is reported."""
+    from kin_train.apg import APGTrainer
+
+    def trainer(w):
+        cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256,
+                                              "desync_start": False},
+                                      "apg": {"horizon": 1, "compile": False, "hidden": (16,),
+                                              "w_dynamic": 0.0, "w_teacher": 0.0, "w_limit": w,
+                                              "limit_buffer": 0.5}})
+        return APGTrainer(cfg)
+
+    plain, limited = trainer(0.0), trainer(2.0)
+    t0, t1 = plain.iterate()[1], limited.iterate()[1]
+    q = limited.env.q
+    room = torch.minimum(q - limited.model.lower, limited.model.upper - q)
+    expect = float(torch.relu(0.5 - room).sum(-1).mean())
+    assert expect > 0
+    assert t0["limit"] == 0.0
+    assert t1["limit"] == pytest.approx(expect, rel=1e-5)
+    assert t1["loss"] - t0["loss"] == pytest.approx(2.0 * expect, rel=1e-4)
