@@ -13,6 +13,7 @@ between windows). The surrogate per step and environment is
     + w_a * mean(a^2)                                   smoothness
     + w_j * sum_j relu(buffer_j - room_j)               joint-limit hinge (optional, rad)
     + w_t * sum_j (a_j - a*_j)^2                        teacher (stalled episodes, optional)
+    + w_h * sum_j (a_j - clip(h_j))^2                   hint teacher (stalled, optional)
 
 `margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
 rollout (kin_train.dynamics; each episode starts at rest). The quasi-static ZMP the env judges
@@ -42,7 +43,7 @@ from kin_train.env import ReachEnv
 from kin_train.episodes import EpisodeTracker
 from kin_train.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.model import KinematicModel
-from kin_train.networks import ActorSpec, build_actor
+from kin_train.networks import ActorSpec, DLSFeatures, build_actor
 from kin_train.observation import OBS_SLICES, split_observation
 from kin_train.policy import policy_payload
 from kin_train.sampling import observation_statistics
@@ -84,6 +85,8 @@ class APGTrainer:
         self.teacher: Teacher | None = None
         if a.w_teacher > 0:
             self.teacher = Teacher(cfg, self.env.num_envs, device)
+        # The hint teacher's target: the limit-aware DLS step, whatever the actor's own input.
+        self.hint = DLSFeatures(limits=True).to(device) if a.w_hint > 0 else None
         self.zmp: MomentumZMP | None = None
         if a.w_dynamic > 0:
             self.zmp = MomentumZMP(self.model, cfg.env.dt, compile=a.compile)
@@ -101,13 +104,14 @@ class APGTrainer:
         obs = env.obs
         total = torch.zeros((), device=env.device)
         terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "dynamic": 0.0, "action": 0.0,
-                 "limit": 0.0, "teacher": 0.0}
+                 "limit": 0.0, "teacher": 0.0, "hint": 0.0}
         records: list[dict] = []
         if self.teacher is not None and self.updates % a.teacher_every == 0:
             self.teacher.assign(env)
         for _ in range(a.horizon):
             action = self._act(obs)
             q_before = env.q.detach()  # the teacher's a* is taken where the step starts
+            hint = self._hint_loss(obs, action)
             obs, _, terminated, truncated, info = env.step(action)
             st = env.state
             reach = torch.sqrt(info["dist"] ** 2 + a.reach_eps**2).mean(-1)
@@ -128,6 +132,7 @@ class APGTrainer:
                 teach = self.teacher.loss(action, q_before)
                 step_loss = step_loss + a.w_teacher * teach
                 self.teacher.active &= ~(terminated | truncated)
+            step_loss = step_loss + a.w_hint * hint
             dyn = torch.zeros_like(reach)
             if self.zmp is not None:
                 _, margin_dyn = self.zmp.step(info["final_obs"][:, OBS_SLICES["q"]])  # pre-reset
@@ -136,7 +141,8 @@ class APGTrainer:
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
             for k, v in (("reach", reach), ("stability", stab), ("collision", coll),
-                         ("dynamic", dyn), ("action", act), ("limit", lim), ("teacher", teach)):
+                         ("dynamic", dyn), ("action", act), ("limit", lim), ("teacher", teach),
+                         ("hint", hint)):
                 terms[k] += float(v.detach().mean()) / a.horizon
             records += self.tracker.collect(info, terminated, truncated)
         loss = total / a.horizon
@@ -155,6 +161,23 @@ class APGTrainer:
         self.env_steps += a.horizon * env.num_envs
         return records, {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
                          "lr": self._lr(), **terms}
+
+    def _hint_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Hint teacher `(N,)`: sum_j (a_j - clip(h_j, -1, 1))^2 on the stalled environments
+        (at least `teacher_after` steps in, a hand outside the tolerance, no segment teacher),
+        zero elsewhere and when `w_hint` is 0. `obs (N, 30)` is where the step starts."""
+        if self.hint is None:
+            return torch.zeros(action.shape[0], device=action.device)
+        env = self.env
+        with torch.no_grad():
+            o = split_observation(obs)
+            hands = torch.stack([o["hand_left"], o["hand_right"]], dim=1)
+            dist = (env.goals - hands).norm(dim=-1).amax(-1)
+            stalled = (env.t >= self.cfg.apg.teacher_after) & (dist > self.cfg.env.tolerance)
+            if self.teacher is not None:
+                stalled &= ~self.teacher.active
+            target = self.hint(obs).clamp(-1.0, 1.0)
+        return ((action - target) ** 2).sum(-1) * stalled
 
     # --- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:

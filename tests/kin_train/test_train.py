@@ -476,3 +476,35 @@ def test_apg_joint_limit_hinge_adds_its_formula():
     assert t0["limit"] == 0.0
     assert t1["limit"] == pytest.approx(expect, rel=1e-5)
     assert t1["loss"] - t0["loss"] == pytest.approx(2.0 * expect, rel=1e-4)
+
+
+def test_apg_hint_teacher_adds_its_formula():
+    """w_hint adds w * sum_j (a_j - clip(h_j, -1, 1))^2 with h the limit-aware DLS step, on the
+    environments past teacher_after and outside the tolerance (here all of them), with a the
+    actor's first action (same seed: same envs, same initial actor)."""
+    from kin_train.apg import APGTrainer
+    from kin_train.networks import DLSFeatures
+
+    def trainer(w):
+        cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256,
+                                              "desync_start": False},
+                                      "apg": {"horizon": 1, "compile": False, "hidden": (16,),
+                                              "w_dynamic": 0.0, "w_teacher": 0.0, "w_hint": w,
+                                              "teacher_after": 0}})
+        return APGTrainer(cfg)
+
+    plain, hinted = trainer(0.0), trainer(2.0)
+    obs = hinted.env.obs
+    with torch.no_grad():
+        action = hinted.actor(obs)
+        target = DLSFeatures(limits=True)(obs).clamp(-1, 1)
+    from kin_train.observation import split_observation
+
+    o = split_observation(obs)
+    hands = torch.stack([o["hand_left"], o["hand_right"]], dim=1)
+    assert bool(((hinted.env.goals - hands).norm(dim=-1).amax(-1) > 0.01).all())
+    expect = float(((action - target) ** 2).sum(-1).mean())
+    t0, t1 = plain.iterate()[1], hinted.iterate()[1]
+    assert expect > 0.1 and t0["hint"] == 0.0
+    assert t1["hint"] == pytest.approx(expect, rel=1e-4)
+    assert t1["loss"] - t0["loss"] == pytest.approx(2.0 * expect, rel=1e-3)
