@@ -1,0 +1,76 @@
+"""Where a policy's failures end: at joint limits, near the constraints, or simply stopped.
+
+    python benchmarks/stalls.py [--checkpoint C] [--goals runs/eval_goals.npz] [--steps 60]
+
+Rolls the policy out on the goal file (150 steps, float32, no shield), takes the pairs that end
+with a hand more than 1 cm from its goal, and reports for them: how many end with a joint
+pressed against a limit, how many end within 2.5 cm ZMP margin or 1.5 cm box clearance (the
+policy's hinges ask for 2 cm and 1 cm), the policy's last action, and how many `--steps`
+steps of following the clipped limit-aware DLS step from the policy's end state
+(`DLSFeatures(limits=True)`, the env's clamped integration) bring both hands within 1 cm with
+every one of those steps valid. That last count says how many failures are not a geometric
+dead end but a policy that stops where a local controller would finish.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from kin_train.env import EnvConfig, ReachEnv
+from kin_train.model import KinematicModel
+from kin_train.networks import DLSFeatures
+from kin_train.policy import default_policy_path
+from kin_train.rollout import rollout
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", default=None, help="policy (default: the shipped one)")
+    parser.add_argument("--goals", default="runs/eval_goals.npz")
+    parser.add_argument("--steps", type=int, default=60, help="steps of following the DLS step")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    cfg = EnvConfig()
+    data = np.load(args.goals)
+    model = KinematicModel(dtype=torch.float32)
+    traj = rollout(args.checkpoint or str(default_policy_path()), data["q_start"], data["goals"],
+                   model=model)
+    end_dist = traj.dist[-1].amax(-1)
+    valid_path = ~(traj.collided | traj.unstable).any(0)
+    success = (end_dist < cfg.tolerance) & valid_path
+    fail = (~success).nonzero().squeeze(1)
+    q, goals = traj.q[-1, fail].float(), traj.goals[fail].float()
+    n = fail.numel()
+
+    state = model(q)
+    at_limit = ((q - model.lower < 1e-3) | (model.upper - q < 1e-3)).any(-1)
+    near_zmp = state.margin < 0.025
+    near_box = -state.pair_depth.amax(-1) < 0.015
+    last_action = (traj.q[-1, fail] - traj.q[-2, fail]).abs().div(
+        model.velocity_limit * cfg.dt).amax(-1)  # |a|_inf of the last step
+
+    env = ReachEnv(EnvConfig(num_envs=n, pool_size=64, auto_reset=False))
+    hint = DLSFeatures(limits=True)
+    ok = torch.ones(n, dtype=torch.bool)
+    obs = env.set_state(q, goals)
+    for _ in range(args.steps):
+        with torch.no_grad():
+            obs, _, _, _, info = env.step(hint(obs).clamp(-1.0, 1.0))
+        ok &= ~(info["collided"] | info["unstable"])
+    finished = (info["dist"].amax(-1) < cfg.tolerance) & ok
+
+    print(f"{args.goals}: {len(end_dist)} pairs, {n} failures (end > 1 cm or a violation)")
+    print(f"  far (> 2 cm)                 {int((end_dist[fail] > 0.02).sum())}")
+    print(f"  a joint at a limit           {int(at_limit.sum())}")
+    print(f"  ZMP margin < 2.5 cm          {int(near_zmp.sum())}")
+    print(f"  box clearance < 1.5 cm       {int(near_box.sum())}")
+    print(f"  last action |a|_inf < 0.05   {int((last_action < 0.05).sum())}")
+    print(f"  finished by {args.steps} DLS steps (within 1 cm, every step valid): "
+          f"{int(finished.sum())}")
+
+
+if __name__ == "__main__":
+    main()
