@@ -167,19 +167,21 @@ def test_apg_update_and_round_trip(tmp_path, w_dynamic):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
 
 
+def _one_step_apg(**apg):
+    """A small APG trainer (8 envs, one-step horizon, no dynamic hinge, no segment teacher) with
+    the `apg` settings given: two of them with the same seed take the same first step."""
+    from kin_train.apg import APGTrainer
+
+    base = {"horizon": 1, "compile": False, "hidden": (16,), "w_dynamic": 0.0, "w_teacher": 0.0}
+    cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256, "desync_start": False},
+                                  "apg": {**base, **apg}})
+    return APGTrainer(cfg)
+
+
 def test_apg_precision_term_adds_its_formula():
     """With w_log_reach the reach term grows by exactly w * mean_i log(1 + d_i / scale) at the
     same first step (same seed: same envs, same initial actor, same action)."""
-    from kin_train.apg import APGTrainer
-
-    def trainer(w):
-        cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256,
-                                              "desync_start": False},
-                                      "apg": {"horizon": 1, "compile": False, "hidden": (16,),
-                                              "w_dynamic": 0.0, "w_log_reach": w}})
-        return APGTrainer(cfg)
-
-    plain, precise = trainer(0.0), trainer(0.5)
+    plain, precise = _one_step_apg(w_log_reach=0.0), _one_step_apg(w_log_reach=0.5)
     r0, r1 = plain.iterate()[1]["reach"], precise.iterate()[1]["reach"]
     dist = (precise.env.state.hands - precise.env.goals).norm(dim=-1)
     expect = 0.5 * float(torch.log1p(dist / precise.cfg.apg.log_reach_scale).mean())
@@ -457,17 +459,8 @@ def test_dls_hint_leaves_out_joints_pushed_past_a_limit():
 def test_apg_joint_limit_hinge_adds_its_formula():
     """w_limit adds w * sum_j relu(buffer - room_j) at the step's configuration (same seed:
     same envs, same first action), and the term is reported."""
-    from kin_train.apg import APGTrainer
-
-    def trainer(w):
-        cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256,
-                                              "desync_start": False},
-                                      "apg": {"horizon": 1, "compile": False, "hidden": (16,),
-                                              "w_dynamic": 0.0, "w_teacher": 0.0, "w_limit": w,
-                                              "limit_buffer": 0.5}})
-        return APGTrainer(cfg)
-
-    plain, limited = trainer(0.0), trainer(2.0)
+    plain = _one_step_apg(w_limit=0.0, limit_buffer=0.5)
+    limited = _one_step_apg(w_limit=2.0, limit_buffer=0.5)
     t0, t1 = plain.iterate()[1], limited.iterate()[1]
     q = limited.env.q
     room = torch.minimum(q - limited.model.lower, limited.model.upper - q)
@@ -482,18 +475,10 @@ def test_apg_hint_teacher_adds_its_formula():
     """w_hint adds w * sum_j (a_j - clip(h_j, -1, 1))^2 with h the limit-aware DLS step, on the
     environments past teacher_after and outside the tolerance (here all of them), with a the
     actor's first action (same seed: same envs, same initial actor)."""
-    from kin_train.apg import APGTrainer
     from kin_train.networks import DLSFeatures
 
-    def trainer(w):
-        cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256,
-                                              "desync_start": False},
-                                      "apg": {"horizon": 1, "compile": False, "hidden": (16,),
-                                              "w_dynamic": 0.0, "w_teacher": 0.0, "w_hint": w,
-                                              "teacher_after": 0}})
-        return APGTrainer(cfg)
-
-    plain, hinted = trainer(0.0), trainer(2.0)
+    plain = _one_step_apg(w_hint=0.0, teacher_after=0)
+    hinted = _one_step_apg(w_hint=2.0, teacher_after=0)
     obs = hinted.env.obs
     with torch.no_grad():
         action = hinted.actor(obs)
