@@ -184,7 +184,7 @@ def test_apg_precision_term_adds_its_formula():
     plain, precise = _one_step_apg(w_log_reach=0.0), _one_step_apg(w_log_reach=0.5)
     r0, r1 = plain.iterate()[1]["reach"], precise.iterate()[1]["reach"]
     dist = (precise.env.state.hands - precise.env.goals).norm(dim=-1)
-    expect = 0.5 * float(torch.log1p(dist / precise.cfg.apg.log_reach_scale).mean())
+    expect = 0.5 * float(torch.log1p(dist.detach() / precise.cfg.apg.log_reach_scale).mean())
     assert r1 - r0 == pytest.approx(expect, rel=1e-4)
     assert expect > 0
 
