@@ -80,13 +80,13 @@ class APGTrainer:
         self.env_steps = 0
         self.tracker = EpisodeTracker()
         self.progress = 0.0  # fraction of the run done, set by the loop (drives the lr schedule)
-        # Momentum ZMP along the rollouts, only for the dynamic stability hinge (its compile
-        # and its extra model pass per step are not paid when the hinge is off).
         self.teacher: Teacher | None = None
         if a.w_teacher > 0:
             self.teacher = Teacher(cfg, self.env.num_envs, device)
         # The hint teacher's target: the limit-aware DLS step, whatever the actor's own input.
         self.hint = DLSFeatures(limits=True).to(device) if a.w_hint > 0 else None
+        # Momentum ZMP along the rollouts, only for the dynamic stability hinge (its compile
+        # and its extra model pass per step are not paid when the hinge is off).
         self.zmp: MomentumZMP | None = None
         if a.w_dynamic > 0:
             self.zmp = MomentumZMP(self.model, cfg.env.dt, compile=a.compile)
@@ -170,9 +170,7 @@ class APGTrainer:
             return torch.zeros(action.shape[0], device=action.device)
         env = self.env
         with torch.no_grad():
-            o = split_observation(obs)
-            hands = torch.stack([o["hand_left"], o["hand_right"]], dim=1)
-            dist = (env.goals - hands).norm(dim=-1).amax(-1)
+            dist = _goal_distance(obs, env.goals)
             stalled = (env.t >= self.cfg.apg.teacher_after) & (dist > self.cfg.env.tolerance)
             if self.teacher is not None:
                 stalled &= ~self.teacher.active
@@ -218,6 +216,14 @@ class APGTrainer:
         return policy_payload(self.actors()[weights], self.spec, to_dict(self.cfg))
 
 
+def _goal_distance(obs: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
+    """The farther hand's distance (m) to its goal `(N,)`, from observations `(N, 30)` and
+    goals `(N, 2, 3)`."""
+    o = split_observation(obs)
+    hands = torch.stack([o["hand_left"], o["hand_right"]], dim=1)
+    return (goals - hands).norm(dim=-1).amax(-1)
+
+
 class Teacher:
     """Goal configurations for stalled episodes, and the action that heads for them.
 
@@ -243,9 +249,7 @@ class Teacher:
     def assign(self, env: ReachEnv) -> None:
         """Teachers for the stalled environments of `env` that have none."""
         a = self.cfg.apg
-        o = split_observation(env.obs)
-        hands = torch.stack([o["hand_left"], o["hand_right"]], dim=1)  # before any step too
-        dist = (env.goals - hands).norm(dim=-1).amax(-1)
+        dist = _goal_distance(env.obs, env.goals)  # from the observation: before any step too
         rows = ((env.t >= a.teacher_after) & (dist > a.teacher_dist) & ~self.active)
         rows = rows.nonzero().squeeze(1)
         if rows.numel() == 0:

@@ -153,7 +153,6 @@ class APGConfig:
     least `teacher_after` steps in, not within the env's tolerance of both goals and without a
     segment teacher, with h the DLS step that leaves out joints pressed against a limit
     (DLSFeatures(limits=True)): a stalled policy often stops where following h would finish."""
-    """Valid postures in the teacher's pool (kin_train.fallback.ConfigurationPool)."""
     compile: bool = True
     """torch.compile the kinematic model (faster on CPU after a one-off compile)."""
 
