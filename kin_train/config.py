@@ -94,6 +94,9 @@ class APGConfig:
     """Residual actor: action = tanh(network + DLS step) (implies the DLS input)."""
     dls_limits: bool = False
     """The DLS input leaves out joints at a limit that its step would push further out."""
+    dls_gate: bool = False
+    """Gated actor: action = (1 - g) tanh(network) + g clip(DLS step), g = sigmoid(one more
+    network output) (implies the DLS input; see networks.MLPActor)."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to lr_final over the run)."""
     lr_final: float = 5e-5

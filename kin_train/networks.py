@@ -48,6 +48,7 @@ class ActorSpec:
     dls_features: bool = False  # mlp only: add the damped-least-squares hint (DLSFeatures)
     dls_residual: bool = False  # mlp only: action = tanh(net + DLS hint), a residual policy
     dls_limits: bool = False  # mlp only: the DLS hint leaves out joints it would push past a limit
+    dls_gate: bool = False  # mlp only: a learned gate mixes the network's action with the DLS step
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -58,7 +59,8 @@ class ActorSpec:
                    reach_features=bool(d.get("reach_features", False)),
                    dls_features=bool(d.get("dls_features", False)),
                    dls_residual=bool(d.get("dls_residual", False)),
-                   dls_limits=bool(d.get("dls_limits", False)))
+                   dls_limits=bool(d.get("dls_limits", False)),
+                   dls_gate=bool(d.get("dls_gate", False)))
 
 
 class PaperActor(nn.Module):
@@ -171,23 +173,36 @@ class MLPActor(nn.Module):
     """Plain actor: normaliser (+ reach / DLS features) -> (Linear -> ELU) x len(hidden) ->
     Linear -> tanh. With `dls_residual` the DLS hint is added before the tanh (residual
     policy learning): the untrained actor is the damped-least-squares controller and training
-    learns the correction that keeps the path stable and collision-free."""
+    learns the correction that keeps the path stable and collision-free.
+
+    With `dls_gate` the network has one more output z, and the action is the mixture
+    (1 - g) tanh(u) + g clip(hint, -1, 1) with g = sigmoid(z): following the kinematic step is
+    one unit's decision rather than a precise 13-dimensional output, where a stalled policy
+    would have to reproduce the step that finishes the reach. g starts near 0 (bias
+    `GATE_BIAS`), so the untrained actor is the plain one."""
+
+    GATE_BIAS = -4.0
 
     def __init__(self, spec: ActorSpec):
         super().__init__()
         self.normalizer = ObsNormalizer()
         self.features = ReachFeatures() if spec.reach_features else None
         self.dls = DLSFeatures(limits=spec.dls_limits) \
-            if (spec.dls_features or spec.dls_residual) else None
+            if (spec.dls_features or spec.dls_residual or spec.dls_gate) else None
         self.residual = spec.dls_residual
+        self.gate = spec.dls_gate
+        if self.residual and self.gate:
+            raise ValueError("ActorSpec: dls_residual and dls_gate are alternatives, choose one")
         layers: list[nn.Module] = []
         width = OBS_DIM + (8 if self.features is not None else 0) + (13 if self.dls else 0)
         for h in spec.hidden:
             layers += [nn.Linear(width, h), nn.ELU()]
             width = h
-        last = nn.Linear(width, ACT_DIM)
+        last = nn.Linear(width, ACT_DIM + (1 if self.gate else 0))
         nn.init.uniform_(last.weight, -1e-3, 1e-3)  # start near zero velocity
         nn.init.zeros_(last.bias)
+        if self.gate:
+            nn.init.constant_(last.bias[ACT_DIM:], self.GATE_BIAS)
         self.net = nn.Sequential(*layers, last)
         # dtype of the layers' matmuls under autocast (None: the actor's own dtype)
         self.matmul_dtype: torch.dtype | None = None
@@ -206,6 +221,9 @@ class MLPActor(nn.Module):
             out = self.net(x).to(x.dtype)
         if self.residual:
             out = out + hint  # the network learns a correction to the kinematic prior
+        if self.gate:
+            g = torch.sigmoid(out[:, ACT_DIM:])
+            return (1.0 - g) * torch.tanh(out[:, :ACT_DIM]) + g * hint.clamp(-1.0, 1.0)
         return torch.tanh(out)
 
 

@@ -493,3 +493,47 @@ def test_apg_hint_teacher_adds_its_formula():
     assert expect > 0.1 and t0["hint"] == 0.0
     assert t1["hint"] == pytest.approx(expect, rel=1e-4)
     assert t1["loss"] - t0["loss"] == pytest.approx(2.0 * expect, rel=1e-3)
+
+
+def test_gated_actor_mixes_its_action_with_the_dls_step():
+    """dls_gate: with the gate shut the action is the plain tanh head, open it is the clipped
+    DLS step (computed independently by DLSFeatures), and in between their sigmoid mixture;
+    the untrained gate is nearly shut. Residual and gate together are refused."""
+    from kin_train.networks import ActorSpec, DLSFeatures, MLPActor
+
+    torch.manual_seed(0)
+    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True))
+    obs = torch.randn(8, 30) * 0.1
+    obs[:, 19:25] += 0.3  # goals away from the hands: steps beyond the clip for some joints
+    last = actor.net[-1]
+    assert last.out_features == 14
+    assert float(torch.sigmoid(last.bias[-1])) < 0.02
+    hint = DLSFeatures()(obs).clamp(-1, 1)
+    assert (hint.abs() == 1).any()
+    x = torch.cat([actor.normalizer(obs), actor.dls(obs)], dim=-1)
+    for bias in (-60.0, 60.0, 0.0):  # shut, open, half
+        with torch.no_grad():
+            last.bias[-1] = bias
+        out = actor.net(x)
+        g = torch.sigmoid(out[:, 13:])
+        if bias != 0.0:
+            torch.testing.assert_close(g, torch.full_like(g, float(bias > 0)), atol=1e-12, rtol=0)
+        torch.testing.assert_close(actor(obs), (1 - g) * torch.tanh(out[:, :13]) + g * hint,
+                                   atol=1e-6, rtol=1e-6)
+    with pytest.raises(ValueError, match="alternatives"):
+        MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_residual=True))
+
+
+def test_gated_actor_trains_and_round_trips_as_a_policy(tmp_path):
+    """An APG update with dls_gate moves the gate's bias (the gradient reaches it), and the
+    saved policy rebuilds the gated actor with the same actions."""
+    from kin_train.policy import policy_from_payload
+
+    tr = _one_step_apg(dls_gate=True)
+    bias0 = float(tr.actor.net[-1].bias[-1])
+    tr.iterate()
+    assert float(tr.actor.net[-1].bias[-1]) != bias0
+    pol = policy_from_payload(tr.policy("live"))
+    assert pol.spec.dls_gate and pol.actor.net[-1].out_features == 14
+    obs = tr.env.obs.detach()
+    torch.testing.assert_close(pol(obs), tr.actor(obs).detach())
