@@ -6,6 +6,9 @@ Presets:
   also keeps its balance under full dynamics), a precision term, desynchronised episodes, a
   weight average and a teacher for stalled episodes (goal configurations joined by checked
   straight segments): the setting `make train` runs.
+- `precise`: the default with a gated actor that can follow the limit-aware DLS step, a
+  stronger precision term and more collision clearance: more accurate kinematically, less
+  robust under full dynamics.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
   actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
 - `paper`: DDPG exactly as the paper describes it (§3.2, Algorithm 1).
@@ -228,6 +231,23 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ddpg": {},
     },
 }
+
+
+def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
+    """A copy of the preset `base` with the nested `overrides` applied."""
+    out = copy.deepcopy(base)
+    for key, value in overrides.items():
+        out[key] = _merged(out.get(key, {}), value) if isinstance(value, dict) else value
+    return out
+
+
+# Kinematic accuracy first: the default plus the gated actor following the limit-aware DLS step,
+# a 5x stronger precision term and a 2 cm collision clearance. On the default set its policy
+# alone reaches 93 % within 1 cm (the default's 87 %), but under MuJoCo dynamics it keeps fewer
+# of its successes (transfer ratio 0.72 against 0.91); see the README.
+PRESETS["precise"] = _merged(PRESETS["default"], {
+    "apg": {"dls_gate": True, "dls_limits": True, "collision_buffer": 0.02, "w_log_reach": 0.05},
+})
 
 
 def _apply(obj: Any, overrides: dict[str, Any], where: str = "") -> None:

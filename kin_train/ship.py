@@ -1,6 +1,7 @@
 """Ship a trained policy with the project: `kin_train/policies/default.pt` + a sidecar JSON.
 
     python -m kin_train.ship runs/default-20261213-124720 [--eval runs/eval/policy.json ...]
+    python -m kin_train.ship runs/precise-... --name precise   # kin_train/policies/precise.pt
 
 Copies the run's `policy.pt` (actor only, the DESIGN.md policy contract) and writes
 `default.json` beside it with the run's preset and configuration, seed, command, wall-clock,
@@ -53,10 +54,16 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--eval", type=Path, nargs="*", default=[],
                         help="evaluation JSON files to record in the sidecar")
+    parser.add_argument("--name", default=SHIPPED_POLICY.stem,
+                        help="file name in kin_train/policies/ (default: 'default', the policy "
+                             "make eval and make transfer-test use)")
     parser.add_argument("--invocation", default=None,
                         help="how the run was started, as typed (e.g. 'make train')")
     args = parser.parse_args(argv)
-    print(f"wrote {ship(args.run_dir, args.eval, invocation=args.invocation)}")
+    if not args.name.isidentifier():
+        parser.error(f"--name must be a plain identifier, got {args.name!r}")
+    dest = SHIPPED_POLICY.with_name(f"{args.name}.pt")
+    print(f"wrote {ship(args.run_dir, args.eval, dest=dest, invocation=args.invocation)}")
     return 0
 
 

@@ -65,6 +65,24 @@ def test_paper_preset_values():
     assert d.critic_l2 == 0.01 and d.actor == d.critic == "paper"
 
 
+def test_precise_preset_is_the_default_with_four_changes_and_fits_its_shipped_policy():
+    """`precise` differs from `default` in exactly the gate, the limit-aware DLS step, the
+    precision weight and the collision clearance (the default preset is left as it was), and
+    the shipped precise policy was trained with that configuration."""
+    from kin_train.config import to_dict
+    from kin_train.policy import PACKAGE_POLICY_DIR
+
+    default, precise = to_dict(make_config("default")), to_dict(make_config("precise"))
+    changed = {k for k in precise["apg"] if precise["apg"][k] != default["apg"][k]}
+    assert changed == {"dls_gate", "dls_limits", "w_log_reach", "collision_buffer"}
+    assert {k: v for k, v in precise.items() if k != "apg"} == \
+        {k: v for k, v in default.items() if k != "apg"}
+    assert not default["apg"]["dls_gate"] and default["apg"]["w_log_reach"] == 0.01
+    sidecar = json.loads((PACKAGE_POLICY_DIR / "precise.json").read_text())
+    assert sidecar["config"] == precise
+    assert load_policy(PACKAGE_POLICY_DIR / "precise.pt").spec.dls_gate
+
+
 def test_update_changes_actor_and_critic_and_targets_copy_on_schedule():
     from kin_train.ddpg import DDPGTrainer
 
