@@ -555,3 +555,19 @@ def test_gated_actor_trains_and_round_trips_as_a_policy(tmp_path):
     assert pol.spec.dls_gate and pol.actor.net[-1].out_features == 14
     obs = tr.env.obs.detach()
     torch.testing.assert_close(pol(obs), tr.actor(obs).detach())
+
+
+def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path):
+    """Files written atomically (checkpoints, policies, sidecars) are not left private to
+    their writer: their mode is what open() would give under the current umask."""
+    from kin_train.policy import atomic_write_json
+
+    umask = os.umask(0o022)
+    try:
+        atomic_write_json(tmp_path / "a.json", {"x": 1})
+        plain = tmp_path / "b.json"
+        plain.write_text("{}")
+        assert (tmp_path / "a.json").stat().st_mode & 0o777 == plain.stat().st_mode & 0o777 == 0o644
+    finally:
+        os.umask(umask)
+    assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
