@@ -1,10 +1,11 @@
-"""Ship a trained policy with the project: `kin_train/policies/default.pt` + a sidecar JSON.
+"""Ship a trained policy with the project: `kin_train/policies/NAME.pt` (NAME `default` unless
+`--name` says otherwise) + a sidecar JSON.
 
     python -m kin_train.ship runs/default-20261213-124720 [--eval runs/eval/policy.json ...]
     python -m kin_train.ship runs/precise-... --name precise   # kin_train/policies/precise.pt
 
-Copies the run's `policy.pt` (actor only, the DESIGN.md policy contract) and writes
-`default.json` beside it with the run's preset and configuration, seed, command, wall-clock,
+Copies the run's `policy.pt` (actor only, the DESIGN.md policy contract) to `NAME.pt` and
+writes `NAME.json` beside it with the run's preset and configuration, seed, command, wall-clock,
 machine, and the evaluation metrics from the given evaluation JSON files. Nothing in the
 weights or numbers is edited: they are copied from the run and its evaluations.
 """

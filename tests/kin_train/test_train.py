@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from kin_train.config import make_config
+from kin_train.config import make_config, to_dict
 from kin_train.networks import ActorSpec, CReLU, PaperActor, PaperCritic
 from kin_train.policy import CheckpointError, load_policy
 
@@ -69,7 +69,6 @@ def test_precise_preset_is_the_default_with_four_changes_and_fits_its_shipped_po
     """`precise` differs from `default` in exactly the gate, the limit-aware DLS step, the
     precision weight and the collision clearance (the default preset is left as it was), and
     the shipped precise policy was trained with that configuration."""
-    from kin_train.config import to_dict
     from kin_train.policy import PACKAGE_POLICY_DIR
 
     default, precise = to_dict(make_config("default")), to_dict(make_config("precise"))
@@ -542,7 +541,7 @@ def test_gated_actor_mixes_its_action_with_the_dls_step():
         MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_residual=True))
 
 
-def test_gated_actor_trains_and_round_trips_as_a_policy(tmp_path):
+def test_gated_actor_trains_and_round_trips_as_a_policy():
     """An APG update with dls_gate moves the gate's bias (the gradient reaches it), and the
     saved policy rebuilds the gated actor with the same actions."""
     from kin_train.policy import policy_from_payload
