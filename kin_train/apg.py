@@ -64,7 +64,8 @@ class APGTrainer:
         self.env = ReachEnv(cfg.env, self.generator, model=self.model)
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
                               dls_features=a.dls_features, dls_residual=a.dls_residual,
-                              dls_limits=a.dls_limits, dls_gate=a.dls_gate)
+                              dls_limits=a.dls_limits, dls_gate=a.dls_gate,
+                              dls_gate_gain=a.dls_gate_gain)
         self.actor = build_actor(self.spec).to(device)
         # The compiled actor (its DLS features hold a whole FK + Jacobian) shares the eager
         # module's parameters; checkpoints and the shipped policy use the eager module.

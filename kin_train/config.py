@@ -100,6 +100,9 @@ class APGConfig:
     dls_gate: bool = False
     """Gated actor: action = (1 - g) tanh(network) + g clip(DLS step), g = sigmoid(one more
     network output) (implies the DLS input; see networks.MLPActor)."""
+    dls_gate_gain: float = 1.0
+    """Gain k in (0, 1] of the gated step clip(k DLS step): 1 lands on the goal in one period
+    (an arm at full speed stops dead); below 1 the arrival slows down geometrically."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to lr_final over the run)."""
     lr_final: float = 5e-5

@@ -49,6 +49,7 @@ class ActorSpec:
     dls_residual: bool = False  # mlp only: action = tanh(net + DLS hint), a residual policy
     dls_limits: bool = False  # mlp only: the DLS hint leaves out joints it would push past a limit
     dls_gate: bool = False  # mlp only: a learned gate mixes the network's action with the DLS step
+    dls_gate_gain: float = 1.0  # mlp only: the gated step is clip(gain * DLS step, -1, 1)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -60,7 +61,8 @@ class ActorSpec:
                    dls_features=bool(d.get("dls_features", False)),
                    dls_residual=bool(d.get("dls_residual", False)),
                    dls_limits=bool(d.get("dls_limits", False)),
-                   dls_gate=bool(d.get("dls_gate", False)))
+                   dls_gate=bool(d.get("dls_gate", False)),
+                   dls_gate_gain=float(d.get("dls_gate_gain", 1.0)))
 
 
 class PaperActor(nn.Module):
@@ -176,10 +178,13 @@ class MLPActor(nn.Module):
     learns the correction that keeps the path stable and collision-free.
 
     With `dls_gate` the network has one more output z, and the action is the mixture
-    (1 - g) tanh(u) + g clip(hint, -1, 1) with g = sigmoid(z): following the kinematic step is
+    (1 - g) tanh(u) + g clip(k hint, -1, 1) with g = sigmoid(z): following the kinematic step is
     one unit's decision rather than a precise 13-dimensional output, where a stalled policy
     would have to reproduce the step that finishes the reach. g starts near 0 (bias
-    `GATE_BIAS`), so the untrained actor is the plain one."""
+    `GATE_BIAS`), so the untrained actor is the plain one. The gain k = `dls_gate_gain`: with
+    k = 1 the gated step lands on the goal in one period, so an arm moving at full speed
+    stops dead on arrival; with k < 1 it covers the fraction k of the remaining error per
+    period and the speed decays geometrically (gentler decelerations under dynamics)."""
 
     GATE_BIAS = -4.0
 
@@ -191,8 +196,11 @@ class MLPActor(nn.Module):
             if (spec.dls_features or spec.dls_residual or spec.dls_gate) else None
         self.residual = spec.dls_residual
         self.gate = spec.dls_gate
+        self.gate_gain = spec.dls_gate_gain
         if self.residual and self.gate:
             raise ValueError("ActorSpec: dls_residual and dls_gate are alternatives, choose one")
+        if not 0.0 < self.gate_gain <= 1.0:
+            raise ValueError(f"ActorSpec: dls_gate_gain must be in (0, 1], got {self.gate_gain}")
         layers: list[nn.Module] = []
         width = OBS_DIM + (8 if self.features is not None else 0) + (13 if self.dls else 0)
         for h in spec.hidden:
@@ -223,7 +231,8 @@ class MLPActor(nn.Module):
             out = out + hint  # the network learns a correction to the kinematic prior
         if self.gate:
             g = torch.sigmoid(out[:, ACT_DIM:])
-            return (1.0 - g) * torch.tanh(out[:, :ACT_DIM]) + g * hint.clamp(-1.0, 1.0)
+            step = (self.gate_gain * hint).clamp(-1.0, 1.0)
+            return (1.0 - g) * torch.tanh(out[:, :ACT_DIM]) + g * step
         return torch.tanh(out)
 
 

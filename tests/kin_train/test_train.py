@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from kin_train.config import make_config, to_dict
+from kin_train.config import from_dict, make_config, to_dict
 from kin_train.networks import ActorSpec, CReLU, PaperActor, PaperCritic
 from kin_train.policy import CheckpointError, load_policy
 
@@ -78,7 +78,8 @@ def test_precise_preset_is_the_default_with_four_changes_and_fits_its_shipped_po
         {k: v for k, v in default.items() if k != "apg"}
     assert not default["apg"]["dls_gate"] and default["apg"]["w_log_reach"] == 0.01
     sidecar = json.loads((PACKAGE_POLICY_DIR / "precise.json").read_text())
-    assert sidecar["config"] == precise
+    # through from_dict: fields added after the policy was shipped take their defaults
+    assert to_dict(from_dict(sidecar["config"])) == precise
     assert load_policy(PACKAGE_POLICY_DIR / "precise.pt").spec.dls_gate
 
 
@@ -512,21 +513,23 @@ def test_apg_hint_teacher_adds_its_formula():
     assert t1["loss"] - t0["loss"] == pytest.approx(2.0 * expect, rel=1e-3)
 
 
-def test_gated_actor_mixes_its_action_with_the_dls_step():
+@pytest.mark.parametrize("gain", [1.0, 0.5])
+def test_gated_actor_mixes_its_action_with_the_dls_step(gain):
     """dls_gate: with the gate shut the action is the plain tanh head, open it is the clipped
-    DLS step (computed independently by DLSFeatures), and in between their sigmoid mixture;
-    the untrained gate is nearly shut. Residual and gate together are refused."""
+    DLS step times the gain (computed independently by DLSFeatures), and in between their
+    sigmoid mixture; the untrained gate is nearly shut. Residual and gate together, and a gain
+    outside (0, 1], are refused."""
     from kin_train.networks import ActorSpec, DLSFeatures, MLPActor
 
     torch.manual_seed(0)
-    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True))
+    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=gain))
     obs = torch.randn(8, 30) * 0.1
     obs[:, 19:25] += 0.3  # goals away from the hands: steps beyond the clip for some joints
     last = actor.net[-1]
     assert last.out_features == 14
     assert float(torch.sigmoid(last.bias[-1])) < 0.02
-    hint = DLSFeatures()(obs).clamp(-1, 1)
-    assert (hint.abs() == 1).any()
+    hint = (gain * DLSFeatures()(obs)).clamp(-1, 1)
+    assert (hint.abs() == 1).any() and ((hint.abs() > 0.05) & (hint.abs() < 1)).any()
     x = torch.cat([actor.normalizer(obs), actor.dls(obs)], dim=-1)
     for bias in (-60.0, 60.0, 0.0):  # shut, open, half
         with torch.no_grad():
@@ -539,6 +542,9 @@ def test_gated_actor_mixes_its_action_with_the_dls_step():
                                    atol=1e-6, rtol=1e-6)
     with pytest.raises(ValueError, match="alternatives"):
         MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_residual=True))
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="dls_gate_gain"):
+            MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=bad))
 
 
 def test_gated_actor_trains_and_round_trips_as_a_policy():
@@ -546,12 +552,13 @@ def test_gated_actor_trains_and_round_trips_as_a_policy():
     saved policy rebuilds the gated actor with the same actions."""
     from kin_train.policy import policy_from_payload
 
-    tr = _one_step_apg(dls_gate=True)
+    tr = _one_step_apg(dls_gate=True, dls_gate_gain=0.5)
     bias0 = float(tr.actor.net[-1].bias[-1])
     tr.iterate()
     assert float(tr.actor.net[-1].bias[-1]) != bias0
     pol = policy_from_payload(tr.policy("live"))
-    assert pol.spec.dls_gate and pol.actor.net[-1].out_features == 14
+    assert pol.spec.dls_gate and pol.spec.dls_gate_gain == 0.5
+    assert pol.actor.net[-1].out_features == 14
     obs = tr.env.obs.detach()
     torch.testing.assert_close(pol(obs), tr.actor(obs).detach())
 
