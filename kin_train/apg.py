@@ -11,6 +11,7 @@ between windows). The surrogate per step and environment is
     + w_c * sum_pairs relu(depth + buffer_c)            self-collision hinge (SAT depth, m)
     + w_d * relu(min_margin + buffer_d - margin_dyn)    dynamic stability hinge (optional)
     + w_a * mean(a^2)                                   smoothness
+    + w_v * mean((a - a_prev)^2)                        acceleration (optional)
     + w_j * sum_j relu(buffer_j - room_j)               joint-limit hinge (optional, rad)
     + w_t * sum_j (a_j - a*_j)^2                        teacher (stalled episodes, optional)
     + w_h * sum_j (a_j - clip(h_j))^2                   hint teacher (stalled, optional)
@@ -86,6 +87,10 @@ class APGTrainer:
             self.teacher = Teacher(cfg, self.env.num_envs, device)
         # The hint teacher's target: the limit-aware DLS step, whatever the actor's own input.
         self.hint = DLSFeatures(limits=True).to(device) if a.w_hint > 0 else None
+        # The previous step's action per environment (zero at an episode's start: at rest),
+        # for the acceleration term; carried across windows like the env state.
+        self.prev_action = torch.zeros(self.env.num_envs, self.env.act_dim, device=device) \
+            if a.w_accel > 0 else None
         # Momentum ZMP along the rollouts, only for the dynamic stability hinge (its compile
         # and its extra model pass per step are not paid when the hinge is off).
         self.zmp: MomentumZMP | None = None
@@ -105,7 +110,7 @@ class APGTrainer:
         obs = env.obs
         total = torch.zeros((), device=env.device)
         terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "dynamic": 0.0, "action": 0.0,
-                 "limit": 0.0, "teacher": 0.0, "hint": 0.0}
+                 "accel": 0.0, "limit": 0.0, "teacher": 0.0, "hint": 0.0}
         records: list[dict] = []
         if self.teacher is not None and self.updates % a.teacher_every == 0:
             self.teacher.assign(env)
@@ -122,6 +127,12 @@ class APGTrainer:
             coll = torch.relu(st.pair_depth + a.collision_buffer).sum(-1)
             act = (action**2).mean(-1)
             step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
+            accel = torch.zeros_like(reach)
+            if self.prev_action is not None:
+                accel = ((action - self.prev_action) ** 2).mean(-1)
+                step_loss = step_loss + a.w_accel * accel
+                done = (terminated | truncated).unsqueeze(-1)
+                self.prev_action = torch.where(done, torch.zeros_like(action), action)
             lim = torch.zeros_like(reach)
             if a.w_limit > 0:
                 q_after = info["final_obs"][:, OBS_SLICES["q"]]  # pre-reset, like info["dist"]
@@ -142,7 +153,8 @@ class APGTrainer:
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
             for k, v in (("reach", reach), ("stability", stab), ("collision", coll),
-                         ("dynamic", dyn), ("action", act), ("limit", lim), ("teacher", teach),
+                         ("dynamic", dyn), ("action", act), ("accel", accel), ("limit", lim),
+                         ("teacher", teach),
                          ("hint", hint)):
                 terms[k] += float(v.detach().mean()) / a.horizon
             records += self.tracker.collect(info, terminated, truncated)
@@ -158,6 +170,8 @@ class APGTrainer:
         env.detach_()
         if self.zmp is not None:
             self.zmp.detach_()
+        if self.prev_action is not None:
+            self.prev_action = self.prev_action.detach()
         self.updates += 1
         self.env_steps += a.horizon * env.num_envs
         return records, {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
@@ -189,6 +203,7 @@ class APGTrainer:
             "zmp": self.zmp.state_dict() if self.zmp is not None else None,
             "ema": self.ema.state_dict() if self.ema is not None else None,
             "teacher": self.teacher.state_dict() if self.teacher is not None else None,
+            "prev_action": self.prev_action,
         }
 
     def load_state_dict(self, sd: dict) -> None:
@@ -208,6 +223,8 @@ class APGTrainer:
             self.ema.load_state_dict(sd["ema"] if sd.get("ema") is not None else sd["actor"])
         if self.teacher is not None and sd.get("teacher") is not None:
             self.teacher.load_state_dict(sd["teacher"])
+        if self.prev_action is not None and sd.get("prev_action") is not None:
+            self.prev_action = sd["prev_action"].to(self.prev_action)
 
     def actors(self) -> dict[str, torch.nn.Module]:
         """The weights a validation judges: the live actor and, if kept, its average."""

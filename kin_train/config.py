@@ -133,6 +133,11 @@ class APGConfig:
     """Extra dynamic-ZMP margin (m) beyond the hard minimum."""
     w_action: float = 1e-3
     """Weight of the squared action (smoothness)."""
+    w_accel: float = 0.0
+    """Weight of the squared change of the action between control periods, mean_j (a_j -
+    a_prev_j)^2, a joint acceleration (0 = off; a_prev = 0 at an episode's start, which is at
+    rest): under dynamics the servos' response to a sudden change of commanded velocity moves
+    the centre of pressure beyond the momentum ZMP that the dynamic hinge sees."""
     w_limit: float = 0.0
     """Weight of the joint-limit hinge sum_j relu(limit_buffer - distance to the nearer limit)
     (per rad; 0 = off): the env clamps joints at their limits, where the rollout's gradient

@@ -207,6 +207,22 @@ def test_apg_precision_term_adds_its_formula():
     assert expect > 0
 
 
+def test_apg_acceleration_term_follows_the_previous_action():
+    """w_accel adds w * mean_j (a_j - a_prev_j)^2: at an episode's first step a_prev = 0 (the
+    env starts at rest), at the next it is the action the env took, and the trainer carries
+    it from one update to the next."""
+    plain, tr = _one_step_apg(w_accel=0.0), _one_step_apg(w_accel=0.5)
+    a0 = tr.actor(tr.env.obs).detach()
+    t0, t1 = plain.iterate()[1], tr.iterate()[1]
+    assert t1["accel"] == pytest.approx(float((a0**2).mean()), rel=1e-5) and t1["accel"] > 0
+    assert t1["loss"] - t0["loss"] == pytest.approx(0.5 * t1["accel"], abs=1e-7)  # float32 loss
+    torch.testing.assert_close(tr.prev_action, a0)  # no episode ended: t = 1 of 150
+    a1 = tr.actor(tr.env.obs).detach()
+    t2 = tr.iterate()[1]
+    assert t2["accel"] == pytest.approx(float(((a1 - a0) ** 2).mean()), rel=1e-4)
+    assert t2["accel"] != pytest.approx(float((a1**2).mean()), rel=1e-3)
+
+
 def test_apg_weight_average_follows_its_recursion():
     """ema <- d ema + (1 - d) actor after every update, starting from the initial actor; with
     ema_decay 0 there is none and only the live actor is validated."""
