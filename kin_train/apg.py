@@ -14,7 +14,7 @@ between windows). The surrogate per step and environment is
     + w_v * mean((a - a_prev)^2)                        acceleration (optional)
     + w_j * sum_j relu(buffer_j - room_j)               joint-limit hinge (optional, rad)
     + w_t * sum_j (a_j - a*_j)^2                        teacher (stalled episodes, optional)
-    + w_h * sum_j (a_j - clip(h_j))^2                   hint teacher (stalled, optional)
+    + w_h * sum_j (a_j - clip(k h_j))^2                 hint teacher (stalled, optional)
 
 `margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
 rollout (kin_train.dynamics; each episode starts at rest). The quasi-static ZMP the env judges
@@ -178,9 +178,11 @@ class APGTrainer:
                          "lr": self._lr(), **terms}
 
     def _hint_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Hint teacher `(N,)`: sum_j (a_j - clip(h_j, -1, 1))^2 on the stalled environments
+        """Hint teacher `(N,)`: sum_j (a_j - clip(k h_j, -1, 1))^2 on the stalled environments
         (at least `teacher_after` steps in, a hand outside the tolerance, no segment teacher),
-        zero elsewhere and when `w_hint` is 0. `obs (N, 30)` is where the step starts."""
+        zero elsewhere and when `w_hint` is 0. `obs (N, 30)` is where the step starts. k is
+        the gated actor's `dls_gate_gain` (1 without the gate), so that the target is the step
+        its open gate takes."""
         if self.hint is None:
             return torch.zeros(action.shape[0], device=action.device)
         env = self.env
@@ -189,7 +191,9 @@ class APGTrainer:
             stalled = (env.t >= self.cfg.apg.teacher_after) & (dist > self.cfg.env.tolerance)
             if self.teacher is not None:
                 stalled &= ~self.teacher.active
-            target = self.hint(obs).clamp(-1.0, 1.0)
+            a = self.cfg.apg
+            gain = a.dls_gate_gain if a.dls_gate else 1.0
+            target = (gain * self.hint(obs)).clamp(-1.0, 1.0)
         return ((action - target) ** 2).sum(-1) * stalled
 
     # --- checkpoints ----------------------------------------------------------------------

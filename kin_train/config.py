@@ -163,10 +163,11 @@ class APGConfig:
     teacher_pool: int = 32768
     """Valid postures in the teacher's pool (kin_train.fallback.ConfigurationPool)."""
     w_hint: float = 0.0
-    """Weight of a hint teacher sum_j (a_j - clip(h_j, -1, 1))^2 (0 = off) on environments at
-    least `teacher_after` steps in, not within the env's tolerance of both goals and without a
-    segment teacher, with h the DLS step that leaves out joints pressed against a limit
-    (DLSFeatures(limits=True)): a stalled policy often stops where following h would finish."""
+    """Weight of a hint teacher sum_j (a_j - clip(k h_j, -1, 1))^2 (0 = off) on environments
+    at least `teacher_after` steps in, not within the env's tolerance of both goals and without
+    a segment teacher, with h the DLS step that leaves out joints pressed against a limit
+    (DLSFeatures(limits=True)) and k the gate's `dls_gate_gain` (1 without the gate): a stalled
+    policy often stops where following h would finish."""
     compile: bool = True
     """torch.compile the kinematic model (faster on CPU after a one-off compile)."""
 

@@ -505,18 +505,21 @@ def test_apg_joint_limit_hinge_adds_its_formula():
     assert t1["loss"] - t0["loss"] == pytest.approx(2.0 * expect, rel=1e-4)
 
 
-def test_apg_hint_teacher_adds_its_formula():
-    """w_hint adds w * sum_j (a_j - clip(h_j, -1, 1))^2 with h the limit-aware DLS step, on the
-    environments past teacher_after and outside the tolerance (here all of them), with a the
-    actor's first action (same seed: same envs, same initial actor)."""
+@pytest.mark.parametrize("gate_gain", [None, 0.5])
+def test_apg_hint_teacher_adds_its_formula(gate_gain):
+    """w_hint adds w * sum_j (a_j - clip(k h_j, -1, 1))^2 with h the limit-aware DLS step and k
+    the gated actor's gain (1 without a gate), on the environments past teacher_after and
+    outside the tolerance (here all of them), with a the actor's first action (same seed: same
+    envs, same initial actor)."""
     from kin_train.networks import DLSFeatures
 
-    plain = _one_step_apg(w_hint=0.0, teacher_after=0)
-    hinted = _one_step_apg(w_hint=2.0, teacher_after=0)
+    gate = {} if gate_gain is None else {"dls_gate": True, "dls_gate_gain": gate_gain}
+    plain = _one_step_apg(w_hint=0.0, teacher_after=0, **gate)
+    hinted = _one_step_apg(w_hint=2.0, teacher_after=0, **gate)
     obs = hinted.env.obs
     with torch.no_grad():
         action = hinted.actor(obs)
-        target = DLSFeatures(limits=True)(obs).clamp(-1, 1)
+        target = ((gate_gain or 1.0) * DLSFeatures(limits=True)(obs)).clamp(-1, 1)
     from kin_train.observation import split_observation
 
     o = split_observation(obs)
