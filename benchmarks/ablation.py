@@ -25,26 +25,28 @@ import torch
 
 # Each APG row adds one mechanism to the row above; the first three have neither the momentum
 # hinge, the desynchronised starts, the weight average, the precision term nor the teacher of
-# the default preset.
+# the `ungated` preset (the previous default), the last row is the default preset.
 _NT = ["--apg.w_teacher", "0"]
 _OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false",
         "--apg.w_log_reach", "0", *_NT]
+_U = ["--preset", "ungated"]
 
 VARIANTS: dict[str, list[str]] = {
     "paper (DDPG, paper networks)": ["--preset", "paper", "--max_episodes", "0"],
     "td3 (DDPG family default)": ["--preset", "td3"],
-    "apg, no input features": ["--preset", "default", "--apg.reach_features", "false",
+    "apg, no input features": [*_U, "--apg.reach_features", "false",
                                "--apg.dls_features", "false", *_OLD],
-    "apg + reach features": ["--preset", "default", "--apg.dls_features", "false", *_OLD],
-    "apg + reach + DLS features": ["--preset", "default", *_OLD],
-    "apg + reach + DLS + momentum-ZMP hinge": ["--preset", "default", "--apg.ema_decay", "0",
+    "apg + reach features": [*_U, "--apg.dls_features", "false", *_OLD],
+    "apg + reach + DLS features": [*_U, *_OLD],
+    "apg + reach + DLS + momentum-ZMP hinge": [*_U, "--apg.ema_decay", "0",
                                                "--env.desync_start", "false",
                                                "--apg.w_log_reach", "0", *_NT],
-    "+ desynchronised episode starts": ["--preset", "default", "--apg.ema_decay", "0",
+    "+ desynchronised episode starts": [*_U, "--apg.ema_decay", "0",
                                         "--apg.w_log_reach", "0", *_NT],
-    "+ averaged weights": ["--preset", "default", "--apg.w_log_reach", "0", *_NT],
-    "+ precision term": ["--preset", "default", *_NT],
-    "+ teacher for stalled episodes (default)": ["--preset", "default"],
+    "+ averaged weights": [*_U, "--apg.w_log_reach", "0", *_NT],
+    "+ precision term": [*_U, *_NT],
+    "+ teacher for stalled episodes (ungated)": [*_U],
+    "+ gated DLS step, gentle arrivals, 2 cm clearances (default)": ["--preset", "default"],
 }
 
 

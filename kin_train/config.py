@@ -2,13 +2,14 @@
 
 Presets:
 - `default`: the analytic policy gradient trainer (`apg`) through short differentiable
-  rollouts of the batched kinematic model, with the momentum-ZMP hinge (so that the policy
-  also keeps its balance under full dynamics), a precision term, desynchronised episodes, a
-  weight average and a teacher for stalled episodes (goal configurations joined by checked
-  straight segments): the setting `make train` runs.
-- `precise`: the default with a gated actor that can follow the limit-aware DLS step, a
-  stronger precision term and more collision clearance: more accurate kinematically, less
-  robust under full dynamics.
+  rollouts of the batched kinematic model, with a gated actor that can follow the limit-aware
+  damped-least-squares step (slowing down on arrival), the momentum-ZMP hinge with a 2 cm
+  clearance and an acceleration term (so that the policy also keeps its balance under full
+  dynamics), a precision term, desynchronised episodes, a weight average and a teacher for
+  stalled episodes (goal configurations joined by checked straight segments): the setting
+  `make train` runs.
+- `ungated`: the previous default (2026-12-13), without the gate, the acceleration term and
+  with 1 cm clearances and a weaker precision term.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
   actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
 - `paper`: DDPG exactly as the paper describes it (§3.2, Algorithm 1).
@@ -206,7 +207,7 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "default": {
+    "ungated": {
         "algo": "apg",
         "time_budget_s": 1500.0,
         "threads": 1,
@@ -250,12 +251,14 @@ def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-# Kinematic accuracy first: the default plus the gated actor following the limit-aware DLS step,
-# a 5x stronger precision term and a 2 cm collision clearance. On the default set its policy
-# alone reaches 93 % within 1 cm (the default's 87 %), but under MuJoCo dynamics it keeps fewer
-# of its successes (transfer ratio 0.72 against 0.91); see the README.
-PRESETS["precise"] = _merged(PRESETS["default"], {
-    "apg": {"dls_gate": True, "dls_limits": True, "collision_buffer": 0.02, "w_log_reach": 0.05},
+# The default: the previous one plus the gated actor following the limit-aware DLS step at half
+# gain (an arm that stops dead on arrival tips the centre of pressure under dynamics), a 5x
+# stronger precision term, 2 cm collision and momentum-ZMP clearances and the acceleration
+# term. On the default set its policy alone reaches 92 % within 1 cm (the previous 87 %),
+# and under MuJoCo dynamics it keeps 91 % of its successes (see the README).
+PRESETS["default"] = _merged(PRESETS["ungated"], {
+    "apg": {"dls_gate": True, "dls_limits": True, "dls_gate_gain": 0.5, "w_log_reach": 0.05,
+            "collision_buffer": 0.02, "dynamic_buffer": 0.02, "w_accel": 0.1},
 })
 
 

@@ -2,7 +2,7 @@
 `--name` says otherwise) + a sidecar JSON.
 
     python -m kin_train.ship runs/default-20261213-124720 [--eval runs/eval/policy.json ...]
-    python -m kin_train.ship runs/precise-... --name precise   # kin_train/policies/precise.pt
+    python -m kin_train.ship runs/ungated-... --name ungated   # kin_train/policies/ungated.pt
 
 Copies the run's `policy.pt` (actor only, the DESIGN.md policy contract) to `NAME.pt` and
 writes `NAME.json` beside it with the run's preset and configuration, seed, command, wall-clock,
@@ -26,6 +26,8 @@ def ship(run_dir: Path, evals: list[Path], dest: Path = SHIPPED_POLICY,
     load_policy(policy_path)  # validates format, layout and robot hash
     summary = json.loads((run_dir / "summary.json").read_text())
     config = json.loads((run_dir / "config.json").read_text())
+    # read everything before writing anything: a bad path leaves the shipped files as they were
+    evaluations = {p.stem: json.loads(p.read_text()) for p in evals}
     dest.parent.mkdir(parents=True, exist_ok=True)
     tmp = dest.with_suffix(".tmp")
     shutil.copyfile(policy_path, tmp)
@@ -44,7 +46,7 @@ def ship(run_dir: Path, evals: list[Path], dest: Path = SHIPPED_POLICY,
         "seed": config.get("seed"),
         "algo": config.get("algo"),
         "config": config,
-        "evaluations": {p.stem: json.loads(p.read_text()) for p in evals},
+        "evaluations": evaluations,
     }
     atomic_write_json(dest.with_suffix(".json"), sidecar)
     return dest

@@ -65,22 +65,25 @@ def test_paper_preset_values():
     assert d.critic_l2 == 0.01 and d.actor == d.critic == "paper"
 
 
-def test_precise_preset_is_the_default_with_four_changes_and_fits_its_shipped_policy():
-    """`precise` differs from `default` in exactly the gate, the limit-aware DLS step, the
-    precision weight and the collision clearance (the default preset is left as it was), and
-    the shipped precise policy was trained with that configuration."""
-    from kin_train.policy import PACKAGE_POLICY_DIR
+def test_default_preset_is_the_ungated_one_with_seven_changes_and_fits_its_shipped_policy():
+    """`default` differs from `ungated` (the previous default) in exactly the gate at half gain,
+    the limit-aware DLS step, the precision weight, the collision and momentum-ZMP clearances
+    and the acceleration term, and the shipped policy was trained with its configuration."""
+    from kin_train.policy import SHIPPED_POLICY
 
-    default, precise = to_dict(make_config("default")), to_dict(make_config("precise"))
-    changed = {k for k in precise["apg"] if precise["apg"][k] != default["apg"][k]}
-    assert changed == {"dls_gate", "dls_limits", "w_log_reach", "collision_buffer"}
-    assert {k: v for k, v in precise.items() if k != "apg"} == \
-        {k: v for k, v in default.items() if k != "apg"}
-    assert not default["apg"]["dls_gate"] and default["apg"]["w_log_reach"] == 0.01
-    sidecar = json.loads((PACKAGE_POLICY_DIR / "precise.json").read_text())
+    ungated, default = to_dict(make_config("ungated")), to_dict(make_config("default"))
+    changed = {k: (ungated["apg"][k], v) for k, v in default["apg"].items() if v != ungated["apg"][k]}
+    assert changed == {"dls_gate": (False, True), "dls_limits": (False, True),
+                       "dls_gate_gain": (1.0, 0.5), "w_log_reach": (0.01, 0.05),
+                       "collision_buffer": (0.01, 0.02), "dynamic_buffer": (0.01, 0.02),
+                       "w_accel": (0.0, 0.1)}
+    assert {k: v for k, v in default.items() if k != "apg"} == \
+        {k: v for k, v in ungated.items() if k != "apg"}
+    sidecar = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
     # through from_dict: fields added after the policy was shipped take their defaults
-    assert to_dict(from_dict(sidecar["config"])) == precise
-    assert load_policy(PACKAGE_POLICY_DIR / "precise.pt").spec.dls_gate
+    assert to_dict(from_dict(sidecar["config"])) == default
+    spec = load_policy(SHIPPED_POLICY).spec
+    assert spec.dls_gate and spec.dls_limits and spec.dls_gate_gain == 0.5
 
 
 def test_update_changes_actor_and_critic_and_targets_copy_on_schedule():
@@ -513,7 +516,7 @@ def test_apg_hint_teacher_adds_its_formula(gate_gain):
     envs, same initial actor)."""
     from kin_train.networks import DLSFeatures
 
-    gate = {} if gate_gain is None else {"dls_gate": True, "dls_gate_gain": gate_gain}
+    gate = {"dls_gate": gate_gain is not None, "dls_gate_gain": gate_gain or 1.0}
     plain = _one_step_apg(w_hint=0.0, teacher_after=0, **gate)
     hinted = _one_step_apg(w_hint=2.0, teacher_after=0, **gate)
     obs = hinted.env.obs
@@ -596,3 +599,31 @@ def test_atomic_writes_get_the_mode_of_a_plain_open(tmp_path):
     finally:
         os.umask(umask)
     assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
+
+
+def test_ship_copies_the_policy_and_records_its_run_and_evaluations(tmp_path):
+    """ship: NAME.pt is the run's policy.pt byte for byte, NAME.json holds the run's config,
+    seed, command and the evaluation files; a missing evaluation file fails before anything
+    is written."""
+    from kin_train.policy import SHIPPED_POLICY
+    from kin_train.ship import ship
+
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "policy.pt").write_bytes(SHIPPED_POLICY.read_bytes())
+    config = to_dict(make_config("default"))
+    (run / "config.json").write_text(json.dumps(config))
+    (run / "summary.json").write_text(json.dumps({"command": "train --preset default",
+                                                  "updates": 7, "policy": "best on validation"}))
+    ev = tmp_path / "policy.json"
+    ev.write_text(json.dumps({"success_1cm": 0.5}))
+    dest = tmp_path / "out" / "mine.pt"
+    with pytest.raises(FileNotFoundError):
+        ship(run, [tmp_path / "missing.json"], dest=dest)
+    assert not dest.exists() and not dest.with_suffix(".json").exists()
+    ship(run, [ev], dest=dest, invocation="make train")
+    assert dest.read_bytes() == SHIPPED_POLICY.read_bytes()
+    side = json.loads(dest.with_suffix(".json").read_text())
+    assert side["config"] == config and side["seed"] == config["seed"]
+    assert side["command"] == "train --preset default" and side["invocation"] == "make train"
+    assert side["updates"] == 7 and side["evaluations"] == {"policy": {"success_1cm": 0.5}}
