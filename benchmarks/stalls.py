@@ -9,7 +9,9 @@ policy's hinges ask for 2 cm and 1 cm), the policy's last action, and how many `
 steps of following the clipped limit-aware DLS step from the policy's end state
 (`DLSFeatures(limits=True)`, the env's clamped integration) bring both hands within 1 cm with
 every one of those steps valid. That last count says how many failures are not a geometric
-dead end but a policy that stops where a local controller would finish.
+dead end but a policy that stops where a local controller would finish; of those, how many
+pass within the hinges' clearances (2 cm box clearance, ZMP margin 2 cm) on the way. For a
+gated actor it also prints its gate g at the failures' end states.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import torch
 from kin_train.env import EnvConfig, ReachEnv
 from kin_train.model import KinematicModel
 from kin_train.networks import DLSFeatures
-from kin_train.policy import default_policy_path
+from kin_train.policy import default_policy_path, load_policy
 from kin_train.rollout import rollout
 
 
@@ -36,8 +38,8 @@ def main() -> None:
     cfg = EnvConfig()
     data = np.load(args.goals)
     model = KinematicModel(dtype=torch.float32)
-    traj = rollout(args.checkpoint or str(default_policy_path()), data["q_start"], data["goals"],
-                   model=model)
+    path = args.checkpoint or str(default_policy_path())
+    traj = rollout(path, data["q_start"], data["goals"], model=model)
     end_dist = traj.dist[-1].amax(-1)
     valid_path = ~(traj.collided | traj.unstable).any(0)
     success = (end_dist < cfg.tolerance) & valid_path
@@ -56,10 +58,17 @@ def main() -> None:
     hint = DLSFeatures(limits=True)
     ok = torch.ones(n, dtype=torch.bool)
     obs = env.set_state(q, goals)
+    actor = load_policy(path).actor
+    gate = None
+    if getattr(actor, "gate", False):
+        with torch.no_grad():
+            gate = actor.gate_value(obs)
+    close = torch.zeros(n, dtype=torch.bool)  # within the hinges' clearances on the DLS path
     for _ in range(args.steps):
         with torch.no_grad():
             obs, _, _, _, info = env.step(hint(obs).clamp(-1.0, 1.0))
         ok &= ~(info["collided"] | info["unstable"])
+        close |= (env.state.pair_depth.amax(-1) > -0.02) | (env.state.margin < cfg.min_margin + 0.01)
     finished = (info["dist"].amax(-1) < cfg.tolerance) & ok
 
     print(f"{args.goals}: {len(end_dist)} pairs, {n} failures (end > 1 cm or a violation)")
@@ -69,7 +78,12 @@ def main() -> None:
     print(f"  box clearance < 1.5 cm       {int(near_box.sum())}")
     print(f"  last action |a|_inf < 0.05   {int((last_action < 0.05).sum())}")
     print(f"  finished by {args.steps} DLS steps (within 1 cm, every step valid): "
-          f"{int(finished.sum())}")
+          f"{int(finished.sum())}, {int((finished & close).sum())} of them within 2 cm box "
+          "clearance or 2 cm ZMP margin on the way")
+    if gate is not None:
+        print(f"  gate g at the end states: median {float(gate.median()):.3f}, "
+              f"{int((gate > 0.5).sum())} open (> 0.5); on the finishable ones median "
+              f"{float(gate[finished].median()) if finished.any() else float('nan'):.3f}")
 
 
 if __name__ == "__main__":

@@ -215,7 +215,14 @@ class MLPActor(nn.Module):
         # dtype of the layers' matmuls under autocast (None: the actor's own dtype)
         self.matmul_dtype: torch.dtype | None = None
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def gate_value(self, obs: torch.Tensor) -> torch.Tensor:
+        """The gate g `(N,)` at observations `obs (N, 30)` (only with `dls_gate`)."""
+        if not self.gate:
+            raise ValueError("gate_value: this actor has no gate (dls_gate is off)")
+        return torch.sigmoid(self._head(obs)[0][:, ACT_DIM])
+
+    def _head(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The last layer's output `(N, 13 [+1])` and the DLS step `(N, 13)` (None without)."""
         x = self.normalizer(obs)
         if self.features is not None:
             x = torch.cat([x, self.features(obs)], dim=-1)
@@ -227,6 +234,10 @@ class MLPActor(nn.Module):
         with torch.autocast(x.device.type, dtype=self.matmul_dtype or torch.bfloat16,
                             enabled=self.matmul_dtype is not None):
             out = self.net(x).to(x.dtype)
+        return out, hint
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        out, hint = self._head(obs)
         if self.residual:
             out = out + hint  # the network learns a correction to the kinematic prior
         if self.gate:

@@ -562,8 +562,11 @@ def test_gated_actor_mixes_its_action_with_the_dls_step(gain):
             torch.testing.assert_close(g, torch.full_like(g, float(bias > 0)), atol=1e-12, rtol=0)
         torch.testing.assert_close(actor(obs), (1 - g) * torch.tanh(out[:, :13]) + g * hint,
                                    atol=1e-6, rtol=1e-6)
+        torch.testing.assert_close(actor.gate_value(obs), g.squeeze(-1))
     with pytest.raises(ValueError, match="alternatives"):
         MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_residual=True))
+    with pytest.raises(ValueError, match="no gate"):
+        MLPActor(ActorSpec(kind="mlp", hidden=(32,))).gate_value(obs)
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="dls_gate_gain"):
             MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=bad))
