@@ -38,8 +38,8 @@ def main() -> None:
     cfg = EnvConfig()
     data = np.load(args.goals)
     model = KinematicModel(dtype=torch.float32)
-    path = args.checkpoint or str(default_policy_path())
-    traj = rollout(path, data["q_start"], data["goals"], model=model)
+    policy = load_policy(args.checkpoint or str(default_policy_path()))
+    traj = rollout(policy, data["q_start"], data["goals"], model=model)
     end_dist = traj.dist[-1].amax(-1)
     valid_path = ~(traj.collided | traj.unstable).any(0)
     success = (end_dist < cfg.tolerance) & valid_path
@@ -58,11 +58,10 @@ def main() -> None:
     hint = DLSFeatures(limits=True)
     ok = torch.ones(n, dtype=torch.bool)
     obs = env.set_state(q, goals)
-    actor = load_policy(path).actor
     gate = None
-    if getattr(actor, "gate", False):
+    if getattr(policy.actor, "gate", False):
         with torch.no_grad():
-            gate = actor.gate_value(obs)
+            gate = policy.actor.gate_value(obs)
     close = torch.zeros(n, dtype=torch.bool)  # within the hinges' clearances on the DLS path
     for _ in range(args.steps):
         with torch.no_grad():

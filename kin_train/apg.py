@@ -85,8 +85,10 @@ class APGTrainer:
         self.teacher: Teacher | None = None
         if a.w_teacher > 0:
             self.teacher = Teacher(cfg, self.env.num_envs, device)
-        # The hint teacher's target: the limit-aware DLS step, whatever the actor's own input.
+        # The hint teacher's target: the limit-aware DLS step, whatever the actor's own input,
+        # times the gate's gain (the step an open gate takes; 1 without a gate).
         self.hint = DLSFeatures(limits=True).to(device) if a.w_hint > 0 else None
+        self.hint_gain = a.dls_gate_gain if a.dls_gate else 1.0
         # The previous step's action per environment (zero at an episode's start: at rest),
         # for the acceleration term; carried across windows like the env state.
         self.prev_action = torch.zeros(self.env.num_envs, self.env.act_dim, device=device) \
@@ -119,6 +121,7 @@ class APGTrainer:
             q_before = env.q.detach()  # the teacher's a* is taken where the step starts
             hint = self._hint_loss(obs, action)
             obs, _, terminated, truncated, info = env.step(action)
+            done = terminated | truncated
             st = env.state
             reach = torch.sqrt(info["dist"] ** 2 + a.reach_eps**2).mean(-1)
             if a.w_log_reach > 0:
@@ -131,8 +134,7 @@ class APGTrainer:
             if self.prev_action is not None:
                 accel = ((action - self.prev_action) ** 2).mean(-1)
                 step_loss = step_loss + a.w_accel * accel
-                done = (terminated | truncated).unsqueeze(-1)
-                self.prev_action = torch.where(done, torch.zeros_like(action), action)
+                self.prev_action = torch.where(done.unsqueeze(-1), torch.zeros_like(action), action)
             lim = torch.zeros_like(reach)
             if a.w_limit > 0:
                 q_after = info["final_obs"][:, OBS_SLICES["q"]]  # pre-reset, like info["dist"]
@@ -143,12 +145,12 @@ class APGTrainer:
             if self.teacher is not None:
                 teach = self.teacher.loss(action, q_before)
                 step_loss = step_loss + a.w_teacher * teach
-                self.teacher.active &= ~(terminated | truncated)
+                self.teacher.active &= ~done
             step_loss = step_loss + a.w_hint * hint
             dyn = torch.zeros_like(reach)
             if self.zmp is not None:
                 _, margin_dyn = self.zmp.step(info["final_obs"][:, OBS_SLICES["q"]])  # pre-reset
-                self.zmp.restart(env.q, terminated | truncated)
+                self.zmp.restart(env.q, done)
                 dyn = torch.relu(self.cfg.env.min_margin + a.dynamic_buffer - margin_dyn)
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
@@ -191,9 +193,7 @@ class APGTrainer:
             stalled = (env.t >= self.cfg.apg.teacher_after) & (dist > self.cfg.env.tolerance)
             if self.teacher is not None:
                 stalled &= ~self.teacher.active
-            a = self.cfg.apg
-            gain = a.dls_gate_gain if a.dls_gate else 1.0
-            target = (gain * self.hint(obs)).clamp(-1.0, 1.0)
+            target = (self.hint_gain * self.hint(obs)).clamp(-1.0, 1.0)
         return ((action - target) ** 2).sum(-1) * stalled
 
     # --- checkpoints ----------------------------------------------------------------------
