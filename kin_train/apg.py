@@ -9,7 +9,7 @@ between windows). The surrogate per step and environment is
     + w_l * mean_i log(1 + d_i / scale)                 precision (optional)
     + w_s * relu(min_margin + buffer_s - margin)        stability hinge (ZMP margin, m)
     + w_c * sum_pairs relu(depth + buffer_c)            self-collision hinge (SAT depth, m)
-    + w_d * relu(min_margin + buffer_d - margin_dyn)    dynamic stability hinge (optional)
+    + w_d * relu(min_margin + buffer_d + c dip - margin_dyn)  dynamic stability (optional)
     + w_a * mean(a^2)                                   smoothness
     + w_v * mean((a - a_prev)^2)                        acceleration (optional)
     + w_j * sum_j relu(buffer_j - room_j)               joint-limit hinge (optional, rad)
@@ -17,7 +17,8 @@ between windows). The surrogate per step and environment is
     + w_h * sum_j (a_j - clip(k h_j))^2                 hint teacher (stalled, optional)
 
 `margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
-rollout (kin_train.dynamics; each episode starts at rest). The quasi-static ZMP the env judges
+rollout (kin_train.dynamics; each episode starts at rest), dip = relu(margin - margin_dyn) how
+much its momentum terms take off the quasi-static margin, and c = `dynamic_dip_gain`. The quasi-static ZMP the env judges
 ignores them; under full dynamics (dyn_test) the robot's centre of pressure does not, so this
 term teaches the policy to change its velocities gently enough that the real CoP stays inside.
 
@@ -25,7 +26,11 @@ The teacher (`Teacher`) addresses what the truncated gradient teaches poorly: fa
 the arms would have to go around each other or the torso. An episode still 2 cm from a goal
 after 30 steps gets a goal configuration q*, joined to where it is by a straight joint-space
 segment that is valid at every control step (the evaluation's fallback machinery,
-kin_train.fallback), and a* is the action along that segment until the episode ends.
+kin_train.fallback), and a* is the action along that segment until the episode ends. With
+`teacher_dls_steps`, a stalled episode whose gated DLS step clip(k h) would finish the reach
+(checked by following it, without gradient, for that many steps) gets that step as a* instead:
+the gated actor then learns to open its gate where the kinematic step finishes, rather than
+to copy a segment with its network.
 
 Stability and self-collision stay hard constraints at evaluation: they are judged by the env's
 flags, as in the paper's reward; the hinges ask for a little clearance beyond them.
@@ -45,7 +50,7 @@ from kin_train.episodes import EpisodeTracker
 from kin_train.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, DLSFeatures, build_actor
-from kin_train.observation import OBS_SLICES, split_observation
+from kin_train.observation import OBS_SLICES, build_observation, split_observation
 from kin_train.policy import policy_payload
 from kin_train.sampling import observation_statistics
 
@@ -66,7 +71,7 @@ class APGTrainer:
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
                               dls_features=a.dls_features, dls_residual=a.dls_residual,
                               dls_limits=a.dls_limits, dls_gate=a.dls_gate,
-                              dls_gate_gain=a.dls_gate_gain)
+                              dls_gate_gain=a.dls_gate_gain, dls_gate_null=a.dls_gate_null)
         self.actor = build_actor(self.spec).to(device)
         # The compiled actor (its DLS features hold a whole FK + Jacobian) shares the eager
         # module's parameters; checkpoints and the shipped policy use the eager module.
@@ -83,12 +88,13 @@ class APGTrainer:
         self.tracker = EpisodeTracker()
         self.progress = 0.0  # fraction of the run done, set by the loop (drives the lr schedule)
         self.teacher: Teacher | None = None
-        if a.w_teacher > 0:
-            self.teacher = Teacher(cfg, self.env.num_envs, device)
-        # The hint teacher's target: the limit-aware DLS step, whatever the actor's own input,
+        # The hint teachers' target: the limit-aware DLS step, whatever the actor's own input,
         # times the gate's gain (the step an open gate takes; 1 without a gate).
-        self.hint = DLSFeatures(limits=True).to(device) if a.w_hint > 0 else None
+        self.hint = DLSFeatures(limits=True).to(device) \
+            if (a.w_hint > 0 or (a.w_teacher > 0 and a.teacher_dls_steps > 0)) else None
         self.hint_gain = a.dls_gate_gain if a.dls_gate else 1.0
+        if a.w_teacher > 0:
+            self.teacher = Teacher(cfg, self.env.num_envs, device, self.hint, self.hint_gain)
         # The previous step's action per environment (zero at an episode's start: at rest),
         # for the acceleration term; carried across windows like the env state.
         self.prev_action = torch.zeros(self.env.num_envs, self.env.act_dim, device=device) \
@@ -119,6 +125,7 @@ class APGTrainer:
         for _ in range(a.horizon):
             action = self._act(obs)
             q_before = env.q.detach()  # the teacher's a* is taken where the step starts
+            obs_before = obs.detach()
             hint = self._hint_loss(obs, action)
             obs, _, terminated, truncated, info = env.step(action)
             done = terminated | truncated
@@ -143,7 +150,7 @@ class APGTrainer:
                 step_loss = step_loss + a.w_limit * lim
             teach = torch.zeros_like(reach)
             if self.teacher is not None:
-                teach = self.teacher.loss(action, q_before)
+                teach = self.teacher.loss(action, q_before, obs_before)
                 step_loss = step_loss + a.w_teacher * teach
                 self.teacher.active &= ~done
             step_loss = step_loss + a.w_hint * hint
@@ -151,7 +158,10 @@ class APGTrainer:
             if self.zmp is not None:
                 _, margin_dyn = self.zmp.step(info["final_obs"][:, OBS_SLICES["q"]])  # pre-reset
                 self.zmp.restart(env.q, done)
-                dyn = torch.relu(self.cfg.env.min_margin + a.dynamic_buffer - margin_dyn)
+                # with dynamic_dip_gain c the clearance grows with the momentum terms' dip
+                dip = torch.relu(info["margin"] - margin_dyn)  # static margin: pre-reset too
+                dyn = torch.relu(self.cfg.env.min_margin + a.dynamic_buffer
+                                 + a.dynamic_dip_gain * dip - margin_dyn)
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
             for k, v in (("reach", reach), ("stability", stab), ("collision", coll),
@@ -185,7 +195,7 @@ class APGTrainer:
         zero elsewhere and when `w_hint` is 0. `obs (N, 30)` is where the step starts. k is
         the gated actor's `dls_gate_gain` (1 without the gate), so that the target is the step
         its open gate takes."""
-        if self.hint is None:
+        if self.cfg.apg.w_hint == 0:
             return torch.zeros(action.shape[0], device=action.device)
         env = self.env
         with torch.no_grad():
@@ -255,25 +265,51 @@ class Teacher:
     `kin_train.fallback.connect`, on an eager float32 model and its own pool). `loss` is
     sum_j (a_j - a*_j)^2 per environment `(N,)`, zero where there is no teacher, with a* the
     step towards q* along the segment at the velocity limits: d = (q* - q) / (v dt), scaled
-    down as a whole to |d|_inf <= 1, so that the motion stays on the checked segment."""
+    down as a whole to |d|_inf <= 1, so that the motion stays on the checked segment.
 
-    def __init__(self, cfg: TrainConfig, n: int, device: torch.device):
+    With `teacher_dls_steps` > 0, the stalled environments (here: outside the env's tolerance)
+    are first checked by following a = clip(k h, -1, 1) for that many steps from where they
+    are, h the limit-aware DLS step (`hint`) and k `gain`; those whose path is valid at every
+    step and ends with both hands within the tolerance get that step as a* (`dls` rows) until
+    their episode ends, the others go on to the segment check. At most `DLS_CHECK_ROWS` rows,
+    drawn at random, are checked per call: early in training nearly every environment is
+    stalled, and the check costs `teacher_dls_steps` model calls on the rows it takes."""
+
+    DLS_CHECK_ROWS = 128
+
+    def __init__(self, cfg: TrainConfig, n: int, device: torch.device,
+                 hint: DLSFeatures | None = None, gain: float = 1.0):
         self.cfg = cfg
         self.model = KinematicModel(device=device, dtype=torch.float32, compile=False)
         self.pool = ConfigurationPool(self.model, cfg.apg.teacher_pool, seed=cfg.seed + 7919,
                                       min_margin=cfg.env.min_margin)
+        if cfg.apg.teacher_dls_steps > 0 and hint is None:
+            raise ValueError("Teacher: teacher_dls_steps needs the DLS step (hint)")
+        self.hint, self.gain = hint, gain
         self.q_star = torch.zeros(n, 13, device=device)
         self.active = torch.zeros(n, dtype=torch.bool, device=device)
+        self.dls = torch.zeros(n, dtype=torch.bool, device=device)  # a* is the gated DLS step
         self.step = self.model.velocity_limit * cfg.env.dt
         self.assigned = 0
+        self.assigned_dls = 0
 
     @torch.no_grad()
     def assign(self, env: ReachEnv) -> None:
         """Teachers for the stalled environments of `env` that have none."""
         a = self.cfg.apg
         dist = _goal_distance(env.obs, env.goals)  # from the observation: before any step too
-        rows = ((env.t >= a.teacher_after) & (dist > a.teacher_dist) & ~self.active)
-        rows = rows.nonzero().squeeze(1)
+        stalled = (env.t >= a.teacher_after) & ~self.active
+        if a.teacher_dls_steps > 0:
+            rows = (stalled & (dist > self.cfg.env.tolerance)).nonzero().squeeze(1)
+            if rows.numel() > self.DLS_CHECK_ROWS:  # global RNG: saved in checkpoints
+                rows = rows[torch.randperm(rows.numel(), device=rows.device)[:self.DLS_CHECK_ROWS]]
+            if rows.numel() > 0:
+                finishes = self.dls_finishes(env, rows)
+                self.dls[rows[finishes]] = True
+                self.active[rows[finishes]] = True
+                self.assigned_dls += int(finishes.sum())
+                stalled &= ~self.active
+        rows = (stalled & (dist > a.teacher_dist)).nonzero().squeeze(1)
         if rows.numel() == 0:
             return
         q = env.q[rows].detach().to("cpu", torch.float64)
@@ -285,22 +321,55 @@ class Teacher:
         found = seg.found.to(rows.device)
         self.q_star[rows[found]] = seg.q_to[seg.found].to(self.q_star)
         self.active[rows[found]] = True
+        self.dls[rows[found]] = False
         self.assigned += int(found.sum())
 
-    def target(self, q: torch.Tensor) -> torch.Tensor:
-        """a* `(N, 13)` at configurations `q (N, 13)`: towards q* along the straight segment,
-        at the velocity limits (the step that lands on q* when it is within one)."""
-        d = (self.q_star - q) / self.step
-        return d / d.abs().amax(-1, keepdim=True).clamp_min(1.0)
+    @torch.no_grad()
+    def dls_finishes(self, env: ReachEnv, rows: torch.Tensor) -> torch.Tensor:
+        """Whether following clip(k h, -1, 1) for `teacher_dls_steps` steps from the current
+        configurations of `rows (R,)` of `env` (its clamped integration) is valid at every step
+        and ends with both hands within the tolerance `(R,)` bool."""
+        min_margin = self.cfg.env.min_margin
+        q = env.q[rows].detach().float()
+        goals = env.goals[rows].detach().float()
+        s = self.model(q)
+        ok = torch.ones(rows.numel(), dtype=torch.bool, device=q.device)
+        for _ in range(self.cfg.apg.teacher_dls_steps):
+            obs = build_observation(q, s.hands, goals, s.collided, s.margin < min_margin,
+                                    s.spine_top)
+            q = env.integrate(q, (self.gain * self.hint(obs)).clamp(-1.0, 1.0))
+            s = self.model(q)
+            ok &= s.valid(min_margin)
+        return ok & ((s.hands - goals).norm(dim=-1).amax(-1) < self.cfg.env.tolerance)
 
-    def loss(self, action: torch.Tensor, q: torch.Tensor) -> torch.Tensor:
+    def target(self, q: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
+        """a* `(N, 13)` at configurations `q (N, 13)` (observations `obs (N, 30)` for the `dls`
+        rows): towards q* along the straight segment, at the velocity limits (the step that
+        lands on q* when it is within one), or on the `dls` rows the gated DLS step."""
+        d = (self.q_star - q) / self.step
+        a_star = d / d.abs().amax(-1, keepdim=True).clamp_min(1.0)
+        rows = (self.dls & self.active).nonzero().squeeze(1)
+        if rows.numel() > 0:
+            if obs is None:
+                raise ValueError("Teacher.target: the DLS rows need the observations")
+            with torch.no_grad():
+                step = (self.gain * self.hint(obs[rows].detach())).clamp(-1.0, 1.0)
+            a_star = a_star.index_copy(0, rows, step.to(a_star.dtype))
+        return a_star
+
+    def loss(self, action: torch.Tensor, q: torch.Tensor,
+             obs: torch.Tensor | None = None) -> torch.Tensor:
         """sum_j (a_j - a*_j)^2 `(N,)`, zero where there is no teacher."""
-        return ((action - self.target(q)) ** 2).sum(-1) * self.active.clone()  # active: in place
+        return ((action - self.target(q, obs)) ** 2).sum(-1) * self.active.clone()  # in place
 
     def state_dict(self) -> dict:
-        return {"q_star": self.q_star, "active": self.active, "assigned": self.assigned}
+        return {"q_star": self.q_star, "active": self.active, "dls": self.dls,
+                "assigned": self.assigned, "assigned_dls": self.assigned_dls}
 
     def load_state_dict(self, sd: dict) -> None:
         self.q_star.copy_(sd["q_star"])
         self.active.copy_(sd["active"])
+        if "dls" in sd:  # checkpoints from before the DLS teacher have none
+            self.dls.copy_(sd["dls"])
         self.assigned = sd["assigned"]
+        self.assigned_dls = sd.get("assigned_dls", 0)

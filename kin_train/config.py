@@ -104,6 +104,10 @@ class APGConfig:
     dls_gate_gain: float = 1.0
     """Gain k in (0, 1] of the gated step clip(k DLS step): 1 lands on the goal in one period
     (an arm at full speed stops dead); below 1 the arrival slows down geometrically."""
+    dls_gate_null: bool = False
+    """With the gate: the open gate leaves the network the null space of the hands' Jacobian,
+    a = g clip(k h) + ((1 - g) I + g N) tanh(u), so that at g = 1 it can still move the
+    posture away from a collision without moving the hands (see networks.MLPActor)."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to lr_final over the run)."""
     lr_final: float = 5e-5
@@ -132,6 +136,11 @@ class APGConfig:
     0 = off): the ZMP with its momentum terms along the rollout (kin_train.dynamics)."""
     dynamic_buffer: float = 0.005
     """Extra dynamic-ZMP margin (m) beyond the hard minimum."""
+    dynamic_dip_gain: float = 0.0
+    """The dynamic hinge asks for c times the momentum terms' dip of the margin, relu(margin -
+    margin_dyn), on top of its buffer: the clearance grows with how dynamic the motion is
+    (where the servos' lag moves the real centre of pressure beyond the model), and at rest
+    it is the buffer alone, so a goal that needs a lean is not kept out by a motion margin."""
     w_action: float = 1e-3
     """Weight of the squared action (smoothness)."""
     w_accel: float = 0.0
@@ -161,6 +170,12 @@ class APGConfig:
     """Episode steps before an environment counts as stalled."""
     teacher_dist: float = 0.02
     """Hand error (m) above which a stalled environment gets a teacher."""
+    teacher_dls_steps: int = 0
+    """With the teacher on: a stalled environment outside the tolerance whose gated DLS step
+    clip(k h, -1, 1) (h the limit-aware DLS step, k the gate's gain, 1 without a gate) reaches
+    both goals within this many steps, valid at every one (checked without gradient), gets
+    that step as its teacher's a* instead of a segment (0 = off): a gated actor learns to open
+    its gate where the kinematic step finishes."""
     teacher_pool: int = 32768
     """Valid postures in the teacher's pool (kin_train.fallback.ConfigurationPool)."""
     w_hint: float = 0.0

@@ -50,6 +50,7 @@ class ActorSpec:
     dls_limits: bool = False  # mlp only: the DLS hint leaves out joints it would push past a limit
     dls_gate: bool = False  # mlp only: a learned gate mixes the network's action with the DLS step
     dls_gate_gain: float = 1.0  # mlp only: the gated step is clip(gain * DLS step, -1, 1)
+    dls_gate_null: bool = False  # mlp only: the open gate leaves the network the null space
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -62,7 +63,8 @@ class ActorSpec:
                    dls_residual=bool(d.get("dls_residual", False)),
                    dls_limits=bool(d.get("dls_limits", False)),
                    dls_gate=bool(d.get("dls_gate", False)),
-                   dls_gate_gain=float(d.get("dls_gate_gain", 1.0)))
+                   dls_gate_gain=float(d.get("dls_gate_gain", 1.0)),
+                   dls_gate_null=bool(d.get("dls_gate_null", False)))
 
 
 class PaperActor(nn.Module):
@@ -150,25 +152,42 @@ class DLSFeatures(nn.Module):
         self.register_buffer("upper", torch.as_tensor(robot.UPPER_BODY_UPPER, dtype=torch.float32),
                              persistent=False)
 
-    def _solve(self, J: torch.Tensor, err: torch.Tensor) -> torch.Tensor:
-        """dq (N, 13) = J^T (J J^T + damping^2 I)^-1 err for J (N, 6, 13), err (N, 6)."""
+    def _solve(self, J: torch.Tensor, err: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """dq (N, 13) = J^T A^-1 err and A = J J^T + damping^2 I (N, 6, 6) for J (N, 6, 13),
+        err (N, 6)."""
         A = J @ J.transpose(1, 2) + self.damping**2 * torch.eye(6, dtype=J.dtype,
                                                                  device=J.device)
-        return (J.transpose(1, 2) @ torch.linalg.solve(A, err.unsqueeze(-1))).squeeze(-1)
+        return (J.transpose(1, 2) @ torch.linalg.solve(A, err.unsqueeze(-1))).squeeze(-1), A
 
-    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+    def solve(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The hint `(N, 13)` (see the class docstring) with the hands' Jacobian J `(N, 6, 13)`
+        (all joints, also those the hint leaves out: a null-space motion of a left-out joint
+        that moves inwards moves the hands) and its A = J J^T + damping^2 I `(N, 6, 6)`, for
+        `null_space`."""
         import robot
 
         q = obs[:, :13]
         poses = self.fk(q)
         J = torch.cat([self.fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)
         err = obs[:, 19:25] - obs[:, 13:19]  # (N, 6) goal - hand
-        dq = self._solve(J, err)
+        dq, A = self._solve(J, err)
         if self.limits:
             lo, hi = self.lower.to(q.dtype), self.upper.to(q.dtype)
             blocked = ((q <= lo + self.limit_eps) & (dq < 0)) | ((q >= hi - self.limit_eps) & (dq > 0))
-            dq = self._solve(J * (~blocked).to(J.dtype).unsqueeze(1), err)
-        return (dq / self.step_scale.to(obs.dtype)).clamp(-self.clip, self.clip)
+            dq = self._solve(J * (~blocked).to(J.dtype).unsqueeze(1), err)[0]
+        return (dq / self.step_scale.to(obs.dtype)).clamp(-self.clip, self.clip), J, A
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.solve(obs)[0]
+
+    def null_space(self, J: torch.Tensor, A: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The part of `action (N, 13)` that leaves the hands where they are: its joint step
+        dq = action * (velocity limit * dt) less J^T A^-1 J dq (the damped projection on the
+        null space of the hands' Jacobian J, with J and A from `solve`), as an action again."""
+        scale = self.step_scale.to(action.dtype)
+        dq = action * scale
+        back = J.transpose(1, 2) @ torch.linalg.solve(A, (J @ dq.unsqueeze(-1)))
+        return (dq - back.squeeze(-1)) / scale
 
 
 class MLPActor(nn.Module):
@@ -184,7 +203,13 @@ class MLPActor(nn.Module):
     `GATE_BIAS`), so the untrained actor is the plain one. The gain k = `dls_gate_gain`: with
     k = 1 the gated step lands on the goal in one period, so an arm moving at full speed
     stops dead on arrival; with k < 1 it covers the fraction k of the remaining error per
-    period and the speed decays geometrically (gentler decelerations under dynamics)."""
+    period and the speed decays geometrically (gentler decelerations under dynamics).
+
+    With `dls_gate_null` the open gate hands the network the null space of the hands'
+    Jacobian instead of silencing it: a = g clip(k hint) + ((1 - g) I + g N) tanh(u), N the
+    damped null-space projection (`DLSFeatures.null_space`). The DLS step knows nothing of
+    the boxes; at g = 1 the network can still move the elbows and the torso away from a
+    collision without moving the hands off their goals."""
 
     GATE_BIAS = -4.0
 
@@ -197,6 +222,9 @@ class MLPActor(nn.Module):
         self.residual = spec.dls_residual
         self.gate = spec.dls_gate
         self.gate_gain = spec.dls_gate_gain
+        self.gate_null = spec.dls_gate_null
+        if self.gate_null and not self.gate:
+            raise ValueError("ActorSpec: dls_gate_null needs dls_gate")
         if self.residual and self.gate:
             raise ValueError("ActorSpec: dls_residual and dls_gate are alternatives, choose one")
         if not 0.0 < self.gate_gain <= 1.0:
@@ -221,29 +249,34 @@ class MLPActor(nn.Module):
             raise ValueError("gate_value: this actor has no gate (dls_gate is off)")
         return torch.sigmoid(self._head(obs)[0][:, ACT_DIM])
 
-    def _head(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The last layer's output `(N, 13 [+1])` and the DLS step `(N, 13)` (None without)."""
+    def _head(self, obs: torch.Tensor) -> tuple[torch.Tensor, tuple | None]:
+        """The last layer's output `(N, 13 [+1])` and `DLSFeatures.solve`'s (hint `(N, 13)`,
+        J, A) (None without the DLS input)."""
         x = self.normalizer(obs)
         if self.features is not None:
             x = torch.cat([x, self.features(obs)], dim=-1)
-        hint = None
+        dls = None
         if self.dls is not None:
-            hint = self.dls(obs)
-            x = torch.cat([x, hint], dim=-1)
+            dls = self.dls.solve(obs)
+            x = torch.cat([x, dls[0]], dim=-1)
         # matmul_dtype (e.g. bfloat16): the layers under autocast, weights kept as they are
         with torch.autocast(x.device.type, dtype=self.matmul_dtype or torch.bfloat16,
                             enabled=self.matmul_dtype is not None):
             out = self.net(x).to(x.dtype)
-        return out, hint
+        return out, dls
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        out, hint = self._head(obs)
+        out, dls = self._head(obs)
         if self.residual:
-            out = out + hint  # the network learns a correction to the kinematic prior
+            out = out + dls[0]  # the network learns a correction to the kinematic prior
         if self.gate:
+            hint, J, A = dls
             g = torch.sigmoid(out[:, ACT_DIM:])
             step = (self.gate_gain * hint).clamp(-1.0, 1.0)
-            return (1.0 - g) * torch.tanh(out[:, :ACT_DIM]) + g * step
+            u = torch.tanh(out[:, :ACT_DIM])
+            if self.gate_null:
+                return g * step + (1.0 - g) * u + g * self.dls.null_space(J, A, u)
+            return (1.0 - g) * u + g * step
         return torch.tanh(out)
 
 

@@ -199,6 +199,32 @@ def _one_step_apg(**apg):
     return APGTrainer(cfg)
 
 
+def test_apg_dynamic_hinge_grows_with_the_momentum_dip():
+    """dynamic_dip_gain c: the dynamic hinge is relu(min_margin + buffer + c relu(margin -
+    margin_dyn) - margin_dyn), with the momentum ZMP (its own module, from rest) and the
+    quasi-static margin recomputed here from the configurations the env reached (a buffer
+    that keeps the hinge active everywhere, the gate open for motions well away from zero)."""
+    from kin_train.dynamics import MomentumZMP
+    from kin_train.model import KinematicModel
+
+    runs = {}
+    for c in (0.0, 3.0):
+        tr = _one_step_apg(w_dynamic=100.0, dynamic_buffer=0.5, dynamic_dip_gain=c)
+        with torch.no_grad():
+            tr.actor.net[-1].bias[-1] = 10.0
+        q0 = tr.env.q.detach().clone()
+        runs[c] = (tr.iterate()[1]["dynamic"], q0, tr.env.q.detach().clone())
+    (d0, q0, q1), (d3, q0b, q1b) = runs[0.0], runs[3.0]
+    torch.testing.assert_close(q1, q1b, rtol=0, atol=0)  # the same step
+    zmp = MomentumZMP(KinematicModel(dtype=torch.float32), make_config().env.dt)
+    zmp.restart(q0)
+    _, margin_dyn = zmp.step(q1)
+    dip = torch.relu(KinematicModel(dtype=torch.float32)(q1).margin - margin_dyn)
+    assert float(dip.max()) > 1e-3  # the open gate's step moves the ZMP by millimetres
+    assert d0 == pytest.approx(float((0.01 + 0.5 - margin_dyn).mean()), rel=1e-4)
+    assert d3 - d0 == pytest.approx(3.0 * float(dip.mean()), rel=1e-3)
+
+
 def test_apg_precision_term_adds_its_formula():
     """With w_log_reach the reach term grows by exactly w * mean_i log(1 + d_i / scale) at the
     same first step (same seed: same envs, same initial actor, same action)."""
@@ -456,6 +482,58 @@ def test_apg_teacher_heads_for_checked_goal_configurations(tmp_path):
     assert s1 == [tr2.iterate()[1]["loss"] for _ in range(2)]
 
 
+def test_apg_dls_teacher_takes_the_gated_step_where_it_finishes(tmp_path):
+    """teacher_dls_steps: a stalled environment gets the gated DLS step as its target exactly
+    where following clip(k h) in the env (its own stepping, flags and tolerance) reaches both
+    goals with every step valid; the others keep the segment check; the target is the gated
+    step at the observation given, the term zero where the action is the target; a
+    checkpoint resumes which rows follow the step."""
+    from kin_train.apg import APGTrainer
+    from kin_train.env import EnvConfig, ReachEnv
+    from kin_train.networks import DLSFeatures
+    from kin_train.policy import atomic_torch_save, safe_torch_load
+
+    cfg = make_config("default", {"env": {"num_envs": 16, "pool_size": 512,
+                                          "desync_start": False},
+                                  "apg": {"horizon": 2, "compile": False, "hidden": (16,),
+                                          "w_dynamic": 0.0, "w_teacher": 0.1,
+                                          "teacher_after": 0, "teacher_pool": 4096,
+                                          "teacher_dls_steps": 40}})
+    tr = APGTrainer(cfg)
+    t, env, gain = tr.teacher, tr.env, cfg.apg.dls_gate_gain
+    t.assign(env)
+    # the reference: the env's own steps from the same states
+    ref = ReachEnv(EnvConfig(num_envs=16, pool_size=64, auto_reset=False))
+    hint = DLSFeatures(limits=True)
+    obs = ref.set_state(env.q.detach().clone(), env.goals.clone())
+    start = (ref.state.hands - env.goals).norm(dim=-1).amax(-1) > cfg.env.tolerance
+    ok = torch.ones(16, dtype=torch.bool)
+    for _ in range(40):
+        with torch.no_grad():
+            obs, _, _, _, info = ref.step((gain * hint(obs)).clamp(-1.0, 1.0))
+        ok &= ~(info["collided"] | info["unstable"])
+    finishes = ok & (info["dist"].amax(-1) < cfg.env.tolerance)
+    assert 2 <= int((finishes & start).sum()) <= 14  # both kinds among 16 fresh pairs
+    assert torch.equal(t.dls, finishes & start) and t.assigned_dls == int(t.dls.sum())
+    assert (t.active | t.dls).sum() > t.dls.sum()  # some rows go on to a segment
+    step = (gain * hint(env.obs)).clamp(-1.0, 1.0)
+    target = t.target(env.q, env.obs)
+    torch.testing.assert_close(target[t.dls], step[t.dls])
+    seg = t.active & ~t.dls
+    direction = (t.q_star - env.q)[seg] / t.step
+    torch.testing.assert_close(target[seg] * direction.abs().amax(-1, keepdim=True), direction,
+                               atol=1e-4, rtol=1e-4)  # segments as before, at full speed
+    assert (t.loss(target, env.q, env.obs) == 0).all()
+    with pytest.raises(ValueError, match="observations"):
+        t.target(env.q)
+    tr.iterate()
+    atomic_torch_save(tr.state_dict(), tmp_path / "ck.pt")
+    tr2 = APGTrainer(cfg)
+    tr2.load_state_dict(safe_torch_load(tmp_path / "ck.pt"))
+    assert torch.equal(tr2.teacher.dls, t.dls) and tr2.teacher.assigned_dls == t.assigned_dls
+    assert tr.iterate()[1]["loss"] == tr2.iterate()[1]["loss"]
+
+
 def test_dls_hint_leaves_out_joints_pushed_past_a_limit():
     """With limits, a joint at its lower limit that the plain DLS step drives further down gets
     no motion, and the others equal an independent damped solve without that joint (numpy);
@@ -570,6 +648,54 @@ def test_gated_actor_mixes_its_action_with_the_dls_step(gain):
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="dls_gate_gain"):
             MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=bad))
+
+
+def test_null_space_gate_leaves_the_hands_to_the_dls_step():
+    """dls_gate_null: open, the network's part of the action moves the hands by at most the
+    damping's residue of what it would move them alone (FK finite differences of the real
+    model, not the actor's Jacobian), while still moving the joints; shut, the action is the
+    plain network's; the mixture follows its formula. Without a gate it is refused."""
+    from kin_train.model import KinematicModel
+    from kin_train.networks import ActorSpec, MLPActor
+
+    torch.manual_seed(0)
+    model = KinematicModel(dtype=torch.float64)
+    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=0.5,
+                               dls_limits=True, dls_gate_null=True)).double()
+    q = model.lower + (model.upper - model.lower) * torch.rand(8, 13, dtype=torch.float64)
+    s = model(q)
+    goals = s.hands + 0.05 * torch.randn(8, 2, 3, dtype=torch.float64)
+    obs = torch.cat([q, s.hands.reshape(8, 6), goals.reshape(8, 6), torch.zeros(8, 5,
+                                                                       dtype=torch.float64)], -1)
+    last = actor.net[-1]
+    with torch.no_grad():
+        last.weight.mul_(300.0)  # a network action well away from zero
+    x = torch.cat([actor.normalizer(obs), actor.dls(obs)], dim=-1)
+    scale = model.velocity_limit  # actions to rad/s
+
+    def hand_rate(action: torch.Tensor) -> torch.Tensor:  # d hands / d t (N, 6), FD of the FK
+        h = 1e-6
+        return ((model(q + h * action * scale).hands - model(q - h * action * scale).hands)
+                .reshape(8, 6) / (2 * h))
+
+    for bias in (-60.0, 60.0, 0.3):
+        with torch.no_grad():
+            last.bias[-1] = bias
+        out = actor.net(x)
+        g = torch.sigmoid(out[:, 13:])
+        u = torch.tanh(out[:, :13])
+        step = (0.5 * actor.dls(obs)).clamp(-1, 1)
+        network = actor(obs) - g * step  # the network's part
+        if bias == -60.0:
+            torch.testing.assert_close(actor(obs), u, atol=1e-12, rtol=0)
+        if bias == 60.0:
+            moved, alone = hand_rate(network).norm(dim=-1), hand_rate(u).norm(dim=-1)
+            assert (moved < 0.05 * alone).all() and (alone > 0.1).all()
+            assert (network.abs().amax(-1) > 0.05).all()  # joints move
+        null = actor.dls.null_space(*actor.dls.solve(obs)[1:], u)
+        torch.testing.assert_close(actor(obs), g * step + (1 - g) * u + g * null)
+    with pytest.raises(ValueError, match="needs dls_gate"):
+        MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate_null=True))
 
 
 def test_gated_actor_trains_and_round_trips_as_a_policy():
