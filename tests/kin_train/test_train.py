@@ -215,7 +215,8 @@ def test_apg_dynamic_hinge_grows_with_the_momentum_dip():
         q0 = tr.env.q.detach().clone()
         runs[c] = (tr.iterate()[1]["dynamic"], q0, tr.env.q.detach().clone())
     (d0, q0, q1), (d3, q0b, q1b) = runs[0.0], runs[3.0]
-    torch.testing.assert_close(q1, q1b, rtol=0, atol=0)  # the same step
+    torch.testing.assert_close(q0, q0b, rtol=0, atol=0)  # the same start and step
+    torch.testing.assert_close(q1, q1b, rtol=0, atol=0)
     zmp = MomentumZMP(KinematicModel(dtype=torch.float32), make_config().env.dt)
     zmp.restart(q0)
     _, margin_dyn = zmp.step(q1)
