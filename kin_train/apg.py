@@ -19,8 +19,9 @@ between windows). The surrogate per step and environment is
 `margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
 rollout (kin_train.dynamics; each episode starts at rest), dip = relu(margin - margin_dyn) how
 much its momentum terms take off the quasi-static margin, and c = `dynamic_dip_gain`. The
-quasi-static ZMP the env judges ignores them; under full dynamics (dyn_test) the robot's centre of pressure does not, so this
-term teaches the policy to change its velocities gently enough that the real CoP stays inside.
+quasi-static ZMP the env judges ignores them; under full dynamics (dyn_test) the robot's
+centre of pressure does not, so this term teaches the policy to change its velocities gently
+enough that the real CoP stays inside.
 
 The teacher (`Teacher`) addresses what the truncated gradient teaches poorly: far misses where
 the arms would have to go around each other or the torso. An episode still 2 cm from a goal
