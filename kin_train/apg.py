@@ -7,16 +7,18 @@ between windows). The surrogate per step and environment is
 
     mean_i sqrt(d_i^2 + eps^2)                          reach, both hands
     + w_l * mean_i log(1 + d_i / scale)                 precision (optional)
-    + w_s * relu(min_margin + buffer_s - margin)        stability hinge (ZMP margin, m)
-    + w_c * sum_pairs relu(depth + buffer_c)            self-collision hinge (SAT depth, m)
-    + w_d * relu(min_margin + buffer_d + c dip - margin_dyn)  dynamic stability (optional)
+    + w_s * H(margin - min_margin, buffer_s)            stability hinge (ZMP margin, m)
+    + w_c * sum_pairs H(-depth, buffer_c)               self-collision hinge (SAT depth, m)
+    + w_d * H(margin_dyn - min_margin - c dip, buffer_d)  dynamic stability (optional)
     + w_a * mean(a^2)                                   smoothness
     + w_v * mean((a - a_prev)^2)                        acceleration (optional)
     + w_j * sum_j relu(buffer_j - room_j)               joint-limit hinge (optional, rad)
     + w_t * sum_j (a_j - a*_j)^2                        teacher (stalled episodes, optional)
     + w_h * sum_j (a_j - clip(k h_j))^2                 hint teacher (stalled, optional)
 
-`margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
+H(x, b) = relu(b - x) is a hinge on the clearance x beyond a hard limit (`_hinge`: with
+`hinge_outer_fraction` < 1 its slope is steep only near the limit). `margin_dyn` is the
+support-polygon margin of the ZMP with its momentum terms along the
 rollout (kin_train.dynamics; each episode starts at rest), dip = relu(margin - margin_dyn) how
 much its momentum terms take off the quasi-static margin, and c = `dynamic_dip_gain`. The
 quasi-static ZMP the env judges ignores them; under full dynamics (dyn_test) the robot's
@@ -62,6 +64,9 @@ class APGTrainer:
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         a = cfg.apg
+        if not 0.0 < a.hinge_outer_fraction <= 1.0:
+            raise ValueError(f"APGConfig: hinge_outer_fraction must be in (0, 1], got "
+                             f"{a.hinge_outer_fraction}")
         device = torch.device(cfg.device)
         self.generator = torch.Generator(device).manual_seed(cfg.seed)
         # Dropout draws from torch's global generator: seed it from the run, save it in
@@ -72,7 +77,8 @@ class APGTrainer:
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
                               dls_features=a.dls_features, dls_residual=a.dls_residual,
                               dls_limits=a.dls_limits, dls_gate=a.dls_gate,
-                              dls_gate_gain=a.dls_gate_gain, dls_gate_null=a.dls_gate_null)
+                              dls_gate_gain=a.dls_gate_gain, dls_gate_null=a.dls_gate_null,
+                              dls_gate_clip=a.dls_gate_clip)
         self.actor = build_actor(self.spec).to(device)
         # The compiled actor (its DLS features hold a whole FK + Jacobian) shares the eager
         # module's parameters; checkpoints and the shipped policy use the eager module.
@@ -94,8 +100,10 @@ class APGTrainer:
         self.hint = DLSFeatures(limits=True).to(device) \
             if (a.w_hint > 0 or (a.w_teacher > 0 and a.teacher_dls_steps > 0)) else None
         self.hint_gain = a.dls_gate_gain if a.dls_gate else 1.0
+        self.hint_clip = a.dls_gate_clip if a.dls_gate else 1.0
         if a.w_teacher > 0:
-            self.teacher = Teacher(cfg, self.env.num_envs, device, self.hint, self.hint_gain)
+            self.teacher = Teacher(cfg, self.env.num_envs, device, self.hint, self.hint_gain,
+                                   self.hint_clip)
         # The previous step's action per environment (zero at an episode's start: at rest),
         # for the acceleration term; carried across windows like the env state.
         self.prev_action = torch.zeros(self.env.num_envs, self.env.act_dim, device=device) \
@@ -134,8 +142,9 @@ class APGTrainer:
             reach = torch.sqrt(info["dist"] ** 2 + a.reach_eps**2).mean(-1)
             if a.w_log_reach > 0:
                 reach = reach + a.w_log_reach * torch.log1p(info["dist"] / a.log_reach_scale).mean(-1)
-            stab = torch.relu(self.cfg.env.min_margin + a.stability_buffer - st.margin)
-            coll = torch.relu(st.pair_depth + a.collision_buffer).sum(-1)
+            min_margin = self.cfg.env.min_margin
+            stab = self._hinge(st.margin - min_margin, a.stability_buffer)
+            coll = self._hinge(-st.pair_depth, a.collision_buffer).sum(-1)
             act = (action**2).mean(-1)
             step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
             accel = torch.zeros_like(reach)
@@ -161,8 +170,8 @@ class APGTrainer:
                 self.zmp.restart(env.q, done)
                 # with dynamic_dip_gain c the clearance grows with the momentum terms' dip
                 dip = torch.relu(info["margin"] - margin_dyn)  # static margin: pre-reset too
-                dyn = torch.relu(self.cfg.env.min_margin + a.dynamic_buffer
-                                 + a.dynamic_dip_gain * dip - margin_dyn)
+                dyn = self._hinge(margin_dyn - min_margin - a.dynamic_dip_gain * dip,
+                                  a.dynamic_buffer)
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
             for k, v in (("reach", reach), ("stability", stab), ("collision", coll),
@@ -190,6 +199,19 @@ class APGTrainer:
         return records, {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
                          "lr": self._lr(), **terms}
 
+    def _hinge(self, clearance: torch.Tensor, buffer: float) -> torch.Tensor:
+        """A constraint hinge on the `clearance` (m, any shape) beyond a hard limit:
+        f relu(buffer - x) + (1 - f) relu(min(inner, buffer) - x), f = `hinge_outer_fraction`,
+        inner = `hinge_inner`. With f = 1 (the presets) it is relu(buffer - x); with f < 1 the
+        full slope acts only within `inner` of the limit and the fraction f of it out to the
+        buffer, gentle enough that a goal reached only in the clearance zone still pulls."""
+        a = self.cfg.apg
+        outer = torch.relu(buffer - clearance)
+        if a.hinge_outer_fraction == 1.0:
+            return outer
+        inner = torch.relu(min(a.hinge_inner, buffer) - clearance)
+        return a.hinge_outer_fraction * outer + (1.0 - a.hinge_outer_fraction) * inner
+
     def _hint_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Hint teacher `(N,)`: sum_j (a_j - clip(k h_j, -1, 1))^2 on the stalled environments
         (at least `teacher_after` steps in, a hand outside the tolerance, no segment teacher),
@@ -204,7 +226,7 @@ class APGTrainer:
             stalled = (env.t >= self.cfg.apg.teacher_after) & (dist > self.cfg.env.tolerance)
             if self.teacher is not None:
                 stalled &= ~self.teacher.active
-            target = (self.hint_gain * self.hint(obs)).clamp(-1.0, 1.0)
+            target = (self.hint_gain * self.hint(obs)).clamp(-self.hint_clip, self.hint_clip)
         return ((action - target) ** 2).sum(-1) * stalled
 
     # --- checkpoints ----------------------------------------------------------------------
@@ -269,8 +291,8 @@ class Teacher:
     down as a whole to |d|_inf <= 1, so that the motion stays on the checked segment.
 
     With `teacher_dls_steps` > 0, the stalled environments (here: outside the env's tolerance)
-    are first checked by following a = clip(k h, -1, 1) for that many steps from where they
-    are, h the limit-aware DLS step (`hint`) and k `gain`; those whose path is valid at every
+    are first checked by following a = clip(k h, -c, c) for that many steps from where they
+    are, h the limit-aware DLS step (`hint`), k `gain` and c `clip` (the open gate's step); those whose path is valid at every
     step and ends with both hands within the tolerance get that step as a* (`dls` rows) until
     their episode ends, the others go on to the segment check. At most `DLS_CHECK_ROWS` rows,
     drawn at random, are checked per call: early in training nearly every environment is
@@ -279,14 +301,14 @@ class Teacher:
     DLS_CHECK_ROWS = 128
 
     def __init__(self, cfg: TrainConfig, n: int, device: torch.device,
-                 hint: DLSFeatures | None = None, gain: float = 1.0):
+                 hint: DLSFeatures | None = None, gain: float = 1.0, clip: float = 1.0):
         self.cfg = cfg
         self.model = KinematicModel(device=device, dtype=torch.float32, compile=False)
         self.pool = ConfigurationPool(self.model, cfg.apg.teacher_pool, seed=cfg.seed + 7919,
                                       min_margin=cfg.env.min_margin)
         if cfg.apg.teacher_dls_steps > 0 and hint is None:
             raise ValueError("Teacher: teacher_dls_steps needs the DLS step (hint)")
-        self.hint, self.gain = hint, gain
+        self.hint, self.gain, self.clip = hint, gain, clip
         self.q_star = torch.zeros(n, 13, device=device)
         self.active = torch.zeros(n, dtype=torch.bool, device=device)
         self.dls = torch.zeros(n, dtype=torch.bool, device=device)  # a* is the gated DLS step
@@ -327,7 +349,7 @@ class Teacher:
 
     @torch.no_grad()
     def dls_finishes(self, env: ReachEnv, rows: torch.Tensor) -> torch.Tensor:
-        """Whether following clip(k h, -1, 1) for `teacher_dls_steps` steps from the current
+        """Whether following clip(k h, -c, c) for `teacher_dls_steps` steps from the current
         configurations of `rows (R,)` of `env` (its clamped integration) is valid at every step
         and ends with both hands within the tolerance `(R,)` bool."""
         min_margin = self.cfg.env.min_margin
@@ -338,7 +360,7 @@ class Teacher:
         for _ in range(self.cfg.apg.teacher_dls_steps):
             obs = build_observation(q, s.hands, goals, s.collided, s.margin < min_margin,
                                     s.spine_top)
-            q = env.integrate(q, (self.gain * self.hint(obs)).clamp(-1.0, 1.0))
+            q = env.integrate(q, (self.gain * self.hint(obs)).clamp(-self.clip, self.clip))
             s = self.model(q)
             ok &= s.valid(min_margin)
         return ok & ((s.hands - goals).norm(dim=-1).amax(-1) < self.cfg.env.tolerance)
@@ -354,7 +376,7 @@ class Teacher:
             if obs is None:
                 raise ValueError("Teacher.target: the DLS rows need the observations")
             with torch.no_grad():
-                step = (self.gain * self.hint(obs[rows].detach())).clamp(-1.0, 1.0)
+                step = (self.gain * self.hint(obs[rows].detach())).clamp(-self.clip, self.clip)
             a_star = a_star.index_copy(0, rows, step.to(a_star.dtype))
         return a_star
 

@@ -108,6 +108,10 @@ class APGConfig:
     """With the gate: the open gate leaves the network the null space of the hands' Jacobian,
     a = g clip(k h) + ((1 - g) I + g N) tanh(u), so that at g = 1 it can still move the
     posture away from a collision without moving the hands (see networks.MLPActor)."""
+    dls_gate_clip: float = 1.0
+    """With the gate: the gated step is clip(k h, -c, c) with this c in (0, 1] (1: up to the
+    velocity limits). Far from the goals the step is clipped, so c is the speed at which an
+    open gate starts from rest; the momentum-ZMP hinge charges that start."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to lr_final over the run)."""
     lr_final: float = 5e-5
@@ -131,6 +135,14 @@ class APGConfig:
     """Weight of the collision hinge relu(depth + collision_buffer) summed over pairs (per m)."""
     collision_buffer: float = 0.005
     """Clearance (m) the smooth collision penalty asks for between checked boxes."""
+    hinge_outer_fraction: float = 1.0
+    """Share f in (0, 1] of the constraint hinges' slope that reaches out to their buffers; the
+    rest acts only within `hinge_inner` of the hard limits (1 = plain hinges): with the slope
+    of 100 per m, a goal whose only valid postures lie within the buffer does not pull against
+    a hinge, the reach term's slope is about 1 per m; with f = 0.02 the outer zone's is 2."""
+    hinge_inner: float = 0.005
+    """Clearance (m) within which the hinges keep their full slope (with hinge_outer_fraction
+    < 1)."""
     w_dynamic: float = 0.0
     """Weight of the dynamic-ZMP hinge relu(min_margin + dynamic_buffer - margin_dyn) (per m;
     0 = off): the ZMP with its momentum terms along the rollout (kin_train.dynamics)."""
@@ -172,8 +184,8 @@ class APGConfig:
     """Hand error (m) above which a stalled environment gets a teacher."""
     teacher_dls_steps: int = 0
     """With the teacher on: a stalled environment outside the tolerance whose gated DLS step
-    clip(k h, -1, 1) (h the limit-aware DLS step, k the gate's gain, 1 without a gate) reaches
-    both goals within this many steps, valid at every one (checked without gradient), gets
+    clip(k h, -c, c) (h the limit-aware DLS step, k and c the gate's gain and clip, 1 without
+    a gate) reaches both goals within this many steps, valid at every one (checked without gradient), gets
     that step as its teacher's a* instead of a segment (0 = off): a gated actor learns to open
     its gate where the kinematic step finishes."""
     teacher_pool: int = 32768

@@ -51,6 +51,7 @@ class ActorSpec:
     dls_gate: bool = False  # mlp only: a learned gate mixes the network's action with the DLS step
     dls_gate_gain: float = 1.0  # mlp only: the gated step is clip(gain * DLS step, -1, 1)
     dls_gate_null: bool = False  # mlp only: the open gate leaves the network the null space
+    dls_gate_clip: float = 1.0  # mlp only: the gated step's largest |action| (speed / limit)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -64,7 +65,8 @@ class ActorSpec:
                    dls_limits=bool(d.get("dls_limits", False)),
                    dls_gate=bool(d.get("dls_gate", False)),
                    dls_gate_gain=float(d.get("dls_gate_gain", 1.0)),
-                   dls_gate_null=bool(d.get("dls_gate_null", False)))
+                   dls_gate_null=bool(d.get("dls_gate_null", False)),
+                   dls_gate_clip=float(d.get("dls_gate_clip", 1.0)))
 
 
 class PaperActor(nn.Module):
@@ -209,7 +211,9 @@ class MLPActor(nn.Module):
     Jacobian instead of silencing it: a = g clip(k hint) + ((1 - g) I + g N) tanh(u), N the
     damped null-space projection (`DLSFeatures.null_space`). The DLS step knows nothing of
     the boxes; at g = 1 the network can still move the elbows and the torso away from a
-    collision without moving the hands off their goals."""
+    collision without moving the hands off their goals. `dls_gate_clip` c caps the gated step
+    at |a| <= c (c = 1: the velocity limits): far from the goals the step is clipped, and an
+    open gate starts a motion from rest at c times full speed in one period."""
 
     GATE_BIAS = -4.0
 
@@ -223,6 +227,9 @@ class MLPActor(nn.Module):
         self.gate = spec.dls_gate
         self.gate_gain = spec.dls_gate_gain
         self.gate_null = spec.dls_gate_null
+        self.gate_clip = spec.dls_gate_clip
+        if not 0.0 < self.gate_clip <= 1.0:
+            raise ValueError(f"ActorSpec: dls_gate_clip must be in (0, 1], got {self.gate_clip}")
         if self.gate_null and not self.gate:
             raise ValueError("ActorSpec: dls_gate_null needs dls_gate")
         if self.residual and self.gate:
@@ -272,7 +279,7 @@ class MLPActor(nn.Module):
         if self.gate:
             hint, J, A = dls
             g = torch.sigmoid(out[:, ACT_DIM:])
-            step = (self.gate_gain * hint).clamp(-1.0, 1.0)
+            step = (self.gate_gain * hint).clamp(-self.gate_clip, self.gate_clip)
             u = torch.tanh(out[:, :ACT_DIM])
             if self.gate_null:
                 return g * step + (1.0 - g) * u + g * self.dls.null_space(J, A, u)

@@ -226,6 +226,30 @@ def test_apg_dynamic_hinge_grows_with_the_momentum_dip():
     assert d3 - d0 == pytest.approx(3.0 * float(dip.mean()), rel=1e-3)
 
 
+@pytest.mark.parametrize("fraction", [1.0, 0.3])
+def test_apg_hinges_keep_their_full_slope_near_the_limit(fraction):
+    """hinge_outer_fraction f: the stability and collision hinges are f relu(b - x) + (1 - f)
+    relu(min(inner, b) - x) on the clearance x (margin beyond the minimum, minus the box
+    depth), recomputed here from the state the env reached; f = 1 is the plain hinge. Buffers
+    that keep the hinges active everywhere and an inner zone that some pairs enter."""
+    tr = _one_step_apg(hinge_outer_fraction=fraction, hinge_inner=0.03, stability_buffer=0.5,
+                       collision_buffer=0.5)
+    stats = tr.iterate()[1]
+    st, f = tr.env.state, fraction
+
+    def expect(x: torch.Tensor) -> torch.Tensor:
+        return f * torch.relu(0.5 - x) + (1 - f) * torch.relu(0.03 - x)
+
+    x_coll = -st.pair_depth.detach()
+    assert bool((x_coll < 0.03).any())  # some pairs inside the inner zone
+    stab = expect(st.margin.detach() - 0.01).mean()
+    coll = expect(x_coll).sum(-1).mean()
+    assert stats["stability"] == pytest.approx(float(stab), rel=1e-5)
+    assert stats["collision"] == pytest.approx(float(coll), rel=1e-5)
+    with pytest.raises(ValueError, match="hinge_outer_fraction"):
+        _one_step_apg(hinge_outer_fraction=0.0)
+
+
 def test_apg_precision_term_adds_its_formula():
     """With w_log_reach the reach term grows by exactly w * mean_i log(1 + d_i / scale) at the
     same first step (same seed: same envs, same initial actor, same action)."""
