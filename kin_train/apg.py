@@ -291,10 +291,10 @@ class Teacher:
     down as a whole to |d|_inf <= 1, so that the motion stays on the checked segment.
 
     With `teacher_dls_steps` > 0, the stalled environments (here: outside the env's tolerance)
-    are first checked by following a = clip(k h, -c, c) for that many steps from where they
-    are, h the limit-aware DLS step (`hint`), k `gain` and c `clip` (the open gate's step); those whose path is valid at every
-    step and ends with both hands within the tolerance get that step as a* (`dls` rows) until
-    their episode ends, the others go on to the segment check. At most `DLS_CHECK_ROWS` rows,
+    are first checked by following a = clip(k h, -c, c) for that many steps from where they are,
+    h the limit-aware DLS step (`hint`), k `gain` and c `clip` (the open gate's step); those
+    whose path is valid at every step and ends with both hands within the tolerance get that
+    step as a* (`dls` rows) until their episode ends, the others go on to the segment check. At most `DLS_CHECK_ROWS` rows,
     drawn at random, are checked per call: early in training nearly every environment is
     stalled, and the check costs `teacher_dls_steps` model calls on the rows it takes."""
 
