@@ -294,9 +294,10 @@ class Teacher:
     are first checked by following a = clip(k h, -c, c) for that many steps from where they are,
     h the limit-aware DLS step (`hint`), k `gain` and c `clip` (the open gate's step); those
     whose path is valid at every step and ends with both hands within the tolerance get that
-    step as a* (`dls` rows) until their episode ends, the others go on to the segment check. At most `DLS_CHECK_ROWS` rows,
-    drawn at random, are checked per call: early in training nearly every environment is
-    stalled, and the check costs `teacher_dls_steps` model calls on the rows it takes."""
+    step as a* (`dls` rows) until their episode ends, the others go on to the segment check. At
+    most `DLS_CHECK_ROWS` rows, drawn at random, are checked per call: early in training nearly
+    every environment is stalled, and the check costs `teacher_dls_steps` model calls on the
+    rows it takes."""
 
     DLS_CHECK_ROWS = 128
 
