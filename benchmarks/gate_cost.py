@@ -12,7 +12,7 @@ most failures end) with the gate's logit shifted by each `--shift` (0: the polic
 8: the gate held open, the action is the gated DLS step), and prints every weighted term of
 the loss. Where opening the gate lowers the reach term but raises the total, the loss itself
 keeps the gate shut: the failure is what the objective asks for, not a missed optimum.
-`--set apg.hinge_outer_fraction=0.02` (any APGConfig field) prices the same motions under
+`--set apg.zmp_outer_fraction=0.02` (any APGConfig field) prices the same motions under
 another objective.
 """
 

@@ -17,8 +17,8 @@ between windows). The surrogate per step and environment is
     + w_h * sum_j (a_j - clip(k h_j))^2                 hint teacher (stalled, optional)
 
 H(x, b) = relu(b - x) is a hinge on the clearance x beyond a hard limit (`_hinge`: with
-`hinge_outer_fraction` < 1 its slope is steep only near the limit). `margin_dyn` is the
-support-polygon margin of the ZMP with its momentum terms along the
+`zmp_outer_fraction`, `collision_outer_fraction` < 1 its slope is steep only near the limit).
+`margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
 rollout (kin_train.dynamics; each episode starts at rest), dip = relu(margin - margin_dyn) how
 much its momentum terms take off the quasi-static margin, and c = `dynamic_dip_gain`. The
 quasi-static ZMP the env judges ignores them; under full dynamics (dyn_test) the robot's
@@ -64,9 +64,9 @@ class APGTrainer:
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         a = cfg.apg
-        if not 0.0 < a.hinge_outer_fraction <= 1.0:
-            raise ValueError(f"APGConfig: hinge_outer_fraction must be in (0, 1], got "
-                             f"{a.hinge_outer_fraction}")
+        for name in ("zmp_outer_fraction", "collision_outer_fraction"):
+            if not 0.0 < getattr(a, name) <= 1.0:
+                raise ValueError(f"APGConfig: {name} must be in (0, 1], got {getattr(a, name)}")
         device = torch.device(cfg.device)
         self.generator = torch.Generator(device).manual_seed(cfg.seed)
         # Dropout draws from torch's global generator: seed it from the run, save it in
@@ -143,8 +143,9 @@ class APGTrainer:
             if a.w_log_reach > 0:
                 reach = reach + a.w_log_reach * torch.log1p(info["dist"] / a.log_reach_scale).mean(-1)
             min_margin = self.cfg.env.min_margin
-            stab = self._hinge(st.margin - min_margin, a.stability_buffer)
-            coll = self._hinge(-st.pair_depth, a.collision_buffer).sum(-1)
+            stab = self._hinge(st.margin - min_margin, a.stability_buffer, a.zmp_outer_fraction)
+            coll = self._hinge(-st.pair_depth, a.collision_buffer,
+                               a.collision_outer_fraction).sum(-1)
             act = (action**2).mean(-1)
             step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
             accel = torch.zeros_like(reach)
@@ -171,7 +172,7 @@ class APGTrainer:
                 # with dynamic_dip_gain c the clearance grows with the momentum terms' dip
                 dip = torch.relu(info["margin"] - margin_dyn)  # static margin: pre-reset too
                 dyn = self._hinge(margin_dyn - min_margin - a.dynamic_dip_gain * dip,
-                                  a.dynamic_buffer)
+                                  a.dynamic_buffer, a.zmp_outer_fraction)
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
             for k, v in (("reach", reach), ("stability", stab), ("collision", coll),
@@ -199,18 +200,18 @@ class APGTrainer:
         return records, {"loss": float(loss.detach()), "grad_norm": float(grad_norm),
                          "lr": self._lr(), **terms}
 
-    def _hinge(self, clearance: torch.Tensor, buffer: float) -> torch.Tensor:
+    def _hinge(self, clearance: torch.Tensor, buffer: float, fraction: float) -> torch.Tensor:
         """A constraint hinge on the `clearance` (m, any shape) beyond a hard limit:
-        f relu(buffer - x) + (1 - f) relu(min(inner, buffer) - x), f = `hinge_outer_fraction`,
-        inner = `hinge_inner`. With f = 1 (the presets) it is relu(buffer - x); with f < 1 the
-        full slope acts only within `inner` of the limit and the fraction f of it out to the
-        buffer, gentle enough that a goal reached only in the clearance zone still pulls."""
-        a = self.cfg.apg
+        f relu(buffer - x) + (1 - f) relu(min(inner, buffer) - x), f = `fraction` (the ZMP
+        hinges' `zmp_outer_fraction` or `collision_outer_fraction`), inner = `hinge_inner`.
+        With f = 1 (the presets) it is relu(buffer - x); with f < 1 the full slope acts only
+        within `inner` of the limit and the fraction f of it out to the buffer, gentle enough
+        that a goal reached only in the clearance zone still pulls."""
         outer = torch.relu(buffer - clearance)
-        if a.hinge_outer_fraction == 1.0:
+        if fraction == 1.0:
             return outer
-        inner = torch.relu(min(a.hinge_inner, buffer) - clearance)
-        return a.hinge_outer_fraction * outer + (1.0 - a.hinge_outer_fraction) * inner
+        inner = torch.relu(min(self.cfg.apg.hinge_inner, buffer) - clearance)
+        return fraction * outer + (1.0 - fraction) * inner
 
     def _hint_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Hint teacher `(N,)`: sum_j (a_j - clip(k h_j, -1, 1))^2 on the stalled environments

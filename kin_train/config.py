@@ -135,14 +135,17 @@ class APGConfig:
     """Weight of the collision hinge relu(depth + collision_buffer) summed over pairs (per m)."""
     collision_buffer: float = 0.005
     """Clearance (m) the smooth collision penalty asks for between checked boxes."""
-    hinge_outer_fraction: float = 1.0
-    """Share f in (0, 1] of the constraint hinges' slope that reaches out to their buffers; the
-    rest acts only within `hinge_inner` of the hard limits (1 = plain hinges): with the slope
-    of 100 per m, a goal whose only valid postures lie within the buffer does not pull against
-    a hinge, the reach term's slope is about 1 per m; with f = 0.02 the outer zone's is 2."""
+    zmp_outer_fraction: float = 1.0
+    """Share f in (0, 1] of the stability and dynamic hinges' slope that reaches out to their
+    buffers; the rest acts only within `hinge_inner` of the hard limit (1 = plain hinges). With
+    a slope of 100 per m against the reach term's 1, a goal whose valid postures all lean into
+    the buffer does not pull against the hinge; with f = 0.02 the outer zone's slope is 2."""
+    collision_outer_fraction: float = 1.0
+    """The same for the collision hinge. Kept at 1 by the gentle-hinge runs: a control step
+    moves boxes by centimetres, and a gentle clearance lets the first steps of a path cut
+    through a box pair near contact (2.9 % of paths colliding with both at 0.02)."""
     hinge_inner: float = 0.005
-    """Clearance (m) within which the hinges keep their full slope (with hinge_outer_fraction
-    < 1)."""
+    """Clearance (m) within which the gentle hinges keep their full slope."""
     w_dynamic: float = 0.0
     """Weight of the dynamic-ZMP hinge relu(min_margin + dynamic_buffer - margin_dyn) (per m;
     0 = off): the ZMP with its momentum terms along the rollout (kin_train.dynamics)."""

@@ -228,26 +228,29 @@ def test_apg_dynamic_hinge_grows_with_the_momentum_dip():
 
 @pytest.mark.parametrize("fraction", [1.0, 0.3])
 def test_apg_hinges_keep_their_full_slope_near_the_limit(fraction):
-    """hinge_outer_fraction f: the stability and collision hinges are f relu(b - x) + (1 - f)
-    relu(min(inner, b) - x) on the clearance x (margin beyond the minimum, minus the box
-    depth), recomputed here from the state the env reached; f = 1 is the plain hinge. Buffers
-    that keep the hinges active everywhere and an inner zone that some pairs enter."""
-    tr = _one_step_apg(hinge_outer_fraction=fraction, hinge_inner=0.03, stability_buffer=0.5,
-                       collision_buffer=0.5)
+    """zmp_outer_fraction, collision_outer_fraction f: the stability and collision hinges are
+    f relu(b - x) + (1 - f) relu(min(inner, b) - x) on the clearance x (margin beyond the
+    minimum, minus the box depth), recomputed here from the state the env reached; f = 1 is
+    the plain hinge. Buffers that keep the hinges active everywhere and an inner zone that
+    some pairs enter."""
+    tr = _one_step_apg(zmp_outer_fraction=fraction, collision_outer_fraction=fraction ** 2,
+                       hinge_inner=0.03, stability_buffer=0.5, collision_buffer=0.5)
     stats = tr.iterate()[1]
     st, f = tr.env.state, fraction
 
-    def expect(x: torch.Tensor) -> torch.Tensor:
+    def expect(x: torch.Tensor, f: float) -> torch.Tensor:
         return f * torch.relu(0.5 - x) + (1 - f) * torch.relu(0.03 - x)
 
     x_coll = -st.pair_depth.detach()
     assert bool((x_coll < 0.03).any())  # some pairs inside the inner zone
-    stab = expect(st.margin.detach() - 0.01).mean()
-    coll = expect(x_coll).sum(-1).mean()
+    stab = expect(st.margin.detach() - 0.01, f).mean()
+    coll = expect(x_coll, f**2).sum(-1).mean()
     assert stats["stability"] == pytest.approx(float(stab), rel=1e-5)
     assert stats["collision"] == pytest.approx(float(coll), rel=1e-5)
-    with pytest.raises(ValueError, match="hinge_outer_fraction"):
-        _one_step_apg(hinge_outer_fraction=0.0)
+    with pytest.raises(ValueError, match="zmp_outer_fraction"):
+        _one_step_apg(zmp_outer_fraction=0.0)
+    with pytest.raises(ValueError, match="collision_outer_fraction"):
+        _one_step_apg(collision_outer_fraction=1.5)
 
 
 def test_apg_precision_term_adds_its_formula():
