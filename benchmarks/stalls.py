@@ -11,7 +11,10 @@ steps of following the clipped limit-aware DLS step from the policy's end state
 every one of those steps valid. That last count says how many failures are not a geometric
 dead end but a policy that stops where a local controller would finish; of those, how many
 pass within the hinges' clearances (2 cm box clearance, ZMP margin 2 cm) on the way. For a
-gated actor it also prints its gate g at the failures' end states.
+gated actor it also prints its gate g at the failures' end states. Then the ZMP margin at the
+failures' end states, and, for goal files that keep the configuration each pair's goals were
+generated from (`q_goal`), the failure rate by that configuration's ZMP margin: whether the
+failures are the goals that need a lean.
 """
 
 from __future__ import annotations
@@ -83,6 +86,20 @@ def main() -> None:
         print(f"  gate g at the end states: median {float(gate.median()):.3f}, "
               f"{int((gate > 0.5).sum())} open (> 0.5); on the finishable ones median "
               f"{float(gate[finished].median()) if finished.any() else float('nan'):.3f}")
+    q10, q50, q90 = np.percentile(state.margin.numpy() * 1e3, [10, 50, 90])
+    print(f"  ZMP margin at the end states (mm): 10th / 50th / 90th percentile "
+          f"{q10:.1f} / {q50:.1f} / {q90:.1f}")
+    if "q_goal" in data.files:  # the configuration each pair's goals were generated from
+        margin = model(torch.as_tensor(data["q_goal"], dtype=torch.float32)).margin.numpy()
+        failed = np.zeros(len(end_dist), dtype=bool)
+        failed[fail.numpy()] = True
+        print("  failure rate by the ZMP margin of the goals' generating configuration:")
+        edges = [0.0, 0.015, 0.02, 0.025, 0.03, np.inf]
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            rows = (margin >= lo) & (margin < hi)
+            if rows.any():
+                print(f"    {lo * 1e3:4.0f} to {hi * 1e3:4.0f} mm: {int(failed[rows].sum()):3d} of "
+                      f"{int(rows.sum()):4d} fail ({failed[rows].mean():.1%})")
 
 
 if __name__ == "__main__":

@@ -231,8 +231,8 @@ def test_apg_hinges_keep_their_full_slope_near_the_limit(fraction):
     """zmp_outer_fraction, collision_outer_fraction f: the stability and collision hinges are
     f relu(b - x) + (1 - f) relu(min(inner, b) - x) on the clearance x (margin beyond the
     minimum, minus the box depth), recomputed here from the state the env reached; f = 1 is
-    the plain hinge. Buffers that keep the hinges active everywhere and an inner zone that
-    some pairs enter."""
+    the plain hinge (here the collision hinge's f is the square of the ZMP hinges'). Buffers
+    that keep the hinges active everywhere and an inner zone that some pairs enter."""
     tr = _one_step_apg(zmp_outer_fraction=fraction, collision_outer_fraction=fraction ** 2,
                        hinge_inner=0.03, stability_buffer=0.5, collision_buffer=0.5)
     stats = tr.iterate()[1]
