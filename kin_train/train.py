@@ -75,7 +75,8 @@ def _add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = "
         if is_dataclass(value):
             _add_config_flags(parser, value, f"{name}.")
             continue
-        help_text = f"{docs.get(f.name, '')} (default preset value: {value!r})"
+        # argparse %-formats help strings: a literal percent sign must be doubled
+        help_text = f"{docs.get(f.name, '')} (default preset value: {value!r})".replace("%", "%%")
         if isinstance(value, bool):
             parser.add_argument(f"--{name}", type=lambda s: s.lower() in ("1", "true", "yes"),
                                 default=None, metavar="BOOL", help=help_text)
