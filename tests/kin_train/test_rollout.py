@@ -82,7 +82,14 @@ def test_bfloat16_matmuls_change_only_the_mlp_layers(tmp_path):
     a32 = policy(obs)
     policy.set_matmul_dtype(torch.bfloat16)
     seen = {}
-    policy.actor.dls.register_forward_hook(lambda m, i, o: seen.__setitem__("dls", o.dtype))
+    solve = policy.actor.dls.solve  # the actor calls the features' solve, not their forward
+
+    def recording_solve(obs):
+        out = solve(obs)
+        seen["dls"] = out[0].dtype
+        return out
+
+    policy.actor.dls.solve = recording_solve
     policy.actor.net[0].register_forward_hook(lambda m, i, o: seen.__setitem__("layer", o.dtype))
     a16 = policy(obs)
     assert seen == {"dls": torch.float32, "layer": torch.bfloat16}  # autocast on the MLP only
