@@ -678,6 +678,26 @@ def test_gated_actor_mixes_its_action_with_the_dls_step(gain):
             MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=bad))
 
 
+def test_gate_clip_caps_the_gated_step():
+    """dls_gate_clip c: the open gate's action is clip(k h, -c, c) with h from DLSFeatures
+    itself (some joints at the cap, some inside it); c outside (0, 1] is refused."""
+    from kin_train.networks import ActorSpec, DLSFeatures, MLPActor
+
+    torch.manual_seed(0)
+    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=0.5,
+                               dls_gate_clip=0.3))
+    obs = torch.randn(8, 30) * 0.1
+    obs[:, 19:25] += 0.3
+    with torch.no_grad():
+        actor.net[-1].bias[-1] = 60.0  # open
+    expect = (0.5 * DLSFeatures()(obs)).clamp(-0.3, 0.3)
+    assert (expect.abs() == 0.3).any() and (expect.abs() < 0.29).any()
+    torch.testing.assert_close(actor(obs), expect, atol=1e-6, rtol=0)
+    for bad in (0.0, 1.2):
+        with pytest.raises(ValueError, match="dls_gate_clip"):
+            MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_clip=bad))
+
+
 def test_null_space_gate_leaves_the_hands_to_the_dls_step():
     """dls_gate_null: open, the network's part of the action moves the hands by at most the
     damping's residue of what it would move them alone (FK finite differences of the real
