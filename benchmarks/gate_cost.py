@@ -25,6 +25,8 @@ import torch
 
 from kin_train.apg import APGTrainer
 from kin_train.config import make_config
+from kin_train.env import EnvConfig
+from kin_train.metrics import from_trajectory
 from kin_train.model import KinematicModel
 from kin_train.policy import default_policy_path, load_policy
 from kin_train.rollout import rollout
@@ -56,8 +58,7 @@ def main() -> None:
         raise SystemExit("gate_cost: the policy has no gate (dls_gate is off)")
     data = np.load(args.goals)
     traj = rollout(policy, data["q_start"], data["goals"], model=KinematicModel(dtype=torch.float32))
-    end = traj.dist[-1].amax(-1)
-    fail = (~((end < 0.01) & ~(traj.collided | traj.unstable).any(0))).nonzero().squeeze(1)
+    fail = (~from_trajectory(traj).succeeded(EnvConfig().tolerance)).nonzero().squeeze(1)
     n = fail.numel()
     if n == 0:
         raise SystemExit("gate_cost: the policy fails on no pair of this file")
@@ -70,7 +71,7 @@ def main() -> None:
         if section != "apg" or not name or not value:
             raise SystemExit(f"gate_cost: --set wants apg.FIELD=VALUE, got {item!r}")
         apg[name] = _value(value)
-    print(f"{args.goals}: {n} failures of {len(end)}; one {apg['horizon']}-step window of the "
+    print(f"{args.goals}: {n} failures of {traj.goals.shape[0]}; one {apg['horizon']}-step window of the "
           f"training loss from their end states (weighted terms, mean per step and pair)")
     print(f"{'gate shift':>10} {'gate':>6} {'total':>7} " + " ".join(f"{t:>9}" for t in TERMS))
     for shift in args.shifts:

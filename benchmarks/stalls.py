@@ -25,6 +25,7 @@ import numpy as np
 import torch
 
 from kin_train.env import EnvConfig, ReachEnv
+from kin_train.metrics import from_trajectory
 from kin_train.model import KinematicModel
 from kin_train.networks import DLSFeatures
 from kin_train.policy import default_policy_path, load_policy
@@ -44,9 +45,7 @@ def main() -> None:
     policy = load_policy(args.checkpoint or str(default_policy_path()))
     traj = rollout(policy, data["q_start"], data["goals"], model=model)
     end_dist = traj.dist[-1].amax(-1)
-    valid_path = ~(traj.collided | traj.unstable).any(0)
-    success = (end_dist < cfg.tolerance) & valid_path
-    fail = (~success).nonzero().squeeze(1)
+    fail = (~from_trajectory(traj).succeeded(cfg.tolerance)).nonzero().squeeze(1)
     q, goals = traj.q[-1, fail].float(), traj.goals[fail].float()
     n = fail.numel()
 

@@ -44,6 +44,10 @@ class PathStates:
         """(T+1, N) bool: unstable or in self-collision at that step."""
         return self.unstable | self.collided
 
+    def succeeded(self, tolerance: float) -> torch.Tensor:
+        """(N,) bool: both hands within `tolerance` (m) at the end and no violating step."""
+        return (self.dist[-1].amax(-1) < tolerance) & ~self.violation.any(0)
+
 
 def from_trajectory(traj) -> PathStates:
     """PathStates of a `kin_train.rollout.Trajectory`."""
@@ -56,15 +60,11 @@ def success_summary(states: PathStates) -> dict[str, float]:
     """The four headline figures of a batch of trajectories: success within 1 cm and 2 cm
     (clean path), the median of the worse hand's final error (mm) and the fraction of
     trajectories with any violating step. Used by training-time validation and the ablation."""
-    final = states.dist[-1]  # (N, 2)
-    clean = ~states.violation.any(0)
     return {
-        "success_1cm": float(((final < SUCCESS_TOLERANCES_M["1cm"]).all(-1) & clean)
-                             .double().mean()),
-        "success_2cm": float(((final < SUCCESS_TOLERANCES_M["2cm"]).all(-1) & clean)
-                             .double().mean()),
-        "median_error_mm": float(final.amax(-1).median() * 1e3),
-        "any_violation": float((~clean).double().mean()),
+        "success_1cm": float(states.succeeded(SUCCESS_TOLERANCES_M["1cm"]).double().mean()),
+        "success_2cm": float(states.succeeded(SUCCESS_TOLERANCES_M["2cm"]).double().mean()),
+        "median_error_mm": float(states.dist[-1].amax(-1).median() * 1e3),
+        "any_violation": float(states.violation.any(0).double().mean()),
     }
 
 
@@ -123,7 +123,6 @@ def per_pair_arrays(states: PathStates, tolerance: float = 0.01) -> dict[str, np
     """Per-pair outcome arrays (for the results .npz)."""
     dist_final = states.dist[-1].numpy()  # (N, 2)
     violation = states.violation.numpy()  # (T+1, N)
-    clean = ~violation.any(axis=0)
     within = (states.dist.amax(-1) < tolerance).numpy()  # (T+1, N)
     reached_any = within.any(axis=0)
     steps_to_reach = np.where(reached_any, within.argmax(axis=0), -1)
@@ -131,7 +130,7 @@ def per_pair_arrays(states: PathStates, tolerance: float = 0.01) -> dict[str, np
         "q_final": states.q_final.numpy(),
         "hands_final": states.hands_final.numpy(),
         "dist_final": dist_final,
-        "success": clean & (dist_final.max(-1) < tolerance),
+        "success": states.succeeded(tolerance).numpy(),
         "violation": violation,
         "unstable": states.unstable.numpy(),
         "collided": states.collided.numpy(),
@@ -139,7 +138,7 @@ def per_pair_arrays(states: PathStates, tolerance: float = 0.01) -> dict[str, np
         "steps_to_reach": steps_to_reach,
     }
     for key, tol in SUCCESS_TOLERANCES_M.items():
-        out[f"success_{key}"] = clean & (dist_final.max(-1) < tol)
+        out[f"success_{key}"] = states.succeeded(tol).numpy()
     return out
 
 
