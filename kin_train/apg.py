@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Callable
 
 import torch
 
@@ -95,15 +96,15 @@ class APGTrainer:
         self.tracker = EpisodeTracker()
         self.progress = 0.0  # fraction of the run done, set by the loop (drives the lr schedule)
         self.teacher: Teacher | None = None
-        # The hint teachers' target: the limit-aware DLS step, whatever the actor's own input,
-        # times the gate's gain (the step an open gate takes; 1 without a gate).
+        # The hint teachers' target (`gated_step`): the limit-aware DLS step, whatever the
+        # actor's own input, through the gate's gain and clip (the step an open gate takes).
         self.hint = DLSFeatures(limits=True).to(device) \
             if (a.w_hint > 0 or (a.w_teacher > 0 and a.teacher_dls_steps > 0)) else None
         self.hint_gain = a.dls_gate_gain if a.dls_gate else 1.0
         self.hint_clip = a.dls_gate_clip if a.dls_gate else 1.0
         if a.w_teacher > 0:
-            self.teacher = Teacher(cfg, self.env.num_envs, device, self.hint, self.hint_gain,
-                                   self.hint_clip)
+            self.teacher = Teacher(cfg, self.env.num_envs, device,
+                                   self.gated_step if self.hint is not None else None)
         # The previous step's action per environment (zero at an episode's start: at rest),
         # for the acceleration term; carried across windows like the env state.
         self.prev_action = torch.zeros(self.env.num_envs, self.env.act_dim, device=device) \
@@ -213,12 +214,18 @@ class APGTrainer:
         inner = torch.relu(min(self.cfg.apg.hinge_inner, buffer) - clearance)
         return fraction * outer + (1.0 - fraction) * inner
 
+    @torch.no_grad()
+    def gated_step(self, obs: torch.Tensor) -> torch.Tensor:
+        """clip(k h, -c, c) `(N, 13)` at observations `obs (N, 30)`: h the limit-aware DLS
+        step, k and c the gated actor's `dls_gate_gain` and `dls_gate_clip` (1 without the
+        gate), i.e. the step its open gate takes. No gradient: a teacher's target."""
+        return (self.hint_gain * self.hint(obs)).clamp(-self.hint_clip, self.hint_clip)
+
     def _hint_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Hint teacher `(N,)`: sum_j (a_j - clip(k h_j, -1, 1))^2 on the stalled environments
-        (at least `teacher_after` steps in, a hand outside the tolerance, no segment teacher),
-        zero elsewhere and when `w_hint` is 0. `obs (N, 30)` is where the step starts. k is
-        the gated actor's `dls_gate_gain` (1 without the gate), so that the target is the step
-        its open gate takes."""
+        """Hint teacher `(N,)`: sum_j (a_j - a*_j)^2 with a* = `gated_step(obs)` on the stalled
+        environments (at least `teacher_after` steps in, a hand outside the tolerance, no
+        segment teacher), zero elsewhere and when `w_hint` is 0. `obs (N, 30)` is where the
+        step starts."""
         if self.cfg.apg.w_hint == 0:
             return torch.zeros(action.shape[0], device=action.device)
         env = self.env
@@ -227,8 +234,7 @@ class APGTrainer:
             stalled = (env.t >= self.cfg.apg.teacher_after) & (dist > self.cfg.env.tolerance)
             if self.teacher is not None:
                 stalled &= ~self.teacher.active
-            target = (self.hint_gain * self.hint(obs)).clamp(-self.hint_clip, self.hint_clip)
-        return ((action - target) ** 2).sum(-1) * stalled
+        return ((action - self.gated_step(obs)) ** 2).sum(-1) * stalled
 
     # --- checkpoints ----------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -293,24 +299,24 @@ class Teacher:
 
     With `teacher_dls_steps` > 0, the stalled environments (here: outside the env's tolerance)
     are first checked by following a = clip(k h, -c, c) for that many steps from where they are,
-    h the limit-aware DLS step (`hint`), k `gain` and c `clip` (the open gate's step); those
-    whose path is valid at every step and ends with both hands within the tolerance get that
-    step as a* (`dls` rows) until their episode ends, the others go on to the segment check. At
-    most `DLS_CHECK_ROWS` rows, drawn at random, are checked per call: early in training nearly
-    every environment is stalled, and the check costs `teacher_dls_steps` model calls on the
-    rows it takes."""
+    the gated actor's open step (`gated_step`, see `APGTrainer.gated_step`); those whose path is
+    valid at every step and ends with both hands within the tolerance get that step as a* (`dls`
+    rows) until their episode ends, the others go on to the segment check. At most
+    `DLS_CHECK_ROWS` rows, drawn at random, are checked per call: early in training nearly every
+    environment is stalled, and the check costs `teacher_dls_steps` model calls on the rows it
+    takes."""
 
     DLS_CHECK_ROWS = 128
 
     def __init__(self, cfg: TrainConfig, n: int, device: torch.device,
-                 hint: DLSFeatures | None = None, gain: float = 1.0, clip: float = 1.0):
+                 gated_step: Callable[[torch.Tensor], torch.Tensor] | None = None):
         self.cfg = cfg
         self.model = KinematicModel(device=device, dtype=torch.float32, compile=False)
         self.pool = ConfigurationPool(self.model, cfg.apg.teacher_pool, seed=cfg.seed + 7919,
                                       min_margin=cfg.env.min_margin)
-        if cfg.apg.teacher_dls_steps > 0 and hint is None:
-            raise ValueError("Teacher: teacher_dls_steps needs the DLS step (hint)")
-        self.hint, self.gain, self.clip = hint, gain, clip
+        if cfg.apg.teacher_dls_steps > 0 and gated_step is None:
+            raise ValueError("Teacher: teacher_dls_steps needs the gated DLS step")
+        self.gated_step = gated_step
         self.q_star = torch.zeros(n, 13, device=device)
         self.active = torch.zeros(n, dtype=torch.bool, device=device)
         self.dls = torch.zeros(n, dtype=torch.bool, device=device)  # a* is the gated DLS step
@@ -362,7 +368,7 @@ class Teacher:
         for _ in range(self.cfg.apg.teacher_dls_steps):
             obs = build_observation(q, s.hands, goals, s.collided, s.margin < min_margin,
                                     s.spine_top)
-            q = env.integrate(q, (self.gain * self.hint(obs)).clamp(-self.clip, self.clip))
+            q = env.integrate(q, self.gated_step(obs))
             s = self.model(q)
             ok &= s.valid(min_margin)
         return ok & ((s.hands - goals).norm(dim=-1).amax(-1) < self.cfg.env.tolerance)
@@ -377,8 +383,7 @@ class Teacher:
         if rows.numel() > 0:
             if obs is None:
                 raise ValueError("Teacher.target: the DLS rows need the observations")
-            with torch.no_grad():
-                step = (self.gain * self.hint(obs[rows].detach())).clamp(-self.clip, self.clip)
+            step = self.gated_step(obs[rows].detach())
             a_star = a_star.index_copy(0, rows, step.to(a_star.dtype))
         return a_star
 
