@@ -1,7 +1,7 @@
 """What the training loss says about opening a gated policy's gate where the policy fails.
 
     python benchmarks/gate_cost.py [--checkpoint C] [--goals runs/eval_goals.npz]
-                                   [--shifts 0 2 4 8] [--set apg.FIELD=VALUE ...]
+                                   [--shifts 0 2 4 8] [--apg.FIELD VALUE ...]
 
 Rolls the policy out on the goal file (150 steps, float32, no shield) and takes the pairs that
 fail (a hand more than 1 cm from its goal at the end, or a violation on the path). From their
@@ -12,8 +12,8 @@ most failures end) with the gate's logit shifted by each `--shift` (0: the polic
 8: the gate held open, the action is the gated DLS step), and prints every weighted term of
 the loss. Where opening the gate lowers the reach term but raises the total, the loss itself
 keeps the gate shut: the failure is what the objective asks for, not a missed optimum.
-`--set apg.zmp_outer_fraction=0.02` (any APGConfig field) prices the same motions under
-another objective.
+`--apg.zmp_outer_fraction 0.02` (any APGConfig field, typed as for `kin_train.train`)
+prices the same motions under another objective.
 """
 
 from __future__ import annotations
@@ -24,23 +24,15 @@ import numpy as np
 import torch
 
 from kin_train.apg import APGTrainer
-from kin_train.config import make_config
+from kin_train.config import APGConfig, make_config
 from kin_train.env import EnvConfig
 from kin_train.metrics import from_trajectory
 from kin_train.model import KinematicModel
 from kin_train.policy import default_policy_path, load_policy
 from kin_train.rollout import rollout
+from kin_train.train import add_config_flags, config_overrides
 
 TERMS = ("reach", "stability", "collision", "dynamic", "accel", "action")
-
-
-def _value(text: str):
-    for cast in (int, float):
-        try:
-            return cast(text)
-        except ValueError:
-            pass
-    return {"true": True, "false": False}.get(text.lower(), text)
 
 
 def main() -> None:
@@ -49,8 +41,8 @@ def main() -> None:
     parser.add_argument("--goals", default="runs/eval_goals.npz")
     parser.add_argument("--shifts", type=float, nargs="+", default=[0.0, 2.0, 4.0, 8.0],
                         help="added to the gate's logit (its bias)")
-    parser.add_argument("--set", nargs="*", default=[], metavar="apg.FIELD=VALUE",
-                        help="override fields of the policy's training configuration")
+    # --apg.FIELD VALUE, as for kin_train.train: overrides the policy's training configuration
+    add_config_flags(parser, APGConfig(), "apg.")
     args = parser.parse_args()
     torch.set_num_threads(1)
     policy = load_policy(args.checkpoint or str(default_policy_path()))
@@ -65,12 +57,7 @@ def main() -> None:
 
     apg = {k: tuple(v) if isinstance(v, list) else v for k, v in policy.config["apg"].items()}
     apg.update({"compile": False, "w_teacher": 0.0, "lr": 0.0, "lr_final": 0.0})
-    for item in args.set:
-        key, _, value = item.partition("=")
-        section, _, name = key.partition(".")
-        if section != "apg" or not name or not value:
-            raise SystemExit(f"gate_cost: --set wants apg.FIELD=VALUE, got {item!r}")
-        apg[name] = _value(value)
+    apg.update(config_overrides(args, ("checkpoint", "goals", "shifts")).get("apg", {}))
     print(f"{args.goals}: {n} failures of {traj.goals.shape[0]}; one {apg['horizon']}-step window of the "
           f"training loss from their end states (weighted terms, mean per step and pair)")
     print(f"{'gate shift':>10} {'gate':>6} {'total':>7} " + " ".join(f"{t:>9}" for t in TERMS))

@@ -67,13 +67,16 @@ def _field_docs(cls) -> dict[str, str]:
     return docs
 
 
-def _add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = "") -> None:
+def add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = "") -> None:
+    """One `--PREFIXFIELD` flag per field of the config dataclass `obj` (nested ones with a
+    dotted prefix), typed like the field, default None (not given), the field's docstring as
+    help. `config_overrides` turns the parsed flags back into make_config's nested dict."""
     docs = _field_docs(type(obj))
     for f in fields(obj):
         value = getattr(obj, f.name)
         name = f"{prefix}{f.name}"
         if is_dataclass(value):
-            _add_config_flags(parser, value, f"{name}.")
+            add_config_flags(parser, value, f"{name}.")
             continue
         # argparse %-formats help strings: a literal percent sign must be doubled
         help_text = f"{docs.get(f.name, '')} (default preset value: {value!r})".replace("%", "%%")
@@ -86,10 +89,12 @@ def _add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = "
             parser.add_argument(f"--{name}", type=type(value), default=None, help=help_text)
 
 
-def _overrides(args: argparse.Namespace) -> dict[str, Any]:
+def config_overrides(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> dict[str, Any]:
+    """The config flags given (see `add_config_flags`) as a nested dict, leaving out the
+    parser's other arguments `skip`."""
     out: dict[str, Any] = {}
     for key, value in vars(args).items():
-        if value is None or key in ("preset", "run_dir", "resume", "quiet"):
+        if value is None or key in skip:
             continue
         parts = key.split(".")
         node = out
@@ -97,6 +102,9 @@ def _overrides(args: argparse.Namespace) -> dict[str, Any]:
             node = node.setdefault(p, {})
         node[parts[-1]] = tuple(value) if isinstance(value, list) else value
     return out
+
+
+CLI_ARGS = ("preset", "run_dir", "resume", "quiet")  # build_parser's arguments that are no field
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -111,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", type=Path, default=None,
                         help="continue the run in this folder from its checkpoint")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    _add_config_flags(parser, TrainConfig())
+    add_config_flags(parser, TrainConfig())
     return parser
 
 
@@ -310,10 +318,10 @@ def main(argv: list[str] | None = None) -> int:
             # flags given with --resume override the stored configuration (e.g. a budget)
             from kin_train.config import _apply
 
-            _apply(cfg, _overrides(args))
+            _apply(cfg, config_overrides(args, CLI_ARGS))
             run_dir, resume = args.resume, True
         else:
-            cfg = make_config(args.preset, _overrides(args))
+            cfg = make_config(args.preset, config_overrides(args, CLI_ARGS))
             stamp = time.strftime("%Y%m%d-%H%M%S")
             run_dir, resume = args.run_dir or Path("runs") / f"{args.preset}-{stamp}", False
             if (run_dir / "checkpoint.pt").exists():
