@@ -17,7 +17,8 @@ between windows). The surrogate per step and environment is
     + w_h * sum_j (a_j - clip(k h_j))^2                 hint teacher (stalled, optional)
 
 H(x, b) = relu(b - x) is a hinge on the clearance x beyond a hard limit (`_hinge`: with
-`zmp_outer_fraction`, `collision_outer_fraction` < 1 its slope is steep only near the limit).
+`zmp_outer_fraction`, `collision_outer_fraction`, `dynamic_outer_fraction` < 1 its slope is
+steep only near the limit).
 `margin_dyn` is the support-polygon margin of the ZMP with its momentum terms along the
 rollout (kin_train.dynamics; each episode starts at rest), dip = relu(margin - margin_dyn) how
 much its momentum terms take off the quasi-static margin, and c = `dynamic_dip_gain`. The
@@ -65,9 +66,12 @@ class APGTrainer:
     def __init__(self, cfg: TrainConfig):
         self.cfg = cfg
         a = cfg.apg
-        for name in ("zmp_outer_fraction", "collision_outer_fraction"):
-            if not 0.0 < getattr(a, name) <= 1.0:
-                raise ValueError(f"APGConfig: {name} must be in (0, 1], got {getattr(a, name)}")
+        for name in ("zmp_outer_fraction", "collision_outer_fraction", "dynamic_outer_fraction"):
+            f = getattr(a, name)
+            if f is not None and not 0.0 < f <= 1.0:
+                raise ValueError(f"APGConfig: {name} must be in (0, 1], got {f}")
+        self.dynamic_fraction = (a.zmp_outer_fraction if a.dynamic_outer_fraction is None
+                                 else a.dynamic_outer_fraction)
         device = torch.device(cfg.device)
         self.generator = torch.Generator(device).manual_seed(cfg.seed)
         # Dropout draws from torch's global generator: seed it from the run, save it in
@@ -173,7 +177,7 @@ class APGTrainer:
                 # with dynamic_dip_gain c the clearance grows with the momentum terms' dip
                 dip = torch.relu(info["margin"] - margin_dyn)  # static margin: pre-reset too
                 dyn = self._hinge(margin_dyn - min_margin - a.dynamic_dip_gain * dip,
-                                  a.dynamic_buffer, a.zmp_outer_fraction)
+                                  a.dynamic_buffer, self.dynamic_fraction)
                 step_loss = step_loss + a.w_dynamic * dyn
             total = total + step_loss.mean()
             for k, v in (("reach", reach), ("stability", stab), ("collision", coll),

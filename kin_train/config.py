@@ -144,6 +144,10 @@ class APGConfig:
     """The same for the collision hinge. Kept at 1 by the gentle-hinge runs: a control step
     moves boxes by centimetres, and a gentle clearance lets the first steps of a path cut
     through a box pair near contact (2.9 % of paths colliding with both at 0.02)."""
+    dynamic_outer_fraction: float | None = None
+    """The same for the dynamic (momentum-ZMP) hinge alone; None = `zmp_outer_fraction`.
+    With 1 and a gentle `zmp_outer_fraction`, the static lean is gentle while the momentum
+    dip stays steep, which is what the real centre of pressure punishes (dyn_test)."""
     hinge_inner: float = 0.005
     """Clearance (m) within which the gentle hinges keep their full slope."""
     w_dynamic: float = 0.0

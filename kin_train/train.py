@@ -24,6 +24,8 @@ import sys
 import time
 from dataclasses import fields, is_dataclass
 from pathlib import Path
+import types
+import typing
 from typing import Any
 
 import torch
@@ -72,6 +74,7 @@ def add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = ""
     dotted prefix), typed like the field, default None (not given), the field's docstring as
     help. `config_overrides` turns the parsed flags back into make_config's nested dict."""
     docs = _field_docs(type(obj))
+    hints = typing.get_type_hints(type(obj))
     for f in fields(obj):
         value = getattr(obj, f.name)
         name = f"{prefix}{f.name}"
@@ -85,6 +88,12 @@ def add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = ""
                                 default=None, metavar="BOOL", help=help_text)
         elif isinstance(value, tuple):
             parser.add_argument(f"--{name}", type=int, nargs="+", default=None, help=help_text)
+        elif value is None:  # an optional field (`T | None`): typed by its annotation's T
+            hint = hints[f.name]
+            inner = [t for t in typing.get_args(hint) if t is not types.NoneType]
+            if not isinstance(hint, types.UnionType) or len(inner) != 1:
+                raise TypeError(f"add_config_flags: {name} defaults to None but is {hint}")
+            parser.add_argument(f"--{name}", type=inner[0], default=None, help=help_text)
         else:
             parser.add_argument(f"--{name}", type=type(value), default=None, help=help_text)
 

@@ -226,6 +226,32 @@ def test_apg_dynamic_hinge_grows_with_the_momentum_dip():
     assert d3 - d0 == pytest.approx(3.0 * float(dip.mean()), rel=1e-3)
 
 
+def test_apg_dynamic_outer_fraction_sets_the_momentum_hinge_apart():
+    """dynamic_outer_fraction: None gives the momentum hinge the ZMP hinges' gentle slope,
+    1 the plain hinge relu(b - x) on its clearance x = margin_dyn - min_margin (recomputed
+    here from the momentum ZMP from rest at the configurations the env reached), while the
+    stability hinge stays gentle; 0 is rejected."""
+    from kin_train.dynamics import MomentumZMP
+    from kin_train.model import KinematicModel
+
+    gentle = dict(w_dynamic=100.0, dynamic_buffer=0.5, zmp_outer_fraction=0.3, hinge_inner=0.03)
+    out = {}
+    for f in (None, 1.0):
+        tr = _one_step_apg(**gentle, dynamic_outer_fraction=f)
+        q0 = tr.env.q.detach().clone()
+        out[f] = (tr.iterate()[1], q0, tr.env.q.detach().clone())
+    (s_none, q0, q1), (s_one, _, _) = out[None], out[1.0]
+    zmp = MomentumZMP(KinematicModel(dtype=torch.float32), make_config().env.dt)
+    zmp.restart(q0)
+    x = zmp.step(q1)[1] - 0.01
+    assert s_one["dynamic"] == pytest.approx(float(torch.relu(0.5 - x).mean()), rel=1e-4)
+    soft = 0.3 * torch.relu(0.5 - x) + 0.7 * torch.relu(0.03 - x)
+    assert s_none["dynamic"] == pytest.approx(float(soft.mean()), rel=1e-4)
+    assert s_none["stability"] == pytest.approx(s_one["stability"], rel=1e-6)
+    with pytest.raises(ValueError, match="dynamic_outer_fraction"):
+        _one_step_apg(dynamic_outer_fraction=0.0)
+
+
 @pytest.mark.parametrize("fraction", [1.0, 0.3])
 def test_apg_hinges_keep_their_full_slope_near_the_limit(fraction):
     """zmp_outer_fraction, collision_outer_fraction f: the stability and collision hinges are
@@ -338,6 +364,17 @@ def test_help_lists_every_config_field():
             if f.name in ("env", "ddpg", "apg"):
                 continue
             assert f"--{prefix}{f.name}" in out, f.name
+
+
+def test_flags_parse_optional_fields_by_their_annotation():
+    """A field that defaults to None (`float | None`) takes a flag typed by its annotation."""
+    from kin_train.train import CLI_ARGS, build_parser, config_overrides
+
+    args = build_parser().parse_args(["--apg.dynamic_outer_fraction", "1", "--apg.horizon", "4"])
+    over = config_overrides(args, skip=CLI_ARGS)
+    assert over == {"apg": {"dynamic_outer_fraction": 1.0, "horizon": 4}}
+    assert isinstance(over["apg"]["dynamic_outer_fraction"], float)
+    assert make_config("default", over).apg.dynamic_outer_fraction == 1.0
 
 
 def test_kill_and_resume(tmp_path):
