@@ -22,10 +22,10 @@ import os
 import platform
 import sys
 import time
-from dataclasses import fields, is_dataclass
-from pathlib import Path
 import types
 import typing
+from dataclasses import fields, is_dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
