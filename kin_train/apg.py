@@ -207,8 +207,9 @@ class APGTrainer:
 
     def _hinge(self, clearance: torch.Tensor, buffer: float, fraction: float) -> torch.Tensor:
         """A constraint hinge on the `clearance` (m, any shape) beyond a hard limit:
-        f relu(buffer - x) + (1 - f) relu(min(inner, buffer) - x), f = `fraction` (the ZMP
-        hinges' `zmp_outer_fraction` or `collision_outer_fraction`), inner = `hinge_inner`.
+        f relu(buffer - x) + (1 - f) relu(min(inner, buffer) - x), f = `fraction` (the
+        hinge's `zmp_outer_fraction`, `collision_outer_fraction` or, for the momentum hinge,
+        `dynamic_fraction`), inner = `hinge_inner`.
         With f = 1 (the presets) it is relu(buffer - x); with f < 1 the full slope acts only
         within `inner` of the limit and the fraction f of it out to the buffer, gentle enough
         that a goal reached only in the clearance zone still pulls."""

@@ -136,14 +136,15 @@ class APGConfig:
     collision_buffer: float = 0.005
     """Clearance (m) the smooth collision penalty asks for between checked boxes."""
     zmp_outer_fraction: float = 1.0
-    """Share f in (0, 1] of the stability and dynamic hinges' slope that reaches out to their
-    buffers; the rest acts only within `hinge_inner` of the hard limit (1 = plain hinges). With
-    a slope of 100 per m against the reach term's 1, a goal whose valid postures all lean into
-    the buffer does not pull against the hinge; with f = 0.02 the outer zone's slope is 2."""
+    """Share f in (0, 1] of the stability hinge's slope (and the dynamic hinge's, unless
+    `dynamic_outer_fraction` is set) that reaches out to their buffers; the rest acts only
+    within `hinge_inner` of the hard limit (1 = plain hinges). With a slope of 100 per m
+    against the reach term's 1, a goal whose valid postures all lean into the buffer does not
+    pull against the hinge; with f = 0.02 the outer zone's slope is 2."""
     collision_outer_fraction: float = 1.0
-    """The same for the collision hinge. Kept at 1 by the gentle-hinge runs: a control step
-    moves boxes by centimetres, and a gentle clearance lets the first steps of a path cut
-    through a box pair near contact (2.9 % of paths colliding with both at 0.02)."""
+    """The same for the collision hinge. A control step moves boxes by centimetres, and a
+    gentle clearance lets the first steps of a path cut through a box pair near contact
+    (2.9 % of paths colliding with both fractions at 0.02; 0.7 % violating with this one at 1)."""
     dynamic_outer_fraction: float | None = None
     """The same for the dynamic (momentum-ZMP) hinge alone; None = `zmp_outer_fraction`.
     With 1 and a gentle `zmp_outer_fraction`, the static lean is gentle while the momentum
