@@ -176,7 +176,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
     run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / "checkpoint.pt"
     trainer = make_trainer(cfg)
-    elapsed0 = 0.0
+    elapsed0 = budget0 = 0.0
     n_update_rows = None
     if resume:
         sd = safe_torch_load(ckpt_path, "checkpoint")
@@ -186,6 +186,7 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
             raise CheckpointError(f"checkpoint {ckpt_path} does not match this run's trainer "
                                   f"({type(exc).__name__}: {exc})") from exc
         elapsed0 = sd["elapsed_s"]
+        budget0 = sd.get("budget_s", elapsed0)  # checkpoints from before the warm-up option
         n_update_rows = sd.get("update_rows", 0)
     else:
         atomic_write_json(run_dir / "config.json", to_dict(cfg))
@@ -233,30 +234,46 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
     last_ckpt = trainer.updates
     recent: list[dict] = []
 
+    # the budget's clock; with budget_after_warmup it starts once this process's first update
+    # (and its compile) is done, so a resumed run does not count its recompile either
+    budget_start = None if cfg.budget_after_warmup else start
+    warmup_s = 0.0
+
     def elapsed() -> float:
         return elapsed0 + time.time() - start
 
+    def budget_used() -> float:
+        return budget0 + (time.time() - budget_start if budget_start is not None else 0.0)
+
+    def progress() -> float:
+        """Share of the run done, by whichever limit ends it first."""
+        shares = [budget_used() / cfg.time_budget_s if cfg.time_budget_s else 0.0,
+                  elapsed() / cfg.max_wall_s if cfg.max_wall_s else 0.0]
+        if not (cfg.time_budget_s or cfg.max_wall_s):
+            shares.append(trainer.tracker.episodes / cfg.max_episodes if cfg.max_episodes
+                          else trainer.updates / cfg.max_updates if cfg.max_updates else 0.0)
+        return max(shares)
+
     def save() -> None:
         atomic_torch_save({"trainer": trainer.state_dict(), "config": to_dict(cfg),
-                           "elapsed_s": elapsed(), "update_rows": update_rows,
+                           "elapsed_s": elapsed(), "budget_s": budget_used(),
+                           "update_rows": update_rows,
                            "policy": trainer.policy(), "best_validation": best,
                            "validation_rows": validation_rows}, ckpt_path)
 
     def finished() -> bool:
-        return bool((cfg.time_budget_s and elapsed() >= cfg.time_budget_s)
+        return bool((cfg.time_budget_s and budget_used() >= cfg.time_budget_s)
+                    or (cfg.max_wall_s and elapsed() >= cfg.max_wall_s)
                     or (cfg.max_episodes and trainer.tracker.episodes >= cfg.max_episodes)
                     or (cfg.max_updates and trainer.updates >= cfg.max_updates))
 
     steps_at, time_at = trainer.env_steps, time.time()
     while not finished():
-        if cfg.time_budget_s:
-            trainer.progress = elapsed() / cfg.time_budget_s
-        elif cfg.max_episodes:
-            trainer.progress = trainer.tracker.episodes / cfg.max_episodes
-        elif cfg.max_updates:
-            trainer.progress = trainer.updates / cfg.max_updates
+        trainer.progress = progress()
         records, stats = trainer.iterate()
         now = elapsed()
+        if budget_start is None and stats:
+            budget_start, warmup_s = time.time(), now - elapsed0
         for r in records:
             r.update(env_steps=trainer.env_steps, updates=trainer.updates, wall_s=round(now, 2))
         episodes.write(records)
@@ -281,7 +298,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
             succ = sum(r["success"] for r in recent) / max(len(recent), 1)
             err = sorted(max(r["err_left_mm"], r["err_right_mm"]) for r in recent)
             med = err[len(err) // 2] if err else float("nan")
-            bar.n = min(now, cfg.time_budget_s) if cfg.time_budget_s else now
+            used = budget_used()
+            bar.n = min(used, cfg.time_budget_s) if cfg.time_budget_s else used
             bar.set_postfix_str(f"ep {trainer.tracker.episodes} upd {trainer.updates} "
                                 f"{rate:,.0f} steps/s success {succ:.1%} median err {med:.1f} mm")
     bar.close()
@@ -301,7 +319,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
         validation_log.close()
     summary = {"run_dir": str(run_dir), "episodes": trainer.tracker.episodes,
                "updates": trainer.updates, "env_steps": trainer.env_steps,
-               "wall_clock_s": round(elapsed(), 1), "machine": machine_description(),
+               "wall_clock_s": round(elapsed(), 1), "budget_s": round(budget_used(), 1),
+               "warmup_s": round(warmup_s, 1), "machine": machine_description(),
                "policy": "best on validation" if best else "last",
                "best_validation": best,
                "command": " ".join(sys.argv)}

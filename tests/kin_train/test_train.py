@@ -464,6 +464,50 @@ def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
     assert any(not torch.equal(v, last["actor_state"][k]) for k, v in best["actor_state"].items())
 
 
+@pytest.mark.parametrize("after_warmup, max_wall, updates", [
+    (False, 0.0, 1),     # the 100-s first update (the compile) spends the 10-s budget
+    (True, 0.0, 11),     # the budget starts after it: 10 more 1-s updates
+    (True, 105.0, 6),    # and the wall-clock cap still ends the loop, warm-up included
+])
+def test_time_budget_can_leave_out_the_first_updates_compile(tmp_path, monkeypatch, after_warmup,
+                                                           max_wall, updates):
+    """On a clock that only moves in the updates (the first takes 100 s, as a cold compile
+    does, the rest 1 s each), the budget's clock starts after the first update with
+    `budget_after_warmup`, the cap counts everything, and the summary reports both."""
+    import kin_train.train as train_mod
+
+    clock = [1000.0]
+    monkeypatch.setattr(train_mod.time, "time", lambda: clock[0])
+    real_make = train_mod.make_trainer
+    progress = []
+
+    def make(cfg):
+        trainer = real_make(cfg)
+        iterate = trainer.iterate
+
+        def timed():
+            progress.append(trainer.progress)
+            clock[0] += 100.0 if trainer.updates == 0 else 1.0
+            return iterate()
+
+        trainer.iterate = timed
+        return trainer
+
+    monkeypatch.setattr(train_mod, "make_trainer", make)
+    cfg = make_config("default", {"env": {"num_envs": 4, "pool_size": 64},
+                                  "apg": {"horizon": 1, "compile": False, "hidden": (8,)},
+                                  "validate_every": 0, "time_budget_s": 10.0,
+                                  "budget_after_warmup": after_warmup, "max_wall_s": max_wall})
+    summary = train_mod.train(cfg, tmp_path / "run", quiet=True)
+    assert summary["updates"] == updates
+    assert summary["wall_clock_s"] == 100.0 + updates - 1
+    assert summary["warmup_s"] == (100.0 if after_warmup else 0.0)
+    assert summary["budget_s"] == (updates - 1 if after_warmup else 100.0)
+    assert progress[0] == 0.0 and all(0.0 <= p < 1.0 for p in progress)
+    if max_wall:  # the cap ends it, so progress runs on the cap's clock
+        assert progress[-1] == pytest.approx(104.0 / max_wall)
+
+
 def test_csv_log_resume_relays_old_rows_by_name(tmp_path):
     """On resume a log written without a column (validation.csv before the weight average) is
     cut to the checkpoint's rows and re-laid out by column name, the new column filled."""
