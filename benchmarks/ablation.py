@@ -25,7 +25,9 @@ import torch
 
 # Each APG row adds one mechanism to the row above; the first three have neither the momentum
 # hinge, the desynchronised starts, the weight average, the precision term nor the teacher of
-# the `ungated` preset (the previous default), the last row is the default preset.
+# the `ungated` preset (the previous default), the row before the last is the default preset,
+# the last one a variant of it. Rows are stored by position (OUT/v0, v1, ...), so new ones go
+# at the end.
 _NT = ["--apg.w_teacher", "0"]
 _OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false",
         "--apg.w_log_reach", "0", *_NT]
@@ -47,6 +49,7 @@ VARIANTS: dict[str, list[str]] = {
     "+ precision term": [*_U, *_NT],
     "+ teacher for stalled episodes (ungated)": [*_U],
     "+ gated DLS step, gentle arrivals, 2 cm clearances (default)": ["--preset", "default"],
+    "default with 8-step windows": ["--preset", "default", "--apg.horizon", "8"],
 }
 
 
@@ -97,8 +100,10 @@ def main() -> None:
         batch, pending = pending[:args.parallel], pending[args.parallel:]
         procs = []
         for n in batch:
+            # every row on the same clock: the compile counts, whatever the preset says
             cmd = [sys.executable, "-m", "kin_train.train", *VARIANTS[n], "--time_budget_s",
-                   str(args.budget), "--threads", "1", "--quiet", "--run-dir", str(dirs[n])]
+                   str(args.budget), "--budget_after_warmup", "false", "--max_wall_s", "0",
+                   "--threads", "1", "--quiet", "--run-dir", str(dirs[n])]
             log = open(dirs[n].with_suffix(".log"), "w")
             procs.append(subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT))
             print(f"[{time.strftime('%H:%M:%S')}] training {n}", flush=True)

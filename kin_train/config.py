@@ -221,9 +221,9 @@ class TrainConfig:
     time_budget_s: float = 1500.0
     """Wall-clock budget of the training loop in s (0 = no limit)."""
     budget_after_warmup: bool = False
-    """Start the budget's clock after the first update: its one-off torch.compile takes 40 s
-    with a warm compile cache and about 280 s with an empty one (a fresh machine), so that a
-    fresh machine trains as long as a warm one. `max_wall_s` still bounds the whole run."""
+    """Start the budget's clock after the first update: its one-off torch.compile takes about
+    40 s with a warm compile cache and 280-340 s with an empty one (a fresh machine), so that
+    a fresh machine trains as long as a warm one. `max_wall_s` still bounds the whole run."""
     max_wall_s: float = 0.0
     """Hard limit on the training loop's wall-clock in s, warm-up included (0 = no limit)."""
     max_episodes: int = 0
