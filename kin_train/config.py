@@ -294,12 +294,14 @@ def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
 
 # The default: the previous one plus the gated actor following the limit-aware DLS step at half
 # gain (an arm that stops dead on arrival tips the centre of pressure under dynamics), a 5x
-# stronger precision term, 2 cm collision and momentum-ZMP clearances and the acceleration
-# term. On the default set its policy alone reaches 92 % within 1 cm (the previous 87 %),
-# and under MuJoCo dynamics it keeps 91 % of its successes (see the README).
+# stronger precision term, a 2 cm collision and a 1.5 cm momentum-ZMP clearance, the
+# acceleration term and 8-step windows (twice the updates of 16-step ones in the same time).
+# On the default set its policy alone reaches 93.6 % within 1 cm (seed 1: 93.8 %; the
+# 16-step preset with a 2 cm momentum clearance 89.3-92.1 % over four runs), and under MuJoCo
+# dynamics it keeps over 90 % of its successes (see the README).
 PRESETS["default"] = _merged(PRESETS["ungated"], {
     "apg": {"dls_gate": True, "dls_limits": True, "dls_gate_gain": 0.5, "w_log_reach": 0.05,
-            "collision_buffer": 0.02, "dynamic_buffer": 0.02, "w_accel": 0.1},
+            "collision_buffer": 0.02, "dynamic_buffer": 0.015, "w_accel": 0.1, "horizon": 8},
 })
 
 
