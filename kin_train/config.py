@@ -1,15 +1,15 @@
 """Training configuration: typed dataclasses with a docstring per field, and presets as data.
 
 Presets:
-- `default`: the analytic policy gradient trainer (`apg`) through short differentiable
+- `default`: the analytic policy gradient trainer (`apg`) through short (8-step) differentiable
   rollouts of the batched kinematic model, with a gated actor that can follow the limit-aware
-  damped-least-squares step (slowing down on arrival), the momentum-ZMP hinge with a 2 cm
+  damped-least-squares step (slowing down on arrival), the momentum-ZMP hinge with a 1.5 cm
   clearance and an acceleration term (so that the policy also keeps its balance under full
   dynamics), a precision term, desynchronised episodes, a weight average and a teacher for
   stalled episodes (goal configurations joined by checked straight segments): the setting
   `make train` runs.
-- `ungated`: the previous default (2026-12-13), without the gate, the acceleration term and
-  with 1 cm clearances and a weaker precision term.
+- `ungated`: the default of 2026-12-13, without the gate, the acceleration term and with
+  1 cm clearances, a weaker precision term and 16-step windows.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
   actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
 - `paper`: DDPG exactly as the paper describes it (§3.2, Algorithm 1).
