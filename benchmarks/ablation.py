@@ -25,9 +25,8 @@ import torch
 
 # Each APG row adds one mechanism to the row above; the first three have neither the momentum
 # hinge, the desynchronised starts, the weight average, the precision term nor the teacher of
-# the `ungated` preset (the previous default), the row before the last is the default preset,
-# the last one a variant of it. Rows are stored by position (OUT/v0, v1, ...), so new ones go
-# at the end.
+# the `ungated` preset (the default of 2026-12-13), the last row is the default preset. Rows
+# are stored by position (OUT/v0, v1, ...), so new ones go at the end.
 _NT = ["--apg.w_teacher", "0"]
 _OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false",
         "--apg.w_log_reach", "0", *_NT]
@@ -48,8 +47,11 @@ VARIANTS: dict[str, list[str]] = {
     "+ averaged weights": [*_U, "--apg.w_log_reach", "0", *_NT],
     "+ precision term": [*_U, *_NT],
     "+ teacher for stalled episodes (ungated)": [*_U],
-    "+ gated DLS step, gentle arrivals, 2 cm clearances (default)": ["--preset", "default"],
-    "default with 8-step windows": ["--preset", "default", "--apg.horizon", "8"],
+    "+ gated DLS step, gentle arrivals, 2 cm clearances": ["--preset", "default",
+                                                         "--apg.horizon", "16",
+                                                         "--apg.dynamic_buffer", "0.02"],
+    "+ 8-step windows": ["--preset", "default", "--apg.dynamic_buffer", "0.02"],
+    "+ 1.5 cm momentum-ZMP clearance (default)": ["--preset", "default"],
 }
 
 
