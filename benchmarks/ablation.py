@@ -51,7 +51,8 @@ VARIANTS: dict[str, list[str]] = {
                                                          "--apg.horizon", "16",
                                                          "--apg.dynamic_buffer", "0.02"],
     "+ 8-step windows": ["--preset", "default", "--apg.dynamic_buffer", "0.02"],
-    "+ 1.5 cm momentum-ZMP clearance (default)": ["--preset", "default"],
+    "+ 1.5 cm momentum-ZMP clearance": ["--preset", "default", "--apg.dynamic_buffer", "0.015"],
+    "+ 1.25 cm momentum-ZMP clearance (default)": ["--preset", "default"],
 }
 
 

@@ -3,7 +3,7 @@
 Presets:
 - `default`: the analytic policy gradient trainer (`apg`) through short (8-step) differentiable
   rollouts of the batched kinematic model, with a gated actor that can follow the limit-aware
-  damped-least-squares step (slowing down on arrival), the momentum-ZMP hinge with a 1.5 cm
+  damped-least-squares step (slowing down on arrival), the momentum-ZMP hinge with a 1.25 cm
   clearance and an acceleration term (so that the policy also keeps its balance under full
   dynamics), a precision term, desynchronised episodes, a weight average and a teacher for
   stalled episodes (goal configurations joined by checked straight segments): the setting
@@ -294,14 +294,14 @@ def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
 
 # The default: the previous one plus the gated actor following the limit-aware DLS step at half
 # gain (an arm that stops dead on arrival tips the centre of pressure under dynamics), a 5x
-# stronger precision term, a 2 cm collision and a 1.5 cm momentum-ZMP clearance, the
+# stronger precision term, a 2 cm collision and a 1.25 cm momentum-ZMP clearance, the
 # acceleration term and 8-step windows (twice the updates of 16-step ones in the same time).
-# On the default set its policy alone reaches 93.6 % within 1 cm (seed 1: 93.8 %; the
-# 16-step preset with a 2 cm momentum clearance 89.3-92.1 % over four runs), and under MuJoCo
-# dynamics it keeps over 90 % of its successes (see the README).
+# On the default set its policy alone reaches 96.4 % within 1 cm (seed 1: 94.0 %; with a
+# 1.5 cm clearance 93.6-93.8 %, with 1 cm 94.9-95.4 % but 0.84-0.85 under dynamics), and
+# under MuJoCo dynamics it keeps over 90 % of its successes (see the README).
 PRESETS["default"] = _merged(PRESETS["ungated"], {
     "apg": {"dls_gate": True, "dls_limits": True, "dls_gate_gain": 0.5, "w_log_reach": 0.05,
-            "collision_buffer": 0.02, "dynamic_buffer": 0.015, "w_accel": 0.1, "horizon": 8},
+            "collision_buffer": 0.02, "dynamic_buffer": 0.0125, "w_accel": 0.1, "horizon": 8},
 })
 
 
