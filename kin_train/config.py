@@ -296,9 +296,10 @@ def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
 # gain (an arm that stops dead on arrival tips the centre of pressure under dynamics), a 5x
 # stronger precision term, a 2 cm collision and a 1.25 cm momentum-ZMP clearance, the
 # acceleration term and 8-step windows (twice the updates of 16-step ones in the same time).
-# On the default set its policy alone reaches 96.4 % within 1 cm (seeds 1, 2: 94.0, 94.9 %;
-# with a 1.5 cm clearance 93.6-93.8 %, with 1 cm 94.9-95.4 % but 0.84-0.85 under dynamics),
-# and under MuJoCo dynamics it keeps 94 % of its successes (seeds 1, 2: 90 %, 88 %; README).
+# On the default set its policy alone reaches 96.4 % within 1 cm (seeds 1-3: 94.0, 94.9,
+# 93.8 %; with a 1.5 cm clearance 93.6-93.8 %, with 1 cm 94.9-95.4 % but 0.84-0.85 under
+# dynamics), and under MuJoCo dynamics it keeps 94 % of its successes (seeds 1-3: 90, 88,
+# 93 %; README).
 PRESETS["default"] = _merged(PRESETS["ungated"], {
     "apg": {"dls_gate": True, "dls_limits": True, "dls_gate_gain": 0.5, "w_log_reach": 0.05,
             "collision_buffer": 0.02, "dynamic_buffer": 0.0125, "w_accel": 0.1, "horizon": 8},
