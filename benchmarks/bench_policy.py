@@ -28,6 +28,7 @@ from kin_train.evaluate import load_pairs
 from kin_train.goals import default_eval_set
 from kin_train.metrics import from_trajectory, success_summary
 from kin_train.model import KinematicModel
+from kin_train.networks import compiled_actor
 from kin_train.policy import default_policy_path, load_policy
 from kin_train.rollout import rollout
 from kin_train.shield import ShieldConfig
@@ -38,7 +39,7 @@ def bench(checkpoint: Path, q_start, goals, matmul: torch.dtype | None, repeats:
     policy = load_policy(checkpoint)
     if matmul is not None:
         policy.set_matmul_dtype(matmul)
-    policy.actor = torch.compile(policy.actor, dynamic=False)
+    policy.actor = compiled_actor(policy.actor)
     model = KinematicModel(dtype=torch.float32, compile=True)
     t0 = time.perf_counter()
     rollout(policy, q_start, goals, steps=2, model=model, shield=shield)  # compilation

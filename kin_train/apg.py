@@ -54,7 +54,7 @@ from kin_train.env import ReachEnv
 from kin_train.episodes import EpisodeTracker
 from kin_train.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.model import KinematicModel
-from kin_train.networks import ActorSpec, DLSFeatures, build_actor
+from kin_train.networks import ActorSpec, DLSFeatures, build_actor, compiled_actor
 from kin_train.observation import OBS_SLICES, build_observation, split_observation
 from kin_train.policy import policy_payload
 from kin_train.sampling import observation_statistics
@@ -83,11 +83,12 @@ class APGTrainer:
                               dls_features=a.dls_features, dls_residual=a.dls_residual,
                               dls_limits=a.dls_limits, dls_gate=a.dls_gate,
                               dls_gate_gain=a.dls_gate_gain, dls_gate_null=a.dls_gate_null,
-                              dls_gate_clip=a.dls_gate_clip)
+                              dls_gate_clip=a.dls_gate_clip, collision_repel=a.collision_repel)
         self.actor = build_actor(self.spec).to(device)
+        self.actor.repel_enabled = a.repel_in_training  # the average below copies the switch
         # The compiled actor (its DLS features hold a whole FK + Jacobian) shares the eager
         # module's parameters; checkpoints and the shipped policy use the eager module.
-        self._act = torch.compile(self.actor, dynamic=False) if a.compile else self.actor
+        self._act = compiled_actor(self.actor) if a.compile else self.actor
         mean, std = observation_statistics(self.model, self.generator, cfg.env.min_margin)
         self.actor.normalizer.set(mean, std)
         self.opt = torch.optim.Adam(self.actor.parameters(), lr=a.lr)

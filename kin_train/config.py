@@ -112,6 +112,15 @@ class APGConfig:
     """With the gate: the gated step is clip(k h, -c, c) with this c in (0, 1] (1: up to the
     velocity limits). Far from the goals the step is clipped, so c is the speed at which an
     open gate starts from rest; the momentum-ZMP hinge charges that start."""
+    collision_repel: float = 0.0
+    """Clearance b (m) of the actor's collision repulsion (0 = off): a secondary task that
+    opens every checked box pair to b at the next configuration, in the hands' null space
+    first, put ahead of the policy's action (kin_train.avoidance)."""
+    repel_in_training: bool = False
+    """Roll the training and validation episodes out through the repulsion too. Off: the
+    network is trained (and its best weights chosen) as without it, and the repulsion acts
+    from deployment on (a loaded policy has it). On costs a fifth of the updates (its
+    screen of every row is one more model call per step)."""
     lr: float = 1e-3
     """Adam learning rate (cosine-decayed to lr_final over the run)."""
     lr_final: float = 5e-5

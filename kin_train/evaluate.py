@@ -32,7 +32,7 @@ from kin_train.env import EnvConfig
 from kin_train.goals import GOAL_SEED_OFFSET, load_goal_file
 from kin_train.metrics import compute_metrics, evaluate_path, per_pair_arrays
 from kin_train.model import KinematicModel
-from kin_train.networks import MLPActor
+from kin_train.networks import MLPActor, compiled_actor
 from kin_train.policy import (
     CheckpointError,
     atomic_write_bytes,
@@ -170,7 +170,7 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
     model32 = KinematicModel(dtype=torch.float32, compile=compile)
     compile_time = 0.0
     if compile:
-        policy.actor = torch.compile(policy.actor, dynamic=False)
+        policy.actor = compiled_actor(policy.actor)
         t0 = time.perf_counter()
         rollout(policy, q_start, goals, steps=2, model=model32, shield=shield)
         compile_time = time.perf_counter() - t0

@@ -52,6 +52,7 @@ class ActorSpec:
     dls_gate_gain: float = 1.0  # mlp only: the gated step is clip(gain * DLS step, -1, 1)
     dls_gate_null: bool = False  # mlp only: the open gate leaves the network the null space
     dls_gate_clip: float = 1.0  # mlp only: the gated step's largest |action| (speed / limit)
+    collision_repel: float = 0.0  # mlp only: clearance (m) of the null-space repulsion (0 = off)
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -66,7 +67,8 @@ class ActorSpec:
                    dls_gate=bool(d.get("dls_gate", False)),
                    dls_gate_gain=float(d.get("dls_gate_gain", 1.0)),
                    dls_gate_null=bool(d.get("dls_gate_null", False)),
-                   dls_gate_clip=float(d.get("dls_gate_clip", 1.0)))
+                   dls_gate_clip=float(d.get("dls_gate_clip", 1.0)),
+                   collision_repel=float(d.get("collision_repel", 0.0)))
 
 
 class PaperActor(nn.Module):
@@ -213,7 +215,11 @@ class MLPActor(nn.Module):
     the boxes; at g = 1 the network can still move the elbows and the torso away from a
     collision without moving the hands off their goals. `dls_gate_clip` c caps the gated step
     at |a| <= c (c = 1: the velocity limits): far from the goals the step is clipped, and an
-    open gate starts a motion from rest at c times full speed in one period."""
+    open gate starts a motion from rest at c times full speed in one period.
+
+    With `collision_repel` b > 0 the action ends with a collision-avoiding secondary task: the
+    joint step that opens every checked box pair to b at the next configuration, in the hands'
+    null space first, is put ahead of the action (kin_train.avoidance)."""
 
     GATE_BIAS = -4.0
 
@@ -236,6 +242,16 @@ class MLPActor(nn.Module):
             raise ValueError("ActorSpec: dls_residual and dls_gate are alternatives, choose one")
         if not 0.0 < self.gate_gain <= 1.0:
             raise ValueError(f"ActorSpec: dls_gate_gain must be in (0, 1], got {self.gate_gain}")
+        if not spec.collision_repel >= 0.0:
+            raise ValueError(f"ActorSpec: collision_repel must be >= 0 m, got {spec.collision_repel}")
+        self.repel = None
+        # a run-time switch, not part of the spec: a trainer that rolls its episodes out without
+        # the repulsion turns it off; a loaded policy always has it on
+        self.repel_enabled = True
+        if spec.collision_repel > 0.0:
+            from kin_train.avoidance import CollisionRepulsion
+
+            self.repel = CollisionRepulsion(spec.collision_repel)
         layers: list[nn.Module] = []
         width = OBS_DIM + (8 if self.features is not None else 0) + (13 if self.dls else 0)
         for h in spec.hidden:
@@ -273,6 +289,13 @@ class MLPActor(nn.Module):
         return out, dls
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        action = self._policy_action(obs)
+        if self.repel is None or not self.repel_enabled:
+            return action
+        return self.repel(obs[:, :13], action)
+
+    def _policy_action(self, obs: torch.Tensor) -> torch.Tensor:
+        """The network's (gated) action `(N, 13)`, before the collision repulsion."""
         out, dls = self._head(obs)
         if self.residual:
             out = out + dls[0]  # the network learns a correction to the kinematic prior
@@ -305,6 +328,15 @@ class MLPCritic(nn.Module):
 
     def l2_penalty(self) -> torch.Tensor:
         return sum((m.weight**2).sum() for m in self.net if isinstance(m, nn.Linear))
+
+
+def compiled_actor(actor: nn.Module) -> nn.Module:
+    """`torch.compile(actor)` (static shapes, the same parameters). An MLP actor's collision
+    repulsion picks its rows data-dependently, so it stays outside that graph and compiles
+    its own parts (kin_train.avoidance)."""
+    if getattr(actor, "repel", None) is not None:
+        actor.repel.compile_parts()
+    return torch.compile(actor, dynamic=False)
 
 
 def build_actor(spec: ActorSpec) -> nn.Module:

@@ -18,3 +18,6 @@ def pose(**angles: float) -> np.ndarray:
     for name, value in angles.items():
         q[names.index(name)] = value
     return q
+
+#: the left forearm folded into the torso: a self-collision
+COLLIDE = pose(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)

@@ -13,10 +13,9 @@ from kin_train.metrics import evaluate_path
 from kin_train.observation import build_observation
 from kin_train.rollout import rollout
 from kin_train.shield import SafetyShield, ShieldConfig
-from tests.poses import GOALS, pose
+from tests.poses import COLLIDE, GOALS, pose
 
-#: forearm into the torso (a self-collision) and a deep forward lean (ZMP past the toes)
-COLLIDE = pose(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)
+#: a deep forward lean (ZMP past the toes)
 LEAN = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
 STILL = robot.UPPER_BODY_STANDING
 

@@ -16,6 +16,7 @@ import torch
 from kin_train.config import from_dict, make_config, to_dict
 from kin_train.networks import ActorSpec, CReLU, PaperActor, PaperCritic
 from kin_train.policy import CheckpointError, load_policy
+from tests.poses import COLLIDE
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -186,6 +187,34 @@ def test_apg_update_and_round_trip(tmp_path, w_dynamic):
     assert s1 == [tr2.iterate()[1]["loss"] for _ in range(3)]
     for p, q in zip(tr.ema.parameters(), tr2.ema.parameters()):  # the weight average resumes
         torch.testing.assert_close(p, q, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("in_training", [False, True])
+def test_apg_repulsion_acts_in_training_only_when_asked_and_always_once_loaded(tmp_path,
+                                                                            in_training):
+    """Off (the default preset): the rollouts and the average see the network alone, exactly
+    as without the repulsion; the policy file rebuilds the actor with it on."""
+    from kin_train.policy import atomic_torch_save, policy_from_payload
+
+    tr = _one_step_apg(collision_repel=0.01, repel_in_training=in_training)
+    plain = _one_step_apg(collision_repel=0.0)
+    assert tr.actor.repel is not None and plain.actor.repel is None
+    assert tr.actor.repel_enabled is in_training and tr.ema.repel_enabled is in_training
+    obs = tr.env.obs.clone()
+    obs[:, :13] = torch.as_tensor(COLLIDE, dtype=obs.dtype)  # a forearm in the torso
+    with torch.no_grad():
+        trained = tr.actor(obs)
+        network = tr.actor._policy_action(obs)
+    # the same seed builds the same network: without the switch the trainers take one step
+    assert torch.equal(network, plain.actor(obs))
+    assert torch.equal(trained, network) is not in_training
+    if not in_training:
+        assert tr.iterate()[1] == plain.iterate()[1]
+    atomic_torch_save(tr.policy(), tmp_path / "p.pt")
+    loaded = policy_from_payload(torch.load(tmp_path / "p.pt", weights_only=False))
+    assert loaded.spec.collision_repel == 0.01 and loaded.actor.repel_enabled
+    expected = tr.actor.repel(obs[:, :13], tr.actor._policy_action(obs))
+    torch.testing.assert_close(loaded(obs), expected.detach())
 
 
 def _one_step_apg(**apg):

@@ -1,0 +1,130 @@
+"""Collision avoidance as a secondary task of the actor: a null-space repulsion between boxes.
+
+The gated actor follows the damped-least-squares step to the goals, and that step knows
+nothing of the boxes: on a few goal pairs it settles into an IK solution with a forearm in
+the head, or an arm at full speed cuts through the pelvis box on its first step. The classic
+remedy of redundant manipulators is a secondary task in the null space of the primary one
+(Liégeois 1977; Maciejewski & Klein 1985): move the posture away from the nearest collisions
+without moving the hands.
+
+`CollisionRepulsion` looks one control period ahead. At the configuration the proposed action
+would reach, q' = clamp(q + a * (velocity limit * dt)), it takes the clearance deficit
+s(q') = sum over checked pairs of relu(depth + clearance) (SAT depth, kin_train.collision) and
+its gradient g = ds/dq', and solves the one-row task s -> 0 by a damped step in the hands'
+null space N: dq_n = -s N g / (g^T N g + damping^2). What the null space cannot remove (g
+mostly along the hands' motion) is removed in the full joint space, dq = dq_n - s_rest g /
+(g^T g + damping^2), with s_rest = s + g^T dq_n: collisions come before reaching. Far from
+every box pair s = 0 and the step is exactly zero.
+
+`MLPActor` adds the step as an action r = clip(dq / (velocity limit * dt), -1, 1) ahead of
+its own: a = r + (1 - max_j |r_j|) a_policy, which stays in [-1, 1] and leaves the policy
+whatever speed the repulsion does not need (a policy at full speed towards a collision would
+otherwise clip the repulsion away). The repulsion is a fixed function of the state and the
+proposed action, computed without gradient: training sees it as part of the environment.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+import robot
+
+
+class CollisionRepulsion(nn.Module):
+    """The joint step `(N, 13)` rad that clears the box pairs at the next configuration (see
+    the module docstring).
+
+    Few rows are near a collision (about 1 % of the steps of an evaluation), so the deficit is
+    screened for all rows without gradient and its gradient taken for the rows with s > 0
+    only. With `compile()` both run under torch.compile, the gradient rows padded to multiples
+    of `bucket` so that one graph serves every step (as kin_train.shield does)."""
+
+    def __init__(self, clearance: float, damping: float = 0.002, bucket: int = 64):
+        super().__init__()
+        if not clearance > 0:
+            raise ValueError(f"CollisionRepulsion: clearance must be > 0 m, got {clearance}")
+        if bucket < 1:
+            raise ValueError(f"CollisionRepulsion: bucket must be >= 1, got {bucket}")
+        from kin_train.collision import CollisionBoxes
+        from kin_train.fk import FastFK, build_chain
+
+        self.clearance, self.damping, self.bucket = float(clearance), float(damping), bucket
+        self.fk = FastFK(build_chain())
+        self.boxes = CollisionBoxes()
+        tensor = dict(dtype=torch.float32)
+        self.register_buffer("step_scale", torch.as_tensor(
+            robot.UPPER_BODY_VELOCITY * robot.CONTROL_DT, **tensor), persistent=False)
+        self.register_buffer("lower", torch.as_tensor(robot.UPPER_BODY_LOWER, **tensor),
+                             persistent=False)
+        self.register_buffer("upper", torch.as_tensor(robot.UPPER_BODY_UPPER, **tensor),
+                             persistent=False)
+        self.compiled = False
+        self._compiled_parts: tuple | None = None  # made on first use (a deepcopy stays clean)
+
+    def compile_parts(self) -> CollisionRepulsion:
+        """Run the screen and the gradient rows under torch.compile (worth it for the batches
+        of training and evaluation; each compiles on its first call per batch size)."""
+        self.compiled = True
+        return self
+
+    def _parts(self) -> tuple:
+        """(screen, deficit): compiled or eager."""
+        if not self.compiled:
+            return self.screen, self.deficit
+        if self._compiled_parts is None:
+            self._compiled_parts = (torch.compile(self.screen, dynamic=False),
+                                    torch.compile(self.deficit, dynamic=False))
+        return self._compiled_parts
+
+    def screen(self, q: torch.Tensor) -> torch.Tensor:
+        """The clearance deficit s `(N,)` (m, summed over pairs) at `q (N, 13)`."""
+        depth = self.boxes.sat_depth(self.fk(q), q)  # (N, P), > 0 overlapping
+        return torch.relu(depth + self.clearance).sum(1)
+
+    def deficit(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The deficit s `(N,)` at `q (N, 13)` and the hands' Jacobian `(N, 6, 13)` there
+        (differentiable in q)."""
+        poses = self.fk(q)
+        J = torch.cat([self.fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)
+        depth = self.boxes.sat_depth(poses, q)
+        return torch.relu(depth + self.clearance).sum(1), J
+
+    def _solve(self, q: torch.Tensor) -> torch.Tensor:
+        """The repulsion dq `(M, 13)` at next configurations `q (M, 13)`."""
+        with torch.enable_grad():
+            leaf = q.detach().requires_grad_(True)
+            s, J = self._parts()[1](leaf)
+            (g,) = torch.autograd.grad(s.sum(), leaf)
+        s, J = s.detach(), J.detach()
+        A = J @ J.transpose(1, 2) + self.damping**2 * torch.eye(6, dtype=q.dtype, device=q.device)
+        Ng = g - (J.transpose(1, 2) @ torch.linalg.solve(A, (J @ g.unsqueeze(-1)))).squeeze(-1)
+        dq = -(s / ((g * Ng).sum(1) + self.damping**2)).unsqueeze(1) * Ng
+        rest = s + (g * dq).sum(1)  # linearised deficit left after the null-space step
+        return dq - (rest / ((g * g).sum(1) + self.damping**2)).unsqueeze(1) * g
+
+    @torch.no_grad()
+    @torch.compiler.disable  # data-dependent rows; the parts compile on their own
+    def step(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The repulsion dq `(N, 13)` rad for the proposed `action (N, 13)` at `q (N, 13)`."""
+        scale = self.step_scale.to(q.dtype)
+        q_next = torch.minimum(torch.maximum(q + action * scale, self.lower.to(q.dtype)),
+                               self.upper.to(q.dtype))
+        dq = torch.zeros_like(q)
+        rows = (self._parts()[0](q_next) > 0).nonzero().squeeze(1)
+        if rows.numel() == 0:
+            return dq
+        todo = q_next[rows]
+        if not self.compiled:
+            return dq.index_copy_(0, rows, self._solve(todo))
+        b, parts = self.bucket, []
+        for i in range(0, todo.shape[0], b):
+            chunk = todo[i:i + b]
+            pad = chunk[:1].expand(b - chunk.shape[0], -1)
+            parts.append(self._solve(torch.cat([chunk, pad]))[:chunk.shape[0]])
+        return dq.index_copy_(0, rows, torch.cat(parts))
+
+    def forward(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """`action (N, 13)` with the repulsion put first: r + (1 - max_j |r_j|) action."""
+        r = (self.step(q, action.detach()) / self.step_scale.to(q.dtype)).clamp(-1.0, 1.0)
+        return r + (1.0 - r.abs().amax(1, keepdim=True)) * action

@@ -1,0 +1,117 @@
+"""The actor's collision repulsion: zero away from the boxes, exact gradient, the null space
+first, and a path that no longer collides when judged independently."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import robot
+from dyn_test.scripted import JointTargetPolicy
+from kin_train.avoidance import CollisionRepulsion
+from kin_train.metrics import evaluate_path
+from kin_train.networks import ActorSpec, MLPActor
+from kin_train.rollout import rollout
+from tests.poses import COLLIDE, GOALS
+
+
+@pytest.fixture(scope="module")
+def repel() -> CollisionRepulsion:
+    return CollisionRepulsion(clearance=0.01).double()
+
+
+def _line(n: int = 41) -> torch.Tensor:
+    """`(n, 13)` configurations from standing to COLLIDE: clear first, then ever deeper."""
+    start = torch.as_tensor(robot.UPPER_BODY_STANDING)[None]
+    t = torch.linspace(0.0, 1.0, n, dtype=torch.float64)[:, None]
+    return start + t * (torch.as_tensor(COLLIDE)[None] - start)
+
+
+def test_exactly_zero_where_every_pair_has_its_clearance(repel):
+    q = _line()
+    action = torch.zeros_like(q)
+    clear = repel.screen(q) == 0
+    assert clear.sum() >= 10 and (~clear).sum() >= 10  # the line has both kinds
+    dq = repel.step(q, action)
+    assert torch.equal(dq[clear], torch.zeros_like(dq[clear]))
+    assert (dq[~clear].norm(dim=1) > 0).all()
+    out = repel(q, torch.full_like(q, 0.3))
+    assert torch.equal(out[clear], torch.full_like(out[clear], 0.3))
+
+
+def test_gradient_matches_central_differences(repel):
+    q = _line()
+    q = q[repel.screen(q) > 0]
+    leaf = q.clone().requires_grad_(True)
+    s, _ = repel.deficit(leaf)
+    (g,) = torch.autograd.grad(s.sum(), leaf)
+    eps, eye = 1e-6, torch.eye(13, dtype=torch.float64)
+    fd = torch.stack([(repel.screen(q + eps * eye[k]) - repel.screen(q - eps * eye[k])) / (2 * eps)
+                      for k in range(13)], dim=1)
+    torch.testing.assert_close(g, fd, rtol=1e-6, atol=1e-7)
+
+
+def test_step_removes_most_of_the_deficit_in_the_null_space_first(repel, model64):
+    q = _line()
+    q = q[repel.screen(q) > 0]
+    dq = repel.step(q, torch.zeros_like(q))
+    before, after = repel.screen(q), repel.screen(q + dq)
+    assert (after < 0.5 * before).all()
+    # the hands stay within 1 mm while the posture moves by up to 0.2 rad; at the two deepest
+    # configurations the null space cannot clear the pair alone and the hands give way (< 1 cm)
+    moved = (model64(q + dq).hands - model64(q).hands).norm(dim=-1).amax(-1)
+    assert (moved[:-2] < 1e-3).all() and (moved < 1e-2).all()
+    assert dq[:-2].norm(dim=1).max() > 0.15
+
+
+def test_bucketed_rows_give_the_same_step(repel):
+    """The padded path that compiled parts use (here with the eager parts in their place)."""
+    q = _line()
+    action = torch.full_like(q, -0.2)
+    direct = repel.step(q, action)
+    bucketed = CollisionRepulsion(clearance=0.01, bucket=3).double()
+    bucketed.compiled = True
+    bucketed._compiled_parts = (bucketed.screen, bucketed.deficit)
+    torch.testing.assert_close(bucketed.step(q, action), direct, rtol=0, atol=1e-12)
+
+
+def test_repulsion_comes_first_and_the_action_stays_in_bounds(repel):
+    q = _line()
+    out = repel(q, torch.ones_like(q))  # full speed into the torso
+    assert out.abs().max() <= 1.0 + 1e-12
+    r = (repel.step(q, torch.ones_like(q)) / repel.step_scale.double()).clamp(-1, 1)
+    hit = r.abs().amax(1) > 0
+    assert hit.any()
+    # the policy keeps the speed the repulsion leaves: 1 - max |r| of its own action
+    torch.testing.assert_close(out[hit] - r[hit], (1 - r[hit].abs().amax(1, keepdim=True))
+                               * torch.ones_like(r[hit]))
+
+
+def test_a_motion_into_the_torso_no_longer_collides(model64, repel):
+    """Judged independently (float64 model over the whole path): the scripted motion
+    collides on its own and does not with the repulsion, yet still moves."""
+    policy = JointTargetPolicy(COLLIDE, speed=0.5)
+    start, goals = np.stack([robot.UPPER_BODY_STANDING]), GOALS[None]
+    runs = {}
+    for name, act in (("free", policy), ("repelled", lambda obs: repel(obs[:, :13], policy(obs)))):
+        traj = rollout(act, start, goals, steps=60, model=model64, dtype=torch.float64)
+        runs[name] = (traj, evaluate_path(model64, traj.q.double(), traj.goals.double()))
+    assert runs["free"][1].collided.sum() > 20
+    assert not runs["repelled"][1].collided.any()
+    traj = runs["repelled"][0]
+    assert (traj.q[-1, 0] - traj.q[0, 0]).abs().max() > 1.0
+
+
+def test_actor_spec_carries_the_clearance_and_rejects_a_negative_one():
+    spec = ActorSpec(kind="mlp", hidden=(16,), reach_features=True, dls_gate=True,
+                     collision_repel=0.01)
+    assert ActorSpec.from_dict(spec.to_dict()) == spec
+    actor = MLPActor(spec)
+    assert actor.repel is not None and actor.repel.clearance == 0.01
+    obs = torch.zeros(4, 30)
+    obs[:, :13] = torch.as_tensor(COLLIDE, dtype=torch.float32)
+    torch.testing.assert_close(actor(obs), actor.repel(obs[:, :13], actor._policy_action(obs)))
+    assert MLPActor(ActorSpec(kind="mlp", hidden=(16,))).repel is None
+    with pytest.raises(ValueError, match="collision_repel"):
+        MLPActor(ActorSpec(kind="mlp", hidden=(16,), collision_repel=-0.01))
