@@ -52,7 +52,8 @@ VARIANTS: dict[str, list[str]] = {
                                                          "--apg.dynamic_buffer", "0.02"],
     "+ 8-step windows": ["--preset", "default", "--apg.dynamic_buffer", "0.02"],
     "+ 1.5 cm momentum-ZMP clearance": ["--preset", "default", "--apg.dynamic_buffer", "0.015"],
-    "+ 1.25 cm momentum-ZMP clearance (default)": ["--preset", "default"],
+    "+ 1.25 cm momentum-ZMP clearance": ["--preset", "default", "--apg.collision_repel", "0"],
+    "+ collision repulsion at deployment (default)": ["--preset", "default"],
 }
 
 

@@ -19,8 +19,11 @@ every box pair s = 0 and the step is exactly zero.
 `MLPActor` adds the step as an action r = clip(dq / (velocity limit * dt), -1, 1) ahead of
 its own: a = r + (1 - max_j |r_j|) a_policy, which stays in [-1, 1] and leaves the policy
 whatever speed the repulsion does not need (a policy at full speed towards a collision would
-otherwise clip the repulsion away). The repulsion is a fixed function of the state and the
-proposed action, computed without gradient: training sees it as part of the environment.
+otherwise clip the repulsion away). Since the composed action is not q' - q, and one step on
+the linearised deficit leaves about a quarter of a deep one, the step is taken again at the
+configuration the composed action reaches and added (`iterations`, 2: Newton steps). The
+repulsion is a fixed function of the state and the proposed action, computed without
+gradient: a trainer that rolls its episodes through it sees it as part of the environment.
 """
 
 from __future__ import annotations
@@ -32,24 +35,28 @@ import robot
 
 
 class CollisionRepulsion(nn.Module):
-    """The joint step `(N, 13)` rad that clears the box pairs at the next configuration (see
-    the module docstring).
+    """The action that clears the box pairs at the next configuration, put ahead of the
+    policy's (see the module docstring).
 
     Few rows are near a collision (about 1 % of the steps of an evaluation), so the deficit is
     screened for all rows without gradient and its gradient taken for the rows with s > 0
-    only. With `compile()` both run under torch.compile, the gradient rows padded to multiples
+    only. With `compile_parts()` both run under torch.compile, the gradient rows padded to multiples
     of `bucket` so that one graph serves every step (as kin_train.shield does)."""
 
-    def __init__(self, clearance: float, damping: float = 0.002, bucket: int = 64):
+    def __init__(self, clearance: float, damping: float = 0.002, bucket: int = 64,
+                 iterations: int = 2):
         super().__init__()
         if not clearance > 0:
             raise ValueError(f"CollisionRepulsion: clearance must be > 0 m, got {clearance}")
         if bucket < 1:
             raise ValueError(f"CollisionRepulsion: bucket must be >= 1, got {bucket}")
+        if iterations < 1:
+            raise ValueError(f"CollisionRepulsion: iterations must be >= 1, got {iterations}")
         from kin_train.collision import CollisionBoxes
         from kin_train.fk import FastFK, build_chain
 
         self.clearance, self.damping, self.bucket = float(clearance), float(damping), bucket
+        self.iterations = iterations
         self.fk = FastFK(build_chain())
         self.boxes = CollisionBoxes()
         tensor = dict(dtype=torch.float32)
@@ -103,28 +110,55 @@ class CollisionRepulsion(nn.Module):
         rest = s + (g * dq).sum(1)  # linearised deficit left after the null-space step
         return dq - (rest / ((g * g).sum(1) + self.damping**2)).unsqueeze(1) * g
 
+    def _bucketed(self, fn, q: torch.Tensor) -> torch.Tensor:
+        """`fn` at `q (M, 13)`, row by row the same; in padded buckets of `bucket` rows when
+        the parts are compiled (one graph for every M)."""
+        if not self.compiled:
+            return fn(q)
+        b, parts = self.bucket, []
+        for i in range(0, q.shape[0], b):
+            chunk = q[i:i + b]
+            pad = chunk[:1].expand(b - chunk.shape[0], -1)
+            parts.append(fn(torch.cat([chunk, pad]))[:chunk.shape[0]])
+        return torch.cat(parts)
+
+    def _clamped(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The env's next configuration: q + action * (velocity limit * dt) within the limits."""
+        return torch.minimum(torch.maximum(q + action * self.step_scale.to(q.dtype),
+                                           self.lower.to(q.dtype)), self.upper.to(q.dtype))
+
+    @staticmethod
+    def compose(r: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The repulsion `r (N, 13)` (actions, in [-1, 1]) ahead of `action`:
+        r + (1 - max_j |r_j|) action."""
+        return r + (1.0 - r.abs().amax(1, keepdim=True)) * action
+
     @torch.no_grad()
     @torch.compiler.disable  # data-dependent rows; the parts compile on their own
-    def step(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The repulsion dq `(N, 13)` rad for the proposed `action (N, 13)` at `q (N, 13)`."""
+    def repulsion(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """The repulsion r `(N, 13)` as an action in [-1, 1] for the proposed `action (N, 13)`
+        at `q (N, 13)`: zero for the rows whose next configuration keeps every clearance. For
+        the others the step is taken at the configuration the composed action reaches and
+        added, `iterations` times (Newton steps on the linearised deficit: one leaves about a
+        quarter of a deep deficit)."""
         scale = self.step_scale.to(q.dtype)
-        q_next = torch.minimum(torch.maximum(q + action * scale, self.lower.to(q.dtype)),
-                               self.upper.to(q.dtype))
-        dq = torch.zeros_like(q)
-        rows = (self._parts()[0](q_next) > 0).nonzero().squeeze(1)
+        r = torch.zeros_like(q)
+        rows = (self._parts()[0](self._clamped(q, action)) > 0).nonzero().squeeze(1)
         if rows.numel() == 0:
-            return dq
-        todo = q_next[rows]
-        if not self.compiled:
-            return dq.index_copy_(0, rows, self._solve(todo))
-        b, parts = self.bucket, []
-        for i in range(0, todo.shape[0], b):
-            chunk = todo[i:i + b]
-            pad = chunk[:1].expand(b - chunk.shape[0], -1)
-            parts.append(self._solve(torch.cat([chunk, pad]))[:chunk.shape[0]])
-        return dq.index_copy_(0, rows, torch.cat(parts))
+            return r
+        q_r, a_r = q[rows], action[rows]
+        r_r = torch.zeros_like(a_r)
+        todo = torch.arange(rows.numel(), device=q.device)  # rows still short of clearance
+        for k in range(self.iterations):
+            reached = self._clamped(q_r[todo], self.compose(r_r[todo].clamp(-1.0, 1.0), a_r[todo]))
+            if k > 0:  # a step where the screen finds the clearance is exactly zero: skip it
+                short = self._bucketed(self._parts()[0], reached) > 0
+                todo, reached = todo[short], reached[short]
+                if todo.numel() == 0:
+                    break
+            r_r[todo] += self._bucketed(self._solve, reached) / scale
+        return r.index_copy_(0, rows, r_r.clamp(-1.0, 1.0))
 
     def forward(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """`action (N, 13)` with the repulsion put first: r + (1 - max_j |r_j|) action."""
-        r = (self.step(q, action.detach()) / self.step_scale.to(q.dtype)).clamp(-1.0, 1.0)
-        return r + (1.0 - r.abs().amax(1, keepdim=True)) * action
+        """`action (N, 13)` with the repulsion put first (`compose`)."""
+        return self.compose(self.repulsion(q, action.detach()), action)

@@ -48,7 +48,8 @@ SOLVERS: dict[str, str] = {
     "policy+shield": "the same rollout through kin_train.shield: a step that would leave the "
                      "valid set is shortened (1/2, 1/4, 1/8 of it) or not taken, and a row "
                      "sent back stays there",
-    "policy+refine": "shielded policy for its first 60 steps, then kin_train.refine on the "
+    "policy+refine": "shielded policy (its collision repulsion off: the shield keeps every "
+                     "step valid) for its first 60 steps, then kin_train.refine on the "
                      "configurations it reached",
     "hybrid": "policy+refine with 4 refinement iterations, then for the pairs it leaves over "
               "1 mm (or invalid) goal configurations from the nearest of 32768 valid postures "
@@ -151,14 +152,16 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
 
 
 def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
-                    matmul: str = "bfloat16", shield: bool = False):
+                    matmul: str = "bfloat16", shield: bool = False, repel: bool = True):
     """Roll the policy out on all pairs at once. With `compile`, the kinematic model and the
     actor run under torch.compile; a 2-step warm-up on the same batch pays the one-off
     compilation first, reported separately as `compile_time_s` (not in the per-pair time).
     `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype; other
     actors, e.g. the paper's, always run in float32, and the info says so). `shield`: through
     kin_train.shield (the info counts the pairs it touched, the steps it shortened or held,
-    and the pairs it holds at the end)."""
+    and the pairs it holds at the end). `repel=False` turns an MLP actor's collision
+    repulsion off (kin_train.avoidance): the refining solvers run the shielded policy, whose
+    every step is valid anyway, and the repulsion would double their rollout's time."""
     from kin_train.rollout import rollout
 
     path = Path(checkpoint) if checkpoint is not None else default_policy_path()
@@ -167,6 +170,9 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
         matmul = "float32"
     if matmul != "float32":
         policy.set_matmul_dtype(MATMUL_DTYPES[matmul])
+    repulsion = getattr(policy.actor, "repel", None) is not None
+    if repulsion and not repel:
+        policy.actor.repel_enabled = repulsion = False
     model32 = KinematicModel(dtype=torch.float32, compile=compile)
     compile_time = 0.0
     if compile:
@@ -180,7 +186,7 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
     q_path = traj.q.detach().cpu().double()
     info = {"checkpoint": str(path), "steps": int(q_path.shape[0] - 1), "compiled": compile,
             "compile_time_s": round(compile_time, 2), "policy_matmul": matmul,
-            "shield": shield}
+            "shield": shield, "repulsion": repulsion}
     if shield:
         info |= {"shielded_steps": int(traj.shielded.sum()),
                  "shielded_pairs": int(traj.shielded.any(0).sum()),
@@ -219,7 +225,8 @@ def run_solver(
         if steps is None and refined:
             steps = REFINE_AFTER_STEPS
         q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, compile_policy,
-                                                policy_matmul, shield=solver != "policy")
+                                                policy_matmul, shield=solver != "policy",
+                                                repel=not refined)
         iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
         if refined:
             _, rinfo = refine(q_path[-1], g, model64, record_path=True,

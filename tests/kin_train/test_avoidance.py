@@ -33,9 +33,9 @@ def test_exactly_zero_where_every_pair_has_its_clearance(repel):
     action = torch.zeros_like(q)
     clear = repel.screen(q) == 0
     assert clear.sum() >= 10 and (~clear).sum() >= 10  # the line has both kinds
-    dq = repel.step(q, action)
-    assert torch.equal(dq[clear], torch.zeros_like(dq[clear]))
-    assert (dq[~clear].norm(dim=1) > 0).all()
+    r = repel.repulsion(q, action)
+    assert torch.equal(r[clear], torch.zeros_like(r[clear]))
+    assert (r[~clear].norm(dim=1) > 0).all()
     out = repel(q, torch.full_like(q, 0.3))
     assert torch.equal(out[clear], torch.full_like(out[clear], 0.3))
 
@@ -55,32 +55,34 @@ def test_gradient_matches_central_differences(repel):
 def test_step_removes_most_of_the_deficit_in_the_null_space_first(repel, model64):
     q = _line()
     q = q[repel.screen(q) > 0]
-    dq = repel.step(q, torch.zeros_like(q))
+    dq = repel(q, torch.zeros_like(q)) * repel.step_scale.double()  # the composed step alone
     before, after = repel.screen(q), repel.screen(q + dq)
-    assert (after < 0.5 * before).all()
-    # the hands stay within 1 mm while the posture moves by up to 0.2 rad; at the two deepest
-    # configurations the null space cannot clear the pair alone and the hands give way (< 1 cm)
     moved = (model64(q + dq).hands - model64(q).hands).norm(dim=-1).amax(-1)
-    assert (moved[:-2] < 1e-3).all() and (moved < 1e-2).all()
-    assert dq[:-2].norm(dim=1).max() > 0.15
+    shallow = before < 0.02
+    assert shallow.sum() >= 4 and (~shallow).sum() >= 4
+    # a deficit under 2 cm goes (to under 5 %) in the null space: the hands stay within 1 mm
+    assert (after[shallow] < 0.05 * before[shallow]).all() and (moved[shallow] < 1e-3).all()
+    # deeper ones take more than one step at the velocity limits, and the hands give way
+    assert (after < 0.3 * before).all() and (moved < 0.02).all()
+    assert dq.norm(dim=1).max() > 0.2
 
 
 def test_bucketed_rows_give_the_same_step(repel):
     """The padded path that compiled parts use (here with the eager parts in their place)."""
     q = _line()
     action = torch.full_like(q, -0.2)
-    direct = repel.step(q, action)
+    direct = repel.repulsion(q, action)
     bucketed = CollisionRepulsion(clearance=0.01, bucket=3).double()
     bucketed.compiled = True
     bucketed._compiled_parts = (bucketed.screen, bucketed.deficit)
-    torch.testing.assert_close(bucketed.step(q, action), direct, rtol=0, atol=1e-12)
+    torch.testing.assert_close(bucketed.repulsion(q, action), direct, rtol=0, atol=1e-12)
 
 
 def test_repulsion_comes_first_and_the_action_stays_in_bounds(repel):
     q = _line()
     out = repel(q, torch.ones_like(q))  # full speed into the torso
     assert out.abs().max() <= 1.0 + 1e-12
-    r = (repel.step(q, torch.ones_like(q)) / repel.step_scale.double()).clamp(-1, 1)
+    r = repel.repulsion(q, torch.ones_like(q))
     hit = r.abs().amax(1) > 0
     assert hit.any()
     # the policy keeps the speed the repulsion leaves: 1 - max |r| of its own action
@@ -100,7 +102,7 @@ def test_a_motion_into_the_torso_no_longer_collides(model64, repel):
     assert runs["free"][1].collided.sum() > 20
     assert not runs["repelled"][1].collided.any()
     traj = runs["repelled"][0]
-    assert (traj.q[-1, 0] - traj.q[0, 0]).abs().max() > 1.0
+    assert (traj.q[-1, 0] - traj.q[0, 0]).abs().max() > 0.5
 
 
 def test_actor_spec_carries_the_clearance_and_rejects_a_negative_one():

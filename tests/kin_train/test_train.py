@@ -77,7 +77,7 @@ def test_default_preset_is_the_ungated_one_with_eight_changes_and_fits_its_shipp
     assert changed == {"dls_gate": (False, True), "dls_limits": (False, True),
                        "dls_gate_gain": (1.0, 0.5), "w_log_reach": (0.01, 0.05),
                        "collision_buffer": (0.01, 0.02), "dynamic_buffer": (0.01, 0.0125),
-                       "w_accel": (0.0, 0.1), "horizon": (16, 8)}
+                       "w_accel": (0.0, 0.1), "horizon": (16, 8), "collision_repel": (0.0, 0.01)}
     assert {k: v for k, v in default.items() if k != "apg"} == \
         {k: v for k, v in ungated.items() if k != "apg"}
     sidecar = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
@@ -85,6 +85,7 @@ def test_default_preset_is_the_ungated_one_with_eight_changes_and_fits_its_shipp
     assert to_dict(from_dict(sidecar["config"])) == default
     spec = load_policy(SHIPPED_POLICY).spec
     assert spec.dls_gate and spec.dls_limits and spec.dls_gate_gain == 0.5
+    assert spec.collision_repel == 0.01
 
 
 def test_update_changes_actor_and_critic_and_targets_copy_on_schedule():
