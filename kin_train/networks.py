@@ -243,7 +243,8 @@ class MLPActor(nn.Module):
         if not 0.0 < self.gate_gain <= 1.0:
             raise ValueError(f"ActorSpec: dls_gate_gain must be in (0, 1], got {self.gate_gain}")
         if not spec.collision_repel >= 0.0:
-            raise ValueError(f"ActorSpec: collision_repel must be >= 0 m, got {spec.collision_repel}")
+            raise ValueError("ActorSpec: collision_repel must be >= 0 m, got "
+                             f"{spec.collision_repel}")
         self.repel = None
         # a run-time switch, not part of the spec: a trainer that rolls its episodes out without
         # the repulsion turns it off; a loaded policy always has it on

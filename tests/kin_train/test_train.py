@@ -66,10 +66,11 @@ def test_paper_preset_values():
     assert d.critic_l2 == 0.01 and d.actor == d.critic == "paper"
 
 
-def test_default_preset_is_the_ungated_one_with_eight_changes_and_fits_its_shipped_policy():
+def test_default_preset_is_the_ungated_one_with_nine_changes_and_fits_its_shipped_policy():
     """`default` differs from `ungated` in exactly the gate at half gain, the limit-aware DLS
     step, the precision weight, the collision and momentum-ZMP clearances, the acceleration
-    term and 8-step windows, and the shipped policy was trained with its configuration."""
+    term, 8-step windows and the actor's collision repulsion, and the shipped policy was
+    trained with its configuration."""
     from kin_train.policy import SHIPPED_POLICY
 
     ungated, default = to_dict(make_config("ungated")), to_dict(make_config("default"))
@@ -77,7 +78,8 @@ def test_default_preset_is_the_ungated_one_with_eight_changes_and_fits_its_shipp
     assert changed == {"dls_gate": (False, True), "dls_limits": (False, True),
                        "dls_gate_gain": (1.0, 0.5), "w_log_reach": (0.01, 0.05),
                        "collision_buffer": (0.01, 0.02), "dynamic_buffer": (0.01, 0.0125),
-                       "w_accel": (0.0, 0.1), "horizon": (16, 8), "collision_repel": (0.0, 0.01)}
+                       "w_accel": (0.0, 0.1), "horizon": (16, 8),
+                       "collision_repel": (0.0, 0.01)}
     assert {k: v for k, v in default.items() if k != "apg"} == \
         {k: v for k, v in ungated.items() if k != "apg"}
     sidecar = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
