@@ -32,6 +32,8 @@ import torch
 from torch import nn
 
 import robot
+from kin_train.fk import Pose
+from kin_train.model import static_chunks
 
 
 class CollisionRepulsion(nn.Module):
@@ -84,18 +86,21 @@ class CollisionRepulsion(nn.Module):
                                     torch.compile(self.deficit, dynamic=False))
         return self._compiled_parts
 
+    def _deficit_at(self, poses: dict[str, Pose], q: torch.Tensor) -> torch.Tensor:
+        """s `(N,)`: relu(SAT depth + clearance) summed over the pairs, at link `poses` of q."""
+        depth = self.boxes.sat_depth(poses, q)  # (N, P), > 0 overlapping
+        return torch.relu(depth + self.clearance).sum(1)
+
     def screen(self, q: torch.Tensor) -> torch.Tensor:
         """The clearance deficit s `(N,)` (m, summed over pairs) at `q (N, 13)`."""
-        depth = self.boxes.sat_depth(self.fk(q), q)  # (N, P), > 0 overlapping
-        return torch.relu(depth + self.clearance).sum(1)
+        return self._deficit_at(self.fk(q), q)
 
     def deficit(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The deficit s `(N,)` at `q (N, 13)` and the hands' Jacobian `(N, 6, 13)` there
         (differentiable in q)."""
         poses = self.fk(q)
         J = torch.cat([self.fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)
-        depth = self.boxes.sat_depth(poses, q)
-        return torch.relu(depth + self.clearance).sum(1), J
+        return self._deficit_at(poses, q), J
 
     def _solve(self, q: torch.Tensor) -> torch.Tensor:
         """The repulsion dq `(M, 13)` at next configurations `q (M, 13)`."""
@@ -115,12 +120,7 @@ class CollisionRepulsion(nn.Module):
         the parts are compiled (one graph for every M)."""
         if not self.compiled:
             return fn(q)
-        b, parts = self.bucket, []
-        for i in range(0, q.shape[0], b):
-            chunk = q[i:i + b]
-            pad = chunk[:1].expand(b - chunk.shape[0], -1)
-            parts.append(fn(torch.cat([chunk, pad]))[:chunk.shape[0]])
-        return torch.cat(parts)
+        return torch.cat([fn(chunk)[:n] for chunk, n in static_chunks(q, self.bucket)])
 
     def _clamped(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The env's next configuration: q + action * (velocity limit * dt) within the limits."""

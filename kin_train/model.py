@@ -59,6 +59,15 @@ class KinematicState:
 _STATE_FIELDS = tuple(KinematicState.__dataclass_fields__)
 
 
+def static_chunks(q: torch.Tensor, bucket: int):
+    """Yield `(chunk (bucket, ...), n)`: the rows of `q` in runs of `bucket`, the last one
+    padded with copies of its first row, and how many of each chunk's rows are real. A
+    compiled call (static shapes) then serves every number of rows with one graph."""
+    for i in range(0, q.shape[0], bucket):
+        chunk = q[i:i + bucket]
+        yield torch.cat([chunk, chunk[:1].expand(bucket - chunk.shape[0], -1)]), chunk.shape[0]
+
+
 def is_valid(margin: torch.Tensor, pair_depth: torch.Tensor, min_margin: float,
              eps: float = 0.0) -> torch.Tensor:
     """(N,) bool: stable with `min_margin + eps` (ZMP margins `(N,)`, m) and every checked box

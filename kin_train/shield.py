@@ -30,7 +30,7 @@ from dataclasses import dataclass
 
 import torch
 
-from kin_train.model import KinematicModel, KinematicState
+from kin_train.model import KinematicModel, KinematicState, static_chunks
 
 
 @dataclass(frozen=True)
@@ -89,13 +89,8 @@ class SafetyShield:
         model is compiled."""
         if not self.model.compiled:
             return self.model.eager(q)
-        m, b = q.shape[0], self.bucket
-        parts = []
-        for i in range(0, m, b):
-            chunk = q[i:i + b]
-            pad = chunk[:1].expand(b - chunk.shape[0], -1)
-            parts.append(self.model(torch.cat([chunk, pad])))
-        return KinematicState.cat(parts).take(slice(0, m))
+        parts = [self.model(chunk) for chunk, _ in static_chunks(q, self.bucket)]
+        return KinematicState.cat(parts).take(slice(0, q.shape[0]))
 
     def valid(self, state: KinematicState) -> torch.Tensor:
         """(N,) bool: stable with the buffered margin and every box pair apart by eps."""
