@@ -16,7 +16,15 @@ mostly along the hands' motion) is removed in the full joint space, dq = dq_n - 
 (g^T g + damping^2), with s_rest = s + g^T dq_n: collisions come before reaching. Far from
 every box pair s = 0 and the step is exactly zero.
 
-`MLPActor` adds the step as an action r = clip(dq / (velocity limit * dt), -1, 1) ahead of
+The step must fit one control period's velocity limits. Where g lies almost in the range of
+the hands' motion, g^T N g is tiny and dq_n huge, and clipping it joint by joint would turn it
+into a sign vector that moves every joint at full speed in no useful direction. Instead the
+null space takes the share alpha in [0, 1] of the deficit that keeps the step within the
+limits, dq = alpha dq_n - s_rest(alpha) g / (g^T g + damping^2), alpha the largest that fits
+(each joint's bound is linear in alpha); a deficit that even the full-space step cannot
+remove in one period is shortened along that step's direction.
+
+`MLPActor` adds the step as an action r = dq / (velocity limit * dt) ahead of
 its own: a = r + (1 - max_j |r_j|) a_policy, which stays in [-1, 1] and leaves the policy
 whatever speed the repulsion does not need (a policy at full speed towards a collision would
 otherwise clip the repulsion away). Since the composed action is not q' - q, and one step on
@@ -103,17 +111,35 @@ class CollisionRepulsion(nn.Module):
         return self._deficit_at(poses, q), J
 
     def _solve(self, q: torch.Tensor) -> torch.Tensor:
-        """The repulsion dq `(M, 13)` at next configurations `q (M, 13)`."""
+        """The repulsion as an action `(M, 13)` in [-1, 1] at next configurations `q (M, 13)`:
+        the null space's largest share that fits the velocity limits, the rest of the
+        deficit in the full joint space (see the module docstring)."""
         with torch.enable_grad():
             leaf = q.detach().requires_grad_(True)
             s, J = self._parts()[1](leaf)
             (g,) = torch.autograd.grad(s.sum(), leaf)
-        s, J = s.detach(), J.detach()
-        A = J @ J.transpose(1, 2) + self.damping**2 * torch.eye(6, dtype=q.dtype, device=q.device)
+        s, J = s.detach().unsqueeze(1), J.detach()
+        damp = self.damping**2
+        A = J @ J.transpose(1, 2) + damp * torch.eye(6, dtype=q.dtype, device=q.device)
         Ng = g - (J.transpose(1, 2) @ torch.linalg.solve(A, (J @ g.unsqueeze(-1)))).squeeze(-1)
-        dq = -(s / ((g * Ng).sum(1) + self.damping**2)).unsqueeze(1) * Ng
-        rest = s + (g * dq).sum(1)  # linearised deficit left after the null-space step
-        return dq - (rest / ((g * g).sum(1) + self.damping**2)).unsqueeze(1) * g
+        gNg = (g * Ng).sum(1, keepdim=True)
+        scale = self.step_scale.to(q.dtype)
+        null = -s / (gNg + damp) * Ng / scale  # the whole deficit in the null space
+        full = -s / ((g * g).sum(1, keepdim=True) + damp) * g / scale  # ... in full space
+        # r(alpha) = alpha null + (1 - alpha rho) full, rho the null step's share of s
+        # removed (below 1 by the damping); each joint's |r_j| <= 1 bounds alpha from above
+        slope = null - gNg / (gNg + damp) * full
+        room = torch.where(slope.abs() > 1e-12, (torch.sign(slope) - full) / slope,
+                           torch.full_like(slope, torch.inf))
+        alpha = room.amin(1, keepdim=True).clamp(0.0, 1.0)
+        alpha = torch.where(full.abs().amax(1, keepdim=True) > 1.0, 0.0, alpha)
+        return self.shortened(full + alpha * slope)
+
+    @staticmethod
+    def shortened(r: torch.Tensor) -> torch.Tensor:
+        """`r (M, 13)` divided by max(1, max_j |r_j|): within the velocity limits, along its
+        own direction (a joint-wise clip would change the direction of a long step)."""
+        return r / r.abs().amax(1, keepdim=True).clamp(min=1.0)
 
     def _bucketed(self, fn, q: torch.Tensor) -> torch.Tensor:
         """`fn` at `q (M, 13)`, row by row the same; in padded buckets of `bucket` rows when
@@ -141,7 +167,6 @@ class CollisionRepulsion(nn.Module):
         the others the step is taken at the configuration the composed action reaches and
         added, `iterations` times (Newton steps on the linearised deficit: one leaves about a
         quarter of a deep deficit)."""
-        scale = self.step_scale.to(q.dtype)
         r = torch.zeros_like(q)
         rows = (self._parts()[0](self._clamped(q, action)) > 0).nonzero().squeeze(1)
         if rows.numel() == 0:
@@ -150,14 +175,14 @@ class CollisionRepulsion(nn.Module):
         r_r = torch.zeros_like(a_r)
         todo = torch.arange(rows.numel(), device=q.device)  # rows still short of clearance
         for k in range(self.iterations):
-            reached = self._clamped(q_r[todo], self.compose(r_r[todo].clamp(-1.0, 1.0), a_r[todo]))
+            reached = self._clamped(q_r[todo], self.compose(self.shortened(r_r[todo]), a_r[todo]))
             if k > 0:  # a step where the screen finds the clearance is exactly zero: skip it
                 short = self._bucketed(self._parts()[0], reached) > 0
                 todo, reached = todo[short], reached[short]
                 if todo.numel() == 0:
                     break
-            r_r[todo] += self._bucketed(self._solve, reached) / scale
-        return r.index_copy_(0, rows, r_r.clamp(-1.0, 1.0))
+            r_r[todo] += self._bucketed(self._solve, reached)
+        return r.index_copy_(0, rows, self.shortened(r_r))
 
     def forward(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """`action (N, 13)` with the repulsion put first (`compose`)."""

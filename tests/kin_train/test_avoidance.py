@@ -13,7 +13,7 @@ from kin_train.avoidance import CollisionRepulsion
 from kin_train.metrics import evaluate_path
 from kin_train.networks import ActorSpec, MLPActor
 from kin_train.rollout import rollout
-from tests.poses import COLLIDE, GOALS
+from tests.poses import COLLIDE, GOALS, PELVIS_CUT_ACTION, PELVIS_CUT_Q
 
 
 @pytest.fixture(scope="module")
@@ -65,6 +65,21 @@ def test_step_removes_most_of_the_deficit_in_the_null_space_first(repel, model64
     # deeper ones take more than one step at the velocity limits, and the hands give way
     assert (after < 0.3 * before).all() and (moved < 0.02).all()
     assert dq.norm(dim=1).max() > 0.2
+
+
+def test_a_step_beyond_the_velocity_limits_is_shortened_along_its_direction(repel):
+    """Regression (a trained policy's rollout, tests/poses.py): where the null space hardly
+    helps, the step is many times the velocity limits. Clipped joint by joint it became a
+    sign vector, every joint at full speed, that left 90 % of the deficit (that path collided
+    and the robot fell under dynamics); the bounded null-space share removes it."""
+    q = torch.as_tensor(PELVIS_CUT_Q)[None]
+    action = torch.as_tensor(PELVIS_CUT_ACTION)[None]
+    before = repel.screen(repel._clamped(q, action))
+    out = repel(q, action)
+    after = repel.screen(repel._clamped(q, out))
+    assert before > 0.01 and after < 0.05 * before
+    r = repel.repulsion(q, action)
+    assert r.abs().max() <= 1.0 + 1e-12 and (r.abs() > 0.99).sum() <= 2
 
 
 def test_bucketed_rows_give_the_same_step(repel):
