@@ -53,7 +53,9 @@ VARIANTS: dict[str, list[str]] = {
     "+ 8-step windows": ["--preset", "default", "--apg.dynamic_buffer", "0.02"],
     "+ 1.5 cm momentum-ZMP clearance": ["--preset", "default", "--apg.dynamic_buffer", "0.015"],
     "+ 1.25 cm momentum-ZMP clearance": ["--preset", "default", "--apg.collision_repel", "0"],
-    "+ collision repulsion at deployment (default)": ["--preset", "default"],
+    "+ collision repulsion at deployment": ["--preset", "default",
+                                            "--apg.collision_buffer", "0.02"],
+    "+ 1.5 cm collision clearance (default)": ["--preset", "default"],
 }
 
 

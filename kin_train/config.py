@@ -5,10 +5,10 @@ Presets:
   rollouts of the batched kinematic model, with a gated actor that can follow the limit-aware
   damped-least-squares step (slowing down on arrival), the momentum-ZMP hinge with a 1.25 cm
   clearance and an acceleration term (so that the policy also keeps its balance under full
-  dynamics), a precision term, desynchronised episodes, a weight average and a teacher for
-  stalled episodes (goal configurations joined by checked straight segments), and from
-  deployment on a collision repulsion in the actor (a null-space secondary task,
-  kin_train.avoidance): the setting `make train` runs.
+  dynamics), a precision term, a 1.5 cm collision clearance, desynchronised episodes, a
+  weight average and a teacher for stalled episodes (goal configurations joined by checked
+  straight segments), and from deployment on a collision repulsion in the actor (a
+  null-space secondary task, kin_train.avoidance): the setting `make train` runs.
 - `ungated`: the default of 2026-12-13, without the gate, the acceleration term and with
   1 cm clearances, a weaker precision term and 16-step windows.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
@@ -304,18 +304,16 @@ def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
 
 # The default: the previous one plus the gated actor following the limit-aware DLS step at half
 # gain (an arm that stops dead on arrival tips the centre of pressure under dynamics), a 5x
-# stronger precision term, a 2 cm collision and a 1.25 cm momentum-ZMP clearance, the
+# stronger precision term, a 1.5 cm collision and a 1.25 cm momentum-ZMP clearance, the
 # acceleration term, 8-step windows (twice the updates of 16-step ones in the same time) and
 # the actor's collision repulsion at 1 cm, which acts from deployment on (training through it
-# costs a fifth of the updates and gave 1.5-2 points less). On the default set its policy
-# alone reaches 94.9 % within 1 cm with no violating path (seeds 1-3: 94.2, 94.3, 94.7 %, none
-# violating; without the repulsion the same weights' band was 93.8-96.4 % with 0.1-0.3 % of
-# paths colliding), and under MuJoCo dynamics it keeps 90 % of its successes (seeds 1-3:
-# 85, 86, 89 %, one fall; the previous preset's four seeds 88-94 %; README).
+# costs a fifth of the updates and gave 1.5-2 points less). The repulsion removes the
+# collisions that a 1.5 cm training clearance lets through, where a 2 cm one kept the policy
+# away from goals near the body (README, eighth session, for the seeds' figures).
 PRESETS["default"] = _merged(PRESETS["ungated"], {
     "apg": {"dls_gate": True, "dls_limits": True, "dls_gate_gain": 0.5, "w_log_reach": 0.05,
-            "collision_buffer": 0.02, "dynamic_buffer": 0.0125, "w_accel": 0.1, "horizon": 8,
-            "collision_repel": 0.01},
+            "collision_buffer": 0.015, "dynamic_buffer": 0.0125, "w_accel": 0.1,
+            "horizon": 8, "collision_repel": 0.01},
 })
 
 

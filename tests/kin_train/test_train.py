@@ -77,7 +77,7 @@ def test_default_preset_is_the_ungated_one_with_nine_changes_and_fits_its_shippe
     changed = {k: (ungated["apg"][k], v) for k, v in default["apg"].items() if v != ungated["apg"][k]}
     assert changed == {"dls_gate": (False, True), "dls_limits": (False, True),
                        "dls_gate_gain": (1.0, 0.5), "w_log_reach": (0.01, 0.05),
-                       "collision_buffer": (0.01, 0.02), "dynamic_buffer": (0.01, 0.0125),
+                       "collision_buffer": (0.01, 0.015), "dynamic_buffer": (0.01, 0.0125),
                        "w_accel": (0.0, 0.1), "horizon": (16, 8),
                        "collision_repel": (0.0, 0.01)}
     assert {k: v for k, v in default.items() if k != "apg"} == \
