@@ -31,6 +31,9 @@ _NT = ["--apg.w_teacher", "0"]
 _OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false",
         "--apg.w_log_reach", "0", *_NT]
 _U = ["--preset", "ungated"]
+# the gated rows: the default preset as it was before its collision clearance went to 1.5 cm
+# (each row undoes what the rows below it added, so that it reruns its own configuration)
+_D2 = ["--preset", "default", "--apg.collision_buffer", "0.02"]
 
 VARIANTS: dict[str, list[str]] = {
     "paper (DDPG, paper networks)": ["--preset", "paper", "--max_episodes", "0"],
@@ -47,14 +50,14 @@ VARIANTS: dict[str, list[str]] = {
     "+ averaged weights": [*_U, "--apg.w_log_reach", "0", *_NT],
     "+ precision term": [*_U, *_NT],
     "+ teacher for stalled episodes (ungated)": [*_U],
-    "+ gated DLS step, gentle arrivals, 2 cm clearances": ["--preset", "default",
+    "+ gated DLS step, gentle arrivals, 2 cm clearances": [*_D2, "--apg.collision_repel", "0",
                                                          "--apg.horizon", "16",
                                                          "--apg.dynamic_buffer", "0.02"],
-    "+ 8-step windows": ["--preset", "default", "--apg.dynamic_buffer", "0.02"],
-    "+ 1.5 cm momentum-ZMP clearance": ["--preset", "default", "--apg.dynamic_buffer", "0.015"],
-    "+ 1.25 cm momentum-ZMP clearance": ["--preset", "default", "--apg.collision_repel", "0"],
-    "+ collision repulsion at deployment": ["--preset", "default",
-                                            "--apg.collision_buffer", "0.02"],
+    "+ 8-step windows": [*_D2, "--apg.collision_repel", "0", "--apg.dynamic_buffer", "0.02"],
+    "+ 1.5 cm momentum-ZMP clearance": [*_D2, "--apg.collision_repel", "0",
+                                        "--apg.dynamic_buffer", "0.015"],
+    "+ 1.25 cm momentum-ZMP clearance": [*_D2, "--apg.collision_repel", "0"],
+    "+ collision repulsion at deployment": [*_D2],
     "+ 1.5 cm collision clearance (default)": ["--preset", "default"],
 }
 
