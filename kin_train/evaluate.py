@@ -68,6 +68,26 @@ SOLVERS: dict[str, str] = {
 }
 POLICY_SOLVERS = ("policy", "policy+shield", "policy+refine", "hybrid")
 MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+#: `--policy-matmul` choices: a dtype, or "auto" (resolve_matmul).
+MATMUL_CHOICES = ("auto", *MATMUL_DTYPES)
+
+
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices in hardware (AVX-512 BF16 or AMX tiles).
+    Without them oneDNN emulates bfloat16, and the actor's 1000 x 256 x 256 layer takes about
+    45x longer than in float32 (measured on an AVX2-only AMD EPYC: 0.10 s vs 2.2 ms)."""
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
+
+
+def resolve_matmul(name: str) -> str:
+    """The actor's matmul dtype for `name` (a key of MATMUL_DTYPES, or "auto": bfloat16 where
+    the CPU has native bfloat16 matmuls, float32 elsewhere)."""
+    if name == "auto":
+        return "bfloat16" if native_bfloat16() else "float32"
+    if name not in MATMUL_DTYPES:
+        raise InputError(f"unknown matmul dtype {name!r}; choose from {', '.join(MATMUL_CHOICES)}")
+    return name
 #: Policy steps before refinement in `policy+refine` and `hybrid` (without --steps): by then
 #: the policy has done most of what it can (the shipped policy, shielded, on the default set:
 #: 91.6 % within 1 mm after refinement from step 100, 91.3 % from 80, 90.7 % from 60, at 0.90
@@ -152,12 +172,13 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
 
 
 def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
-                    matmul: str = "bfloat16", shield: bool = False, repel: bool = True):
+                    matmul: str = "auto", shield: bool = False, repel: bool = True):
     """Roll the policy out on all pairs at once. With `compile`, the kinematic model and the
     actor run under torch.compile; a 2-step warm-up on the same batch pays the one-off
     compilation first, reported separately as `compile_time_s` (not in the per-pair time).
-    `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype; other
-    actors, e.g. the paper's, always run in float32, and the info says so). `shield`: through
+    `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype; 'auto':
+    resolve_matmul; other actors, e.g. the paper's, always run in float32, and the info says
+    so). `shield`: through
     kin_train.shield (the info counts the pairs it touched, the steps it shortened or held,
     and the pairs it holds at the end). `repel=False` turns an MLP actor's collision
     repulsion off (kin_train.avoidance): the refining solvers run the shielded policy, whose
@@ -166,6 +187,7 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
 
     path = Path(checkpoint) if checkpoint is not None else default_policy_path()
     policy = load_policy(path)
+    matmul = resolve_matmul(matmul)
     if not isinstance(policy.actor, MLPActor):
         matmul = "float32"
     if matmul != "float32":
@@ -205,7 +227,7 @@ def run_solver(
     seed: int = 0,
     model64: KinematicModel | None = None,
     compile_policy: bool = False,
-    policy_matmul: str = "bfloat16",
+    policy_matmul: str = "auto",
 ) -> Evaluation:
     """Run `solver` (a key of SOLVERS) on all pairs and judge it.
 
@@ -353,7 +375,9 @@ def machine_info() -> dict:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
             "load_average": list(load) if load else None, "platform": platform.platform(),
-            "torch": torch.__version__, "robot_hash": robot.description_hash()}
+            "torch": torch.__version__, "robot_hash": robot.description_hash(),
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "native_bfloat16": native_bfloat16()}
 
 
 # --- CLI ------------------------------------------------------------------------------------
@@ -371,11 +395,12 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-compile", dest="compile", action="store_false",
                         help="run the policy rollout eagerly (default: torch.compile the model "
                              "and actor after a warm-up; compile time is reported apart)")
-    parser.add_argument("--policy-matmul", choices=sorted(MATMUL_DTYPES), default="bfloat16",
-                        help="dtype of the MLP actor's layers (default bfloat16: a 1.3-1.4x "
-                             "faster rollout on CPUs with AMX / AVX-512 BF16 and the same "
-                             "success on the default set, benchmarks/bench_policy.py; the rest "
-                             "stays float32, and so does the paper's actor)")
+    parser.add_argument("--policy-matmul", choices=MATMUL_CHOICES, default="auto",
+                        help="dtype of the MLP actor's layers (default auto: bfloat16 on CPUs "
+                             "with AVX-512 BF16 or AMX, where it is 1.1-1.4x faster with the "
+                             "same success on the default set, benchmarks/bench_policy.py; "
+                             "float32 elsewhere, where bfloat16 is emulated and some 45x "
+                             "slower; the rest stays float32, and so does the paper's actor)")
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:

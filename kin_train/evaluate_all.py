@@ -32,6 +32,7 @@ from kin_train.evaluate import (
     load_pairs,
     machine_info,
     positive_int,
+    resolve_matmul,
     run_solver,
     save_evaluation,
 )
@@ -131,10 +132,13 @@ def main(argv: list[str] | None = None) -> int:
             "0.01 m) or in self-collision. Every solver iteration counts as a trajectory step. "
             "Times are wall-clock per goal pair: batch = the whole batch's time / N, seq. = "
             "the mean of per-pair times. The policy's MLP layers run in "
-            f"{args.policy_matmul} (`--policy-matmul`), everything else in float32 (policy "
+            f"{resolve_matmul(args.policy_matmul)} (`--policy-matmul {args.policy_matmul}`), "
+            "everything else in float32 (policy "
             "rollout) or float64 (solvers and judging).", "",
             *(f"- **{s}**: {SOLVERS[s]}" for s, _ in rows), "",
-            f"Machine: {finished['cpu_count']} CPUs, torch {finished['torch']} with "
+            f"Machine: {finished['cpu_count']} CPUs ({finished['cpu_capability']}, native "
+            f"bfloat16: {'yes' if finished['native_bfloat16'] else 'no'}), torch "
+            f"{finished['torch']} with "
             f"{finished['torch_threads']} threads; load average at start "
             f"{_load(started)}, at end {_load(finished)}.",
             *(f"\nNote: {n}" for n in notes),

@@ -18,6 +18,7 @@ from kin_train.goals import generate_goal_set, save_goal_file
 from kin_train.metrics import PathStates, compute_metrics, evaluate_path, per_pair_arrays
 from kin_train.networks import ActorSpec, build_actor
 from kin_train.policy import CheckpointError, policy_payload, save_policy
+from kin_train.rollout import InputError
 
 
 @pytest.fixture(autouse=True)
@@ -131,14 +132,15 @@ def test_policy_cli_writes_results_that_round_trip(tmp_path, goal_file, tiny_pol
 
 
 def test_paper_actor_policies_evaluate_in_float32(tmp_path, goal_file):
-    """The default bfloat16 matmuls apply to the MLP actor only: a paper-actor policy (the
+    """bfloat16 matmuls apply to the MLP actor only: asked for them, a paper-actor policy (the
     `paper` preset's) still evaluates, in float32, and the info says so."""
     path = tmp_path / "paper.pt"
     spec = ActorSpec(kind="paper", hidden=(32, 16))
     save_policy(path, build_actor(spec), spec, {})
     out = tmp_path / "res" / "paper"
     rc = evaluate.main(["--goals", str(goal_file), "--out", str(out), "--checkpoint", str(path),
-                        "--steps", "2", "--limit", "3", "--no-compile"])
+                        "--steps", "2", "--limit", "3", "--no-compile",
+                        "--policy-matmul", "bfloat16"])
     assert rc == 0
     summary, _ = evaluate.load_evaluation(out)
     assert summary["info"]["policy_matmul"] == "float32"
@@ -272,3 +274,19 @@ def test_evaluate_all_rejects_unknown_solver(capsys):
     with pytest.raises(SystemExit) as exc:
         evaluate_all.main(["--solvers", "dls,magic"])
     assert exc.value.code == 2 and "magic" in capsys.readouterr().err
+
+
+def test_auto_matmul_follows_the_cpu(monkeypatch):
+    """`--policy-matmul auto` is bfloat16 only where the CPU multiplies bfloat16 natively
+    (emulated bfloat16 made the policy rollout 7x slower on an AVX2-only CPU); explicit
+    choices pass through and unknown ones are refused."""
+    for bf16, amx, expected in ((True, False, "bfloat16"), (False, True, "bfloat16"),
+                                (False, False, "float32")):
+        monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda v=bf16: v,
+                            raising=False)
+        monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda v=amx: v, raising=False)
+        assert evaluate.resolve_matmul("auto") == expected
+        assert evaluate.resolve_matmul("bfloat16") == "bfloat16"
+        assert evaluate.resolve_matmul("float32") == "float32"
+    with pytest.raises(InputError, match="float16"):
+        evaluate.resolve_matmul("float16")
