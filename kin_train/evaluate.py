@@ -88,6 +88,8 @@ def resolve_matmul(name: str) -> str:
     if name not in MATMUL_DTYPES:
         raise InputError(f"unknown matmul dtype {name!r}; choose from {', '.join(MATMUL_CHOICES)}")
     return name
+
+
 #: Policy steps before refinement in `policy+refine` and `hybrid` (without --steps): by then
 #: the policy has done most of what it can (the shipped policy, shielded, on the default set:
 #: 91.6 % within 1 mm after refinement from step 100, 91.3 % from 80, 90.7 % from 60, at 0.90

@@ -166,7 +166,7 @@ class CsvLog:
 
 def machine_description() -> str:
     """CPU architecture, core count, torch's CPU capability (AVX2, AVX512, ...: the update rate
-    differs some 3x between such machines) and torch version."""
+    differed some 2x between two such machines) and torch version."""
     return f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, " \
            f"{torch.backends.cpu.get_cpu_capability()}, torch {torch.__version__}, " \
            f"{platform.system()}"
