@@ -311,6 +311,7 @@ def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
 # collisions that a 1.5 cm training clearance lets through, where a 2 cm one kept the policy
 # away from goals near the body (README, eighth session, for the seeds' figures).
 PRESETS["default"] = _merged(PRESETS["ungated"], {
+    "max_updates": 3800,  # the lr schedule's counted horizon (the shipped run made 3,814)
     "apg": {"dls_gate": True, "dls_limits": True, "dls_gate_gain": 0.5, "w_log_reach": 0.05,
             "collision_buffer": 0.015, "dynamic_buffer": 0.0125, "w_accel": 0.1,
             "horizon": 8, "collision_repel": 0.01},

@@ -11,8 +11,9 @@ from __future__ import annotations
 import io
 import itertools
 import json
-import os
-import tempfile
+import pickle
+import re
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +22,7 @@ import torch
 import robot
 from kin_train.networks import ActorSpec, MLPActor, build_actor
 from kin_train.observation import ACT_DIM, OBS_DIM, OBS_LAYOUT_VERSION
+from kin_train.outputs import replace_together, strict_json
 
 POLICY_FORMAT = "humanoid-multi-ik/policy/v1"
 PACKAGE_POLICY_DIR = Path(__file__).with_name("policies")
@@ -33,24 +35,9 @@ class CheckpointError(RuntimeError):
 
 
 def atomic_write_bytes(path: Path | str, data: bytes) -> None:
-    """Write `data` to `path` via a temporary file in the same folder and a rename."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        # mkstemp makes the file private (0600); give it the mode a plain open() would
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write `data` to `path` via a temporary file in the same folder and a rename
+    (kin_train.outputs; a failed write raises OutputError and leaves `path` as it was)."""
+    replace_together({Path(path): data})
 
 
 def atomic_torch_save(obj: Any, path: Path | str) -> None:
@@ -59,23 +46,80 @@ def atomic_torch_save(obj: Any, path: Path | str) -> None:
     atomic_write_bytes(path, buffer.getvalue())
 
 
+def json_bytes(obj: Any) -> bytes:
+    """Strict JSON (non-finite floats as null, no NaN/Infinity tokens), indented, sorted."""
+    return (strict_json(obj, indent=2, sort_keys=True) + "\n").encode()
+
+
 def atomic_write_json(path: Path | str, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(path, json_bytes(obj))
 
 
 def safe_torch_load(path: Path | str, what: str = "checkpoint") -> dict:
-    """torch.load with errors that name the file instead of a traceback from inside torch."""
+    """torch.load of tensors and plain data only (`weights_only=True`: nothing in the file
+    runs), with errors that name the file instead of a traceback from inside torch. A file
+    whose pickle refers to anything else (a class, a function such as os.system) is refused
+    before it is called. Policy files and checkpoints hold only dicts, lists, str, int,
+    float, bool, None and tensors (RNG states are byte tensors)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{what} {path} not found")
     try:
-        obj = torch.load(path, map_location="cpu", weights_only=False)
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as exc:
+        found = re.search(r"GLOBAL (\S+)", str(exc))
+        needs = f"`{found[1]}`" if found else "something besides tensors and plain data"
+        raise CheckpointError(f"{what} {path} refused: loading it would call {needs}, and "
+                              "only tensors and plain data are loaded (policy files and "
+                              "checkpoints need nothing else; do not use files from an "
+                              "untrusted source)") from exc
     except Exception as exc:
+        first = (str(exc).strip().splitlines() or [""])[0][:160]
         raise CheckpointError(f"{what} {path} is truncated or corrupt ({type(exc).__name__}: "
-                              f"{str(exc)[:200]})") from exc
+                              f"{first})") from exc
     if not isinstance(obj, dict):
         raise CheckpointError(f"{what} {path} does not hold a dictionary")
     return obj
+
+
+def _first_line(exc: BaseException, limit: int = 160) -> str:
+    return (str(exc).strip().splitlines() or [""])[0][:limit]
+
+
+def state_mismatch(expected: Any, got: Any, where: str = "") -> str | None:
+    """The first structural difference between a state dict this code builds (`expected`,
+    nested dicts, lists and tensors) and one read from a file (`got`): a missing or an
+    unexpected key, or a tensor of another shape, e.g. "actor_state.net.0.weight is
+    (256, 30) in the file, (128, 30) here"; None when they fit (values are not compared)."""
+    name = where.rstrip(".") or "the state"
+    if isinstance(expected, Mapping):
+        if not isinstance(got, Mapping):
+            return f"{name} is a {type(got).__name__} in the file, a dictionary here"
+        missing = [k for k in expected if k not in got]
+        if missing:
+            return f"{where}{missing[0]} is missing from the file"
+        extra = [k for k in got if k not in expected]
+        if extra:
+            return f"{where}{extra[0]} in the file is unknown here"
+        for k in expected:
+            found = state_mismatch(expected[k], got[k], f"{where}{k}.")
+            if found is not None:
+                return found
+        return None
+    if isinstance(expected, torch.Tensor):
+        if not isinstance(got, torch.Tensor):
+            return f"{name} is a {type(got).__name__} in the file, a tensor here"
+        if got.shape != expected.shape:
+            return f"{name} is {tuple(got.shape)} in the file, {tuple(expected.shape)} here"
+        return None
+    if isinstance(expected, (list, tuple)) and expected and isinstance(got, (list, tuple)):
+        if len(got) != len(expected):
+            return f"{name} has {len(got)} entries in the file, {len(expected)} here"
+        for i, (e, g) in enumerate(zip(expected, got)):
+            found = state_mismatch(e, g, f"{where}{i}.")
+            if found is not None:
+                return found
+    return None
 
 
 def policy_payload(actor: torch.nn.Module, spec: ActorSpec, config: dict) -> dict:
@@ -131,6 +175,9 @@ class Policy:
 def policy_from_payload(payload: dict, path: Path | None = None) -> Policy:
     """Validate a policy payload and build the Policy."""
     where = f"policy {path}" if path else "policy"
+    if not isinstance(payload, dict):
+        raise CheckpointError(f"{where}: not a policy file (its policy entry is a "
+                              f"{type(payload).__name__}, not a dictionary)")
     if payload.get("format") != POLICY_FORMAT:
         raise CheckpointError(f"{where}: not a policy file (format {payload.get('format')!r}, "
                               f"expected {POLICY_FORMAT!r})")
@@ -142,12 +189,24 @@ def policy_from_payload(payload: dict, path: Path | None = None) -> Policy:
         raise CheckpointError(f"{where}: made for another robot description (hash "
                               f"{str(payload.get('robot_hash'))[:12]}…, this robot's is "
                               f"{robot.description_hash()[:12]}…); retrain it for this robot")
-    spec = ActorSpec.from_dict(payload["actor_spec"])
-    actor = build_actor(spec)
+    for key in ("actor_spec", "actor_state"):
+        if not isinstance(payload.get(key), dict):
+            raise CheckpointError(f"{where}: not a usable policy file (it has no {key} "
+                                  "dictionary)")
+    try:
+        spec = ActorSpec.from_dict(payload["actor_spec"])
+        actor = build_actor(spec)
+    except Exception as exc:
+        raise CheckpointError(f"{where}: its actor_spec does not describe an actor "
+                              f"({type(exc).__name__}: {_first_line(exc)})") from exc
+    mismatch = state_mismatch(actor.state_dict(), payload["actor_state"], "actor_state.")
+    if mismatch is not None:
+        raise CheckpointError(f"{where}: actor weights do not fit its spec ({mismatch})")
     try:
         actor.load_state_dict(payload["actor_state"])
     except Exception as exc:
-        raise CheckpointError(f"{where}: actor weights do not fit its spec ({exc})") from exc
+        raise CheckpointError(f"{where}: actor weights do not fit its spec "
+                              f"({type(exc).__name__}: {_first_line(exc)})") from exc
     return Policy(actor, spec, payload.get("config", {}), path)
 
 

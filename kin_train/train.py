@@ -31,11 +31,13 @@ from typing import Any
 import torch
 
 from kin_train.config import PRESETS, TrainConfig, from_dict, make_config, to_dict
+from kin_train.outputs import output_error, prepare_output, strict_json
 from kin_train.policy import (
     CheckpointError,
     atomic_torch_save,
     atomic_write_json,
     safe_torch_load,
+    state_mismatch,
 )
 
 EPISODE_FIELDS = ["episode", "env_steps", "updates", "wall_s", "avg_reward", "return", "length",
@@ -121,8 +123,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="python -m kin_train.train",
         description="Train a multi-goal IK policy on the batched kinematic model.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--preset", default="default", choices=sorted(PRESETS),
-                        help="configuration preset; flags below override its fields")
+    parser.add_argument("--preset", default=None, choices=sorted(PRESETS),
+                        help="configuration preset (default: default); flags below override "
+                             "its fields; not with --resume, whose run folder holds its own")
     parser.add_argument("--run-dir", type=Path, default=None,
                         help="output folder (default runs/<preset>-<timestamp>)")
     parser.add_argument("--resume", type=Path, default=None,
@@ -157,8 +160,11 @@ class CsvLog:
 
     def write(self, rows: list[dict]) -> None:
         if rows:
-            self.writer.writerows(rows)
-            self.file.flush()
+            try:
+                self.writer.writerows(rows)
+                self.file.flush()
+            except OSError as exc:
+                raise output_error(self.path, exc) from exc
 
     def close(self) -> None:
         self.file.close()
@@ -173,21 +179,48 @@ def machine_description() -> str:
 
 
 # --- the loop -------------------------------------------------------------------------------
+def check_schedule(cfg: TrainConfig) -> None:
+    """The APG learning rate follows counted progress (`updates / max_updates`, else
+    `episodes / max_episodes`), so that the same seed gives the same run and a resumed run
+    continues as the uninterrupted one would; a time budget only stops a run. A decaying
+    schedule therefore needs a counted horizon: ValueError without one."""
+    a = cfg.apg
+    if cfg.algo == "apg" and a.lr != a.lr_final and not (cfg.max_updates or cfg.max_episodes):
+        raise ValueError("the APG learning rate decays from apg.lr to apg.lr_final over counted "
+                         "updates, so it needs a horizon: give --max_updates N (a time budget "
+                         "only stops the run), or --apg.lr_final equal to --apg.lr for a "
+                         "constant rate")
+
+
+CHECKPOINT_KEYS = ("trainer", "elapsed_s")
+
+
 def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = False) -> dict:
-    """Run (or resume) training into `run_dir`; returns a summary dict."""
+    """Run (or resume) training into `run_dir`; returns a summary dict. The run folder is
+    checked (created, writable, stale temporaries of killed writes removed) before anything
+    else; a checkpoint is read before the trainer is built."""
+    check_schedule(cfg)
+    prepare_output(run_dir, "--run-dir")
     torch.set_num_threads(cfg.threads)
-    run_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = run_dir / "checkpoint.pt"
+    if resume:
+        sd = safe_torch_load(ckpt_path, "checkpoint")
+        missing = [k for k in CHECKPOINT_KEYS if k not in sd]
+        if missing:
+            raise CheckpointError(f"checkpoint {ckpt_path} is not a training checkpoint (it "
+                                  f"has no {missing[0]!r})")
     trainer = make_trainer(cfg)
     elapsed0 = budget0 = 0.0
     n_update_rows = None
     if resume:
-        sd = safe_torch_load(ckpt_path, "checkpoint")
         try:
             trainer.load_state_dict(sd["trainer"])
         except Exception as exc:
-            raise CheckpointError(f"checkpoint {ckpt_path} does not match this run's trainer "
-                                  f"({type(exc).__name__}: {exc})") from exc
+            why = state_mismatch(trainer.state_dict(), sd["trainer"], "trainer.") or \
+                f"{type(exc).__name__}: {(str(exc).strip().splitlines() or [''])[0][:160]}"
+            raise CheckpointError(f"checkpoint {ckpt_path} does not fit this run's "
+                                  f"configuration ({why}); was it made with other settings?"
+                                  ) from exc
         elapsed0 = sd["elapsed_s"]
         budget0 = sd.get("budget_s", elapsed0)  # checkpoints from before the warm-up option
         n_update_rows = sd.get("update_rows", 0)
@@ -249,12 +282,11 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
         return budget0 + (time.time() - budget_start if budget_start is not None else 0.0)
 
     def progress() -> float:
-        """Share of the run done, by whichever limit ends it first."""
-        shares = [budget_used() / cfg.time_budget_s if cfg.time_budget_s else 0.0,
-                  elapsed() / cfg.max_wall_s if cfg.max_wall_s else 0.0]
-        if not (cfg.time_budget_s or cfg.max_wall_s):
-            shares.append(trainer.tracker.episodes / cfg.max_episodes if cfg.max_episodes
-                          else trainer.updates / cfg.max_updates if cfg.max_updates else 0.0)
+        """Share of the run done, counted: updates / max_updates or episodes / max_episodes
+        (the larger), never the clock, so that a run is the same on any machine and load
+        and a resumed run continues as the uninterrupted one (check_schedule)."""
+        shares = [trainer.updates / cfg.max_updates if cfg.max_updates else 0.0,
+                  trainer.tracker.episodes / cfg.max_episodes if cfg.max_episodes else 0.0]
         return max(shares)
 
     def save() -> None:
@@ -340,7 +372,12 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    run_dir = args.resume or args.run_dir
     try:
+        if args.resume and args.preset is not None:
+            raise ValueError(f"--preset does not go with --resume: {args.resume}/config.json "
+                             "holds the run's configuration (flags given with --resume "
+                             "override single fields of it)")
         if args.resume:
             cfg_path = args.resume / "config.json"
             if not cfg_path.is_file():
@@ -352,9 +389,10 @@ def main(argv: list[str] | None = None) -> int:
             _apply(cfg, config_overrides(args, CLI_ARGS))
             run_dir, resume = args.resume, True
         else:
-            cfg = make_config(args.preset, config_overrides(args, CLI_ARGS))
+            preset = args.preset or "default"
+            cfg = make_config(preset, config_overrides(args, CLI_ARGS))
             stamp = time.strftime("%Y%m%d-%H%M%S")
-            run_dir, resume = args.run_dir or Path("runs") / f"{args.preset}-{stamp}", False
+            run_dir, resume = args.run_dir or Path("runs") / f"{preset}-{stamp}", False
             if (run_dir / "checkpoint.pt").exists():
                 raise CheckpointError(f"{run_dir} already holds a run: use --resume {run_dir} "
                                       "or another --run-dir")
@@ -362,7 +400,21 @@ def main(argv: list[str] | None = None) -> int:
     except (CheckpointError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    print(json.dumps(summary, indent=2))
+    except OSError as exc:  # a full disk, a file-size limit, a folder it cannot write
+        kept = ""
+        if run_dir is not None and (Path(run_dir) / "checkpoint.pt").is_file():
+            kept = (f"; the last good checkpoint {Path(run_dir) / 'checkpoint.pt'} is intact: "
+                    f"continue with --resume {run_dir}")
+        print(f"error: {exc}{kept}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        kept = ""
+        if run_dir is not None and (Path(run_dir) / "checkpoint.pt").is_file():
+            kept = (f"; {Path(run_dir) / 'checkpoint.pt'} holds the last checkpoint: continue "
+                    f"with --resume {run_dir}")
+        print(f"interrupted{kept}", file=sys.stderr)
+        return 130
+    print(strict_json(summary, indent=2))
     return 0
 
 

@@ -80,8 +80,12 @@ def test_default_preset_is_the_ungated_one_with_nine_changes_and_fits_its_shippe
                        "collision_buffer": (0.01, 0.015), "dynamic_buffer": (0.01, 0.0125),
                        "w_accel": (0.0, 0.1), "horizon": (16, 8),
                        "collision_repel": (0.0, 0.01)}
-    assert {k: v for k, v in default.items() if k != "apg"} == \
-        {k: v for k, v in ungated.items() if k != "apg"}
+    # and in a counted horizon for its learning-rate schedule (the shipped run's followed its
+    # 1500-s budget, over which it made 3,814 updates)
+    assert (ungated["max_updates"], default["max_updates"]) == (0, 3800)
+    assert {k: v for k, v in default.items() if k not in ("apg", "max_updates")} == \
+        {k: v for k, v in ungated.items() if k not in ("apg", "max_updates")}
+    default["max_updates"] = 0
     sidecar = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
     # through from_dict: fields added after the policy was shipped take their defaults
     assert to_dict(from_dict(sidecar["config"])) == default
@@ -535,9 +539,9 @@ def test_time_budget_can_leave_out_the_first_updates_compile(tmp_path, monkeypat
     assert summary["wall_clock_s"] == 100.0 + updates - 1
     assert summary["warmup_s"] == (100.0 if after_warmup else 0.0)
     assert summary["budget_s"] == (updates - 1 if after_warmup else 100.0)
-    assert progress[0] == 0.0 and all(0.0 <= p < 1.0 for p in progress)
-    if max_wall:  # the cap ends it, so progress runs on the cap's clock
-        assert progress[-1] == pytest.approx(104.0 / max_wall)
+    # the clocks only stop the run: the schedule follows the updates (max_updates is the
+    # default preset's)
+    assert progress == [u / cfg.max_updates for u in range(updates)]
 
 
 def test_csv_log_resume_relays_old_rows_by_name(tmp_path):
