@@ -27,21 +27,26 @@ def _finite(x: float) -> float | None:
 
 
 def kinematic_records(traj, tolerance: float) -> list[dict]:
-    """Per-pair records of a kinematic `Trajectory` (kin_train.rollout)."""
+    """Per-pair records of a kinematic `Trajectory` (kin_train.rollout). A step with a
+    non-finite configuration, hand distance or ZMP margin counts as unstable and collided
+    (NaN comparisons are false: such a path would otherwise look clean)."""
     dist = traj.dist.double().numpy()  # (T+1, N, 2)
-    unstable = traj.unstable.numpy()
-    collided = traj.collided.numpy()
     margin = traj.margin.double().numpy()
+    bad = ~np.isfinite(dist).all(-1) | ~np.isfinite(margin) | \
+        ~np.isfinite(traj.q.double().numpy()).all(-1)  # (T+1, N)
+    unstable = traj.unstable.numpy() | bad
+    collided = traj.collided.numpy() | bad
     out = []
     for i in range(dist.shape[1]):
         final = dist[-1, i]
         reached = bool((final < tolerance).all())
         out.append({
             "success": reached and not unstable[:, i].any() and not collided[:, i].any(),
-            "final_error_mm": [float(e * 1000) for e in final],
+            "final_error_mm": [float(e * 1000) if np.isfinite(e) else None for e in final],
             "unstable_any": bool(unstable[:, i].any()),
             "collided_any": bool(collided[:, i].any()),
-            "min_zmp_margin_m": float(margin[:, i].min()),
+            "non_finite": bool(bad[:, i].any()),
+            "min_zmp_margin_m": _finite(margin[:, i].min()),
             "steps_to_reach": _first_reach(dist[:, i], tolerance),
         })
     return out

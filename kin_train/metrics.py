@@ -13,6 +13,10 @@ every solver is judged by the same code. `compute_metrics` turns it into the sum
 - ZMP margin: the minimum over all steps and pairs, and the median of per-pair minima;
 - steps to reach: the first step where both hands are within the tolerance;
 - iterations run and solve time per goal pair.
+
+A step whose configuration, hand positions or ZMP margin is not finite (NaN, inf: e.g. a
+policy with NaN weights) counts as unstable and in collision, so its path is never clean and
+never a success (`PathStates.nonfinite`; NaN comparisons alone would leave every flag unset).
 """
 
 from __future__ import annotations
@@ -38,6 +42,20 @@ class PathStates:
     unstable: torch.Tensor  # (T+1, N) bool
     q_final: torch.Tensor  # (N, 13)
     hands_final: torch.Tensor  # (N, 2, 3)
+    nonfinite: torch.Tensor | None = None  # (T+1, N) bool: a non-finite configuration at
+    #                                         that step (more are found from dist and margin)
+
+    def __post_init__(self) -> None:
+        """Mark every step with a non-finite distance or margin (and, at the end, a non-finite
+        final configuration or hand position) as unstable and collided."""
+        bad = ~torch.isfinite(self.dist).all(-1) | ~torch.isfinite(self.margin)
+        bad[-1] |= ~torch.isfinite(self.q_final).all(-1) | \
+            ~torch.isfinite(self.hands_final).flatten(1).all(-1)
+        if self.nonfinite is not None:
+            bad = bad | self.nonfinite
+        self.nonfinite = bad
+        self.unstable = self.unstable | bad
+        self.collided = self.collided | bad
 
     @property
     def violation(self) -> torch.Tensor:
@@ -53,7 +71,8 @@ def from_trajectory(traj) -> PathStates:
     """PathStates of a `kin_train.rollout.Trajectory`."""
     return PathStates(traj.dist.double().cpu(), traj.margin.double().cpu(), traj.collided.cpu(),
                       traj.unstable.cpu(), traj.q[-1].double().cpu(),
-                      traj.hands[-1].double().cpu())
+                      traj.hands[-1].double().cpu(),
+                      nonfinite=~torch.isfinite(traj.q).all(-1).cpu())
 
 
 def success_summary(states: PathStates) -> dict[str, float]:
@@ -106,7 +125,7 @@ def evaluate_path(
     return PathStates(
         dist=dist_flat[src], margin=margin_t, collided=torch.cat(collided)[src],
         unstable=margin_t < min_margin, q_final=q_path[-1].double().cpu(),
-        hands_final=hands_t[src[-1]],
+        hands_final=hands_t[src[-1]], nonfinite=~torch.isfinite(q_path).all(-1).cpu(),
     )
 
 
@@ -136,6 +155,7 @@ def per_pair_arrays(states: PathStates, tolerance: float = 0.01) -> dict[str, np
         "collided": states.collided.numpy(),
         "margin_min": states.margin.amin(0).numpy(),
         "steps_to_reach": steps_to_reach,
+        "non_finite": states.nonfinite.any(0).numpy(),
     }
     for key, tol in SUCCESS_TOLERANCES_M.items():
         out[f"success_{key}"] = states.succeeded(tol).numpy()
@@ -154,10 +174,22 @@ def compute_metrics(
     `solve_time_s` is the wall time of the whole solve; with `time_per_pair_s (N,)` (a
     sequential solver) the per-pair statistics come from it, else the time per pair is
     `solve_time_s / N` (all pairs solved at once)."""
-    arrays = per_pair_arrays(states, tolerance)
+    return metrics_from_arrays(per_pair_arrays(states, tolerance), solve_time_s, iterations,
+                               time_per_pair_s, tolerance)
+
+
+def metrics_from_arrays(
+    arrays: dict[str, np.ndarray],
+    solve_time_s: float,
+    iterations: np.ndarray | torch.Tensor | None = None,
+    time_per_pair_s: np.ndarray | torch.Tensor | None = None,
+    tolerance: float = 0.01,
+) -> dict:
+    """`compute_metrics` from the per-pair arrays of `per_pair_arrays` (with `tolerance`):
+    what an evaluation run in chunks joins before judging the whole set."""
     n = arrays["success"].shape[0]
     dist = arrays["dist_final"]
-    unstable, collided = states.unstable.numpy(), states.collided.numpy()
+    unstable, collided = arrays["unstable"], arrays["collided"]
     steps = arrays["steps_to_reach"]
     reached = steps >= 0
     clean = ~arrays["violation"].any(axis=0)
@@ -180,7 +212,8 @@ def compute_metrics(
             "unstable": float(unstable[-1].mean()),
             "collision": float(collided[-1].mean()),
         },
-        "min_margin_mm": float(states.margin.min()) * 1e3,
+        "non_finite_path": float(arrays["non_finite"].mean()),
+        "min_margin_mm": float(arrays["margin_min"].min()) * 1e3,
         "min_margin_mm_median": float(np.median(arrays["margin_min"])) * 1e3,
         "steps_to_reach": {
             "reached_fraction": float(reached.mean()),
@@ -188,7 +221,7 @@ def compute_metrics(
             "median": float(np.median(steps[reached])) if reached.any() else float("nan"),
             "p95": float(np.percentile(steps[reached], 95)) if reached.any() else float("nan"),
         },
-        "trajectory_steps": int(states.dist.shape[0] - 1),
+        "trajectory_steps": int(arrays["violation"].shape[0] - 1),
         "solve_time_s": float(solve_time_s),
     }
     if iterations is not None:
