@@ -5,9 +5,16 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 PRESET ?= default
 RUN ?=
-SECONDS_BUDGET ?=
+# ROBOT: a name in robot/configs/ (humanoid27, poppy_humanoid, unitree_g1) or a config path.
+ROBOT ?= humanoid27
+# The folder that holds the public robot descriptions the configs name as $ROBOT_DESCRIPTIONS
+# (default: the checkout beside this project, if there is one).
+ROBOT_DESCRIPTIONS ?= $(abspath ../shared/robots)
+export ROBOT_DESCRIPTIONS
+# per-robot file names: the project's own robot keeps the plain ones
+SUFFIX := $(if $(filter humanoid27,$(ROBOT)),,_$(notdir $(basename $(ROBOT))))
 
-.PHONY: install test test-all lint bench train eval transfer-test goals urdf clean
+.PHONY: install test test-all lint bench train eval transfer-test check-robot urdf clean
 
 install: $(STAMP)
 
@@ -28,19 +35,22 @@ lint: install
 	$(PY) -m ruff check robot kin_train dyn_test tests benchmarks
 
 bench: install
-	$(PY) benchmarks/bench_env.py --out benchmarks/results.json
+	$(PY) benchmarks/bench_env.py --robot $(ROBOT) --out benchmarks/results$(SUFFIX).json
 
 urdf: install
 	$(PY) -m robot.build_urdf
 
+check-robot: install
+	$(PY) -m robot.check $(ROBOT)
+
 train: install
-	$(PY) -m kin_train.train --preset $(PRESET) $(if $(RUN),--run-dir $(RUN),)
+	$(PY) -m kin_train.train --preset $(PRESET) --robot $(ROBOT) $(if $(RUN),--run-dir $(RUN),)
 
 eval: install
-	$(PY) -m kin_train.evaluate_all $(if $(RUN),--run-dir $(RUN),)
+	$(PY) -m kin_train.evaluate_all --robot $(ROBOT) $(if $(RUN),--run-dir $(RUN),)
 
 transfer-test: install
-	$(PY) -m dyn_test.transfer --goals runs/transfer_goals.npz --generate-goals --out runs/transfer/transfer --episodes 100 $(TRANSFER_ARGS)
+	$(PY) -m dyn_test.transfer --robot $(ROBOT) --goals runs/transfer_goals$(SUFFIX).npz --generate-goals --out runs/transfer$(SUFFIX)/transfer --episodes 100 $(TRANSFER_ARGS)
 
 clean:
 	rm -rf $(VENV)

@@ -1,6 +1,6 @@
 """Env-steps/s of the batched reach environment vs a MuJoCo per-configuration loop.
 
-    python benchmarks/bench_env.py --out benchmarks/results.json     (make bench)
+    python benchmarks/bench_env.py --out benchmarks/results.json [--robot NAME]   (make bench)
 
 Measured in one run on this machine: the full env step (integration, FK, CoM/ZMP margin, box
 self-collision on the checked pairs, reward, auto-reset) at N = 1, 64, 1024, 16384, eager and
@@ -21,16 +21,17 @@ import mujoco
 import numpy as np
 import torch
 
-import robot
 from kin_train.env import EnvConfig, ReachEnv
 from kin_train.model import KinematicModel
+from robot import RobotModel, load_robot
+from robot.cli import add_robot_argument
 
 
-def bench_env(n: int, compile: bool, seconds: float) -> float:
+def bench_env(robot: RobotModel, n: int, compile: bool, seconds: float) -> float:
     env = ReachEnv(EnvConfig(num_envs=n, pool_size=4096), torch.Generator().manual_seed(0),
-                   compile=compile)
+                   model=KinematicModel(robot), compile=compile)
     g = torch.Generator().manual_seed(1)
-    actions = torch.rand(16, n, 13, generator=g) * 2 - 1
+    actions = torch.rand(16, n, robot.n, generator=g) * 2 - 1
     with torch.no_grad():
         for k in range(5):  # warm-up (and compilation)
             env.step(actions[k % 16])
@@ -41,9 +42,12 @@ def bench_env(n: int, compile: bool, seconds: float) -> float:
     return steps * n / (time.perf_counter() - start)
 
 
-def mujoco_model(pairs: list[tuple[str, str]]) -> mujoco.MjModel:
-    """The URDF in MuJoCo with collisions restricted to the checked link pairs."""
-    spec = mujoco.MjSpec.from_file(str(robot.URDF_PATH))
+def mujoco_model(robot: RobotModel) -> mujoco.MjModel:
+    """The URDF in MuJoCo (its own collision geometry) with collisions restricted to the
+    checked link pairs; the base welded to the world."""
+    spec = mujoco.MjSpec.from_string(robot.source.clean_text(
+        mujoco='<compiler fusestatic="false" discardvisual="true" strippath="false"/>'))
+    pairs = robot.pairs
     bodies = [b.name for b in spec.bodies if b.name and b.name != "world"]
     wanted = {frozenset(p) for p in pairs}
     for i, a in enumerate(bodies):
@@ -55,8 +59,8 @@ def mujoco_model(pairs: list[tuple[str, str]]) -> mujoco.MjModel:
     return spec.compile()
 
 
-def bench_mujoco(pairs, seconds: float) -> float:
-    model = mujoco_model(pairs)
+def bench_mujoco(robot: RobotModel, seconds: float) -> float:
+    model = mujoco_model(robot)
     data = mujoco.MjData(model)
     lo, hi = model.jnt_range[:, 0], model.jnt_range[:, 1]
     rng = np.random.default_rng(0)
@@ -72,7 +76,8 @@ def bench_mujoco(pairs, seconds: float) -> float:
 
 
 def bench_fcl(model: KinematicModel, seconds: float) -> float:
-    q = model.lower + (model.upper - model.lower) * torch.rand(200, 13, dtype=torch.float64)
+    q = model.lower + (model.upper - model.lower) * torch.rand(200, model.n_joints,
+                                                               dtype=torch.float64)
     n, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
         model.boxes.fcl_collisions(q.numpy())
@@ -85,18 +90,21 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results.json"))
     parser.add_argument("--seconds", type=float, default=3.0, help="time per measurement")
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024, 16384])
+    add_robot_argument(parser)
     args = parser.parse_args()
     torch.set_num_threads(2)
-    model = KinematicModel(dtype=torch.float64)
-    results = {"machine": f"{platform.machine()}, {torch.get_num_threads()} threads, torch "
-                          f"{torch.__version__}, mujoco {mujoco.__version__}",
+    robot = load_robot(args.robot)
+    model = KinematicModel(robot, dtype=torch.float64)
+    results = {"robot": robot.name, "machine": f"{platform.machine()}, "
+               f"{torch.get_num_threads()} threads, torch {torch.__version__}, mujoco "
+               f"{mujoco.__version__}, {torch.backends.cpu.get_cpu_capability()}",
                "date": time.strftime("%Y-%m-%d"), "checked_pairs": model.n_pairs}
-    results["mujoco_loop_configs_per_s"] = bench_mujoco(model.pairs, args.seconds)
+    results["mujoco_loop_configs_per_s"] = bench_mujoco(robot, args.seconds)
     results["fcl_configs_per_s"] = bench_fcl(model, args.seconds)
     eager, compiled = {}, {}
     for n in args.sizes:
-        eager[str(n)] = bench_env(n, False, args.seconds)
-        compiled[str(n)] = bench_env(n, True, args.seconds)
+        eager[str(n)] = bench_env(robot, n, False, args.seconds)
+        compiled[str(n)] = bench_env(robot, n, True, args.seconds)
         print(f"N={n:6d}  eager {eager[str(n)]:12,.0f}  compiled {compiled[str(n)]:12,.0f} "
               "env-steps/s", flush=True)
     best = {n: max(eager[n], compiled[n]) for n in eager}

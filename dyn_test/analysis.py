@@ -20,23 +20,23 @@ import copy
 import mujoco
 import numpy as np
 
-import robot
 from dyn_test.contacts import cop_margin
-from dyn_test.scene import SceneIndex, set_standing
+from dyn_test.scene import Scene, set_standing
 
 
 class CommandedZMP:
     """Rigid-stance ZMP of commanded trajectories for one scene model."""
 
-    def __init__(self, model: mujoco.MjModel):
-        self.model = copy.deepcopy(model)
+    def __init__(self, scene: Scene):
+        self.robot = scene.robot
+        self.model = copy.deepcopy(scene.model)
         self.data = mujoco.MjData(self.model)
-        self.idx = SceneIndex(self.model)
+        self.idx = scene.index
         self.dofs = self.idx.joint_dof[self.idx.upper_in_all]
         self.root = self.idx.base_body
         self.mass = float(self.model.body_subtreemass[self.root])
         self.g = float(-self.model.opt.gravity[2])
-        set_standing(self.model, self.data)
+        set_standing(self.model, self.data, self.robot)
         mujoco.mj_kinematics(self.model, self.data)
         from dyn_test.contacts import support_polygon
 
@@ -45,7 +45,7 @@ class CommandedZMP:
     def _momentum(self, q: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray,
                                                                   np.ndarray]:
         m, d = self.model, self.data
-        set_standing(m, d, q)
+        set_standing(m, d, self.robot, q)
         d.qvel[self.dofs] = v
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
@@ -55,11 +55,12 @@ class CommandedZMP:
         P = self.mass * d.subtree_linvel[self.root]
         return P, d.subtree_angmom[self.root] + np.cross(c, P), c
 
-    def __call__(self, q_target: np.ndarray, dt: float = robot.CONTROL_DT
+    def __call__(self, q_target: np.ndarray, dt: float | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
-        """`q_target (T+1, 13)` -> (zmp (T+1, 2), margin (T+1,)). Step k is the mean over the
+        """`q_target (T+1, n)` -> (zmp (T+1, 2), margin (T+1,)). Step k is the mean over the
         period ending at k, whose velocity (q_k - q_{k-1}) / dt starts at its beginning; step
         0 is the quasi-static ZMP of the start."""
+        dt = self.robot.control_dt if dt is None else dt
         Q = np.asarray(q_target, dtype=float)
         T = len(Q) - 1
         V = np.zeros((T + 1, Q.shape[1]))  # V[k]: velocity during the period ending at k

@@ -2,7 +2,7 @@
 
 All functions read `mujoco.MjModel` / `mujoco.MjData` after a step or `mj_forward` (so that
 the contact list and the constraint forces belong together) and use `dyn_test.scene.SceneIndex`
-for the addresses. World frame as everywhere (robot/__init__.py).
+for the addresses. World frame as everywhere (docs/design.md).
 """
 
 from __future__ import annotations
@@ -14,9 +14,8 @@ import numpy as np
 import torch
 from scipy.spatial import ConvexHull
 
-import robot
 from dyn_test.scene import SceneIndex
-from kin_train.model import polygon_margin
+from kin_train.api import polygon_margin
 
 
 @dataclass
@@ -65,13 +64,11 @@ def foot_forces(model: mujoco.MjModel, data: mujoco.MjData, idx: SceneIndex,
 
 
 def sole_corners(data: mujoco.MjData, idx: SceneIndex) -> np.ndarray:
-    """(8, 2) world x-y corners of both sole rectangles at their current poses."""
-    hx, hy = robot.SOLE_HALF_EXTENTS
-    local = np.array([[-hx, -hy, 0.0], [hx, -hy, 0.0], [hx, hy, 0.0], [-hx, hy, 0.0]])
+    """(V, 2) world x-y vertices of both sole polygons at the feet's current poses."""
     out = []
-    for s in idx.sole_sites:
-        R = data.site_xmat[s].reshape(3, 3)
-        out.append(local @ R.T + data.site_xpos[s])
+    for body, local in zip(idx.foot_bodies, idx.sole_local, strict=True):
+        R = data.xmat[body].reshape(3, 3)
+        out.append(local @ R.T + data.xpos[body])
     return np.concatenate(out)[:, :2]
 
 

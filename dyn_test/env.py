@@ -8,8 +8,8 @@ control-suite loop is the thinner one. What composer would add, per-substep hook
 `SubstepMonitor`: contact events that last less than a control period (a forearm knocking
 the torso) are not missed, and the centre of pressure is averaged over the period.
 
-One control step (robot.CONTROL_DT, 25 physics steps of 2 ms):
-  1. `ReachTask.before_step`, the velocity-level controller: the policy's action (13,) in
+One control step (the robot's control period, e.g. 25 physics steps of 2 ms):
+  1. `ReachTask.before_step`, the velocity-level controller: the policy's action (n,) in
      [-1, 1] times each joint's velocity limit is the commanded joint velocity v; the target
      is integrated as in the kinematic env, q_target += v * dt clipped to the joint limits
      (`ReachTask.integrate`, tested equal to `kin_train.env.ReachEnv.integrate`). Optionally
@@ -24,8 +24,8 @@ One control step (robot.CONTROL_DT, 25 physics steps of 2 ms):
      `SubstepMonitor` reads the contacts. Then mj_forward, so that every derived quantity
      belongs to the final state. MuJoCo warnings (a diverging simulation) raise dm_control's
      PhysicsError, which the episode runner turns into a failed episode.
-  3. `ReachTask.get_observation`: the policy's 30-dim observation, laid out by
-     `kin_train.observation.build_observation` (the same code path as the kinematic env) from
+  3. `ReachTask.get_observation`: the policy's observation (n + 17), laid out by
+     `kin_train.api.build_observation` (the same code path as the kinematic env) from
      MuJoCo state: measured joint angles, hand and spine-top sites, the goals, the collision
      flag (a checked-pair self-contact during the period) and the stability flag (the period's
      mean CoP closer than EnvConfig().min_margin to the support polygon's edge, or outside).
@@ -50,7 +50,6 @@ from dm_control.rl import control
 from dm_control.suite import base
 from dm_env import specs
 
-import robot
 from dyn_test.contacts import (
     ContactSets,
     classify_contacts,
@@ -59,16 +58,9 @@ from dyn_test.contacts import (
     support_polygon,
 )
 from dyn_test.governor import GovernorConfig, ZMPGovernor
-from dyn_test.scene import SceneConfig, SceneIndex, build_model, set_standing
-from kin_train.env import EnvConfig, reward_terms
-from kin_train.observation import ACT_DIM, build_observation
-
-
-def checked_pairs() -> list[tuple[str, str]]:
-    """The kinematic model's checked self-collision link pairs (kin_train's collision boxes)."""
-    from kin_train.collision import CollisionBoxes
-
-    return list(CollisionBoxes().pairs)
+from dyn_test.scene import Scene, SceneConfig, SceneIndex, set_standing
+from kin_train.api import EnvConfig, build_observation, reward_terms
+from robot import RobotModel
 
 
 @dataclass(frozen=True)
@@ -100,8 +92,8 @@ class DynConfig:
     """CoP margin (m) below which a step counts as unstable (the kinematic env's)."""
     tolerance: float = EnvConfig().tolerance
     """Reach tolerance (m) of success (the kinematic env's)."""
-    fall_height: float = 0.8 * robot.BASE_POSITION_STANDING[2]
-    """A fall: the pelvis lower than this (m)."""
+    fall_height: float = 0.8
+    """A fall: the base lower than this fraction of its standing height."""
     fall_tilt: float = 0.35
     """A fall: the pelvis z axis tilted from vertical by more than this (rad)."""
     start_noise: float = 0.0
@@ -196,6 +188,10 @@ class HumanoidPhysics(dm_mujoco.Physics):
                     self.monitor(d)
             mujoco.mj_forward(m, d)
 
+    #: Physics steps per control period and the robot's scene (set by `make_physics`).
+    period: int = 1
+    scene: Scene | None = None
+
     def settle(self, seconds: float, gravity_ramp: float = 0.0) -> None:
         """Step with the current controls for `seconds`, gravity rising linearly from zero over
         the first `gravity_ramp` seconds (monitor records the last period)."""
@@ -212,7 +208,7 @@ class HumanoidPhysics(dm_mujoco.Physics):
         finally:
             m.opt.gravity[:] = g
         n = int(round(seconds / dt)) - n_ramp
-        period = int(round(robot.CONTROL_DT / dt))
+        period = self.period
         while n > 0:
             self.step(min(period, n))
             n -= period
@@ -224,8 +220,8 @@ class HumanoidPhysics(dm_mujoco.Physics):
 class StepRecord:
     """What one control step looked like (the end of the period, or over it)."""
 
-    q: np.ndarray  # (13,) measured upper-body angles
-    q_target: np.ndarray  # (13,) commanded targets
+    q: np.ndarray  # (n,) measured angles of the controlled joints
+    q_target: np.ndarray  # (n,) commanded targets
     hands: np.ndarray  # (2, 3) hand sites
     spine_top: np.ndarray  # (3,)
     cop: np.ndarray  # (2,) period-mean CoP, NaN without load
@@ -235,8 +231,8 @@ class StepRecord:
     collision_pairs: list[tuple[str, str]]
     other_self_contacts: int  # substep-contacts between robot geoms outside the checked pairs
     non_sole_floor: int  # substep-contacts of non-foot robot geoms with the floor
-    base_height: float  # m, pelvis origin
-    base_tilt: float  # rad, pelvis z axis from vertical
+    base_height: float  # m, base origin
+    base_tilt: float  # rad, base's world-up axis from vertical
     slip: np.ndarray  # (2,) horizontal displacement of each sole since the episode start, m
     normal_force: float  # N, mean total normal force on the feet over the period
 
@@ -244,35 +240,41 @@ class StepRecord:
 class ReachTask(base.Task):
     """Reach both goals with both hands while standing; see the module docstring."""
 
-    def __init__(self, config: DynConfig | None = None, random=None,
+    def __init__(self, robot: RobotModel, config: DynConfig | None = None, random=None,
                  pairs: list[tuple[str, str]] | None = None):
         super().__init__(random=random)
+        self.robot = robot
         self.cfg = config or DynConfig()
-        self._pairs = checked_pairs() if pairs is None else pairs
-        self._lower = robot.UPPER_BODY_LOWER.copy()
-        self._upper = robot.UPPER_BODY_UPPER.copy()
-        self._vel = robot.UPPER_BODY_VELOCITY.copy()
-        self._dt = robot.CONTROL_DT
-        self.q_start = robot.UPPER_BODY_STANDING.copy()
+        self._pairs = list(robot.pairs) if pairs is None else pairs
+        self._lower = robot.lower.copy()
+        self._upper = robot.upper.copy()
+        self._vel = robot.velocity.copy()
+        self._dt = robot.control_dt
+        self.n = robot.n
+        self.q_start = robot.q_standing.copy()
+        # the base's world-up axis in its own frame (tilt) and its standing height (falls)
+        self._base_up = robot.T_world_base[2, :3].copy()
+        self._fall_height = self.cfg.fall_height * float(robot.T_world_base[2, 3])
         self.goals = np.zeros((2, 3))
         self.q_target = self.q_start.copy()
         self.record: StepRecord | None = None
         self._idx: SceneIndex | None = None
         self._sole_start = np.zeros((2, 2))
         self._q_prev = self.q_target.copy()
-        self._v = np.zeros(ACT_DIM)
+        self._v = np.zeros(self.n)
         self._period = 0  # control periods since the episode start
         self._upper_act = np.zeros(0, dtype=int)
-        self._ff = np.zeros(ACT_DIM)
-        self._inv_kp = np.zeros(ACT_DIM)
+        self._ff = np.zeros(self.n)
+        self._inv_kp = np.zeros(self.n)
         self._upper_dof = np.zeros(0, dtype=int)
         self.governor = None if self.cfg.zmp_governor is None else ZMPGovernor(
-            self.cfg.zmp_governor, self.cfg.min_margin, compile=self.cfg.governor_compile)
+            robot, self.cfg.zmp_governor, self.cfg.min_margin,
+            compile=self.cfg.governor_compile)
 
     # --- episode set-up -------------------------------------------------------------------
     def set_episode(self, q_start: np.ndarray, goals: np.ndarray) -> None:
-        """The next episode's start configuration (13,) and goals (2, 3), world frame."""
-        q_start = np.asarray(q_start, dtype=float).reshape(ACT_DIM)
+        """The next episode's start configuration (n,) and goals (2, 3), world frame."""
+        q_start = np.asarray(q_start, dtype=float).reshape(self.n)
         goals = np.asarray(goals, dtype=float).reshape(2, 3)
         if not (np.all(np.isfinite(q_start)) and np.all(np.isfinite(goals))):
             raise ValueError("set_episode: q_start and goals must be finite")
@@ -281,7 +283,7 @@ class ReachTask(base.Task):
     def attach(self, physics: HumanoidPhysics) -> None:
         """Bind the task to a physics (addresses, contact sets, monitor)."""
         m = physics.model.ptr
-        self._idx = SceneIndex(m)
+        self._idx = physics.scene.index
         self._upper_act = self._idx.actuators[self._idx.upper_in_all]
         kp = m.actuator_gainprm[self._upper_act, 0]
         self._ff = -m.actuator_biasprm[self._upper_act, 2] / kp  # kv / kp, s
@@ -297,13 +299,13 @@ class ReachTask(base.Task):
         m, d, idx = physics.model.ptr, physics.data.ptr, self._idx
         q0 = self.q_start
         if self.cfg.start_noise > 0:
-            q0 = q0 + self.random.uniform(-self.cfg.start_noise, self.cfg.start_noise, ACT_DIM)
+            q0 = q0 + self.random.uniform(-self.cfg.start_noise, self.cfg.start_noise, self.n)
         q0 = np.clip(q0, self._lower, self._upper)
-        set_standing(m, d, q0)
+        set_standing(m, d, self.robot, q0)
         m.site_pos[idx.goal_sites] = self.goals
         self.q_target = q0.copy()
         self._q_prev = q0.copy()
-        self._v = np.zeros(ACT_DIM)
+        self._v = np.zeros(self.n)
         self._period = 0
         if self.governor is not None:
             self.governor.reset(q0)
@@ -317,7 +319,7 @@ class ReachTask(base.Task):
 
     # --- control --------------------------------------------------------------------------
     def action_spec(self, physics) -> specs.BoundedArray:
-        return specs.BoundedArray((ACT_DIM,), np.float64, -1.0, 1.0, name="joint_velocity")
+        return specs.BoundedArray((self.n,), np.float64, -1.0, 1.0, name="joint_velocity")
 
     def integrate(self, q_target: np.ndarray, action: np.ndarray) -> np.ndarray:
         """q_target + v * dt, v = clip(action, -1, 1) * velocity limit, clipped to the limits
@@ -326,7 +328,7 @@ class ReachTask(base.Task):
         return np.clip(q_target + v * self._dt, self._lower, self._upper)
 
     def before_step(self, action, physics: HumanoidPhysics) -> None:
-        action = np.asarray(action, dtype=float).reshape(ACT_DIM)
+        action = np.asarray(action, dtype=float).reshape(self.n)
         if not np.all(np.isfinite(action)):
             raise ValueError("the policy returned a non-finite action")
         self._q_prev = self.q_target
@@ -378,7 +380,7 @@ class ReachTask(base.Task):
             other_self_contacts=mon.other_self,
             non_sole_floor=mon.non_sole_floor,
             base_height=float(d.xpos[idx.base_body, 2]),
-            base_tilt=float(np.arccos(np.clip(R[2, 2], -1.0, 1.0))),
+            base_tilt=float(np.arccos(np.clip((R @ self._base_up)[2], -1.0, 1.0))),
             slip=np.linalg.norm(d.site_xpos[idx.sole_sites, :2] - self._sole_start, axis=-1),
             normal_force=mon.normal / max(mon.substeps, 1),
         )
@@ -389,11 +391,11 @@ class ReachTask(base.Task):
 
     def fell(self, rec: StepRecord | None = None) -> bool:
         rec = rec or self.record
-        return (rec.base_height < self.cfg.fall_height or rec.base_tilt > self.cfg.fall_tilt
+        return (rec.base_height < self._fall_height or rec.base_tilt > self.cfg.fall_tilt
                 or rec.non_sole_floor > 0)
 
     def observation_tensor(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-        """The policy observation (1, 30) of the current record, via build_observation."""
+        """The policy observation (1, n + 17) of the current record, via build_observation."""
         rec = self.record
 
         def t(x) -> torch.Tensor:
@@ -419,20 +421,25 @@ class ReachTask(base.Task):
         return None
 
 
-def make_physics(config: DynConfig | None = None) -> HumanoidPhysics:
+def make_physics(robot: RobotModel, config: DynConfig | None = None) -> HumanoidPhysics:
     cfg = config or DynConfig()
-    return HumanoidPhysics.from_model(wrapper.MjModel(build_model(cfg.scene)))
+    scene = Scene.build(robot, cfg.scene)
+    physics = HumanoidPhysics.from_model(wrapper.MjModel(scene.model))
+    physics.scene = scene
+    physics.period = scene.n_substeps
+    return physics
 
 
-def make_environment(config: DynConfig | None = None, seed: int | None = None,
-                     pairs: list[tuple[str, str]] | None = None
+def make_environment(robot: RobotModel, config: DynConfig | None = None,
+                     seed: int | None = None, pairs: list[tuple[str, str]] | None = None
                      ) -> tuple[control.Environment, ReachTask]:
-    """A control.Environment of the reach task; returns (env, task). Call
+    """A control.Environment of the reach task of `robot`; returns (env, task). Call
     `task.set_episode(q_start, goals)` before each `env.reset()`."""
     cfg = config or DynConfig()
-    physics = make_physics(cfg)
-    task = ReachTask(cfg, random=np.random.RandomState(seed), pairs=pairs)
+    physics = make_physics(robot, cfg)
+    task = ReachTask(robot, cfg, random=np.random.RandomState(seed), pairs=pairs)
     task.attach(physics)
-    env = control.Environment(physics, task, time_limit=(cfg.episode_length + 1) * robot.CONTROL_DT,
-                              control_timestep=robot.CONTROL_DT, legacy_step=False)
+    env = control.Environment(physics, task,
+                              time_limit=(cfg.episode_length + 1) * robot.control_dt,
+                              control_timestep=robot.control_dt, legacy_step=False)
     return env, task

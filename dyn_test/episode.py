@@ -23,8 +23,8 @@ class EpisodeResult:
     """Per-step arrays (index 0: the start, after settling; length T+1, shorter after a fall
     or divergence) and the episode's verdicts."""
 
-    q: np.ndarray  # (T+1, 13) measured upper-body angles
-    q_target: np.ndarray  # (T+1, 13)
+    q: np.ndarray  # (T+1, n) measured angles of the controlled joints
+    q_target: np.ndarray  # (T+1, n)
     hands: np.ndarray  # (T+1, 2, 3)
     goals: np.ndarray  # (2, 3)
     dist: np.ndarray  # (T+1, 2) per-hand distance to its goal, m
@@ -96,7 +96,7 @@ class EpisodeResult:
 def run_episode(env, task: ReachTask, policy: Policy, q_start, goals,
                 steps: int | None = None, obs_dtype: torch.dtype = torch.float32
                 ) -> EpisodeResult:
-    """Reset `env` to `q_start (13,)` with `goals (2, 3)` and run `policy` for `steps`
+    """Reset `env` to `q_start (n,)` with `goals (2, 3)` and run `policy` for `steps`
     control steps (default: the task's episode length). Torch runs on one intra-op thread
     meanwhile (one observation at a time: a thread pool only adds latency)."""
     threads = torch.get_num_threads()
@@ -150,7 +150,7 @@ def _collect(records, qpos, goals, steps, fell, fall_step, diverged, message, ta
     hands = arr("hands", (2, 3))
     pairs = sorted({p for r in records for p in r.collision_pairs})
     return EpisodeResult(
-        q=arr("q", (13,)), q_target=arr("q_target", (13,)), hands=hands, goals=goals,
+        q=arr("q", (task.n,)), q_target=arr("q_target", (task.n,)), hands=hands, goals=goals,
         dist=np.linalg.norm(hands - goals[None], axis=-1) if len(hands) else np.zeros((0, 2)),
         cop=arr("cop", (2,)), cop_margin=arr("cop_margin"),
         unstable=np.array([task.unstable(r) for r in records], dtype=bool),

@@ -24,10 +24,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-import robot
-from kin_train.dynamics import MomentumZMP
-from kin_train.env import EnvConfig
-from kin_train.model import KinematicModel
+from kin_train.api import EnvConfig, KinematicModel, MomentumZMP
+from robot import RobotModel
 
 
 @dataclass(frozen=True)
@@ -57,33 +55,33 @@ class GovernorConfig:
 class ZMPGovernor:
     """Scales each period's commanded step so that its momentum ZMP keeps a margin."""
 
-    def __init__(self, config: GovernorConfig | None = None,
+    def __init__(self, robot: RobotModel, config: GovernorConfig | None = None,
                  min_margin: float = EnvConfig().min_margin, compile: bool = False):
         self.cfg = config or GovernorConfig()
         self.min_margin = float(min_margin)  # the stability margin the task judges by (m)
-        self.model = KinematicModel(dtype=torch.float64)
-        self.zmp = MomentumZMP(self.model, robot.CONTROL_DT, compile=compile)
+        self.model = KinematicModel(robot, dtype=torch.float64)
+        self.zmp = MomentumZMP(self.model, robot.control_dt, compile=compile)
         self.fractions = torch.tensor(self.cfg.fractions, dtype=torch.float64)
         self.threshold = self.min_margin + self.cfg.buffer
         self.slowed = 0  # periods slowed since the last reset
         self.short = 0  # periods where no fraction kept min_margin (the best one was taken)
 
     def reset(self, q: np.ndarray) -> None:
-        """At rest at the commanded configuration `q (13,)` (an episode's start)."""
+        """At rest at the commanded configuration `q (n,)` (an episode's start)."""
         self.zmp.restart(torch.as_tensor(np.asarray(q, dtype=float))[None])
         self.slowed = self.short = 0
 
     @torch.no_grad()
     def __call__(self, q_prev: np.ndarray, q_next: np.ndarray) -> tuple[np.ndarray, float, float]:
-        """The commanded step `q_prev (13,) -> q_next (13,)` -> the configuration to command
-        instead (13,), the fraction taken and its momentum ZMP margin (m). Advances the
+        """The commanded step `q_prev (n,) -> q_next (n,)` -> the configuration to command
+        instead (n,), the fraction taken and its momentum ZMP margin (m). Advances the
         momentum state by the step taken."""
         z = self.zmp
         if z.p1 is None:
             raise RuntimeError("ZMPGovernor: call reset(q) at the start of an episode")
         a = torch.as_tensor(np.asarray(q_prev, dtype=float))
         b = torch.as_tensor(np.asarray(q_next, dtype=float))
-        cand = a[None] + self.fractions[:, None] * (b - a)[None]  # (F, 13)
+        cand = a[None] + self.fractions[:, None] * (b - a)[None]  # (F, n)
         f = cand.shape[0]
         state = [x.expand(f, *x.shape[1:]) for x in (z.p1, z.R1, z.c1, z.L1, z.Pz1)]
         _, margin, *after = z._step(cand, *state)

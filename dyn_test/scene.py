@@ -1,43 +1,46 @@
-"""The MuJoCo scene of the standing humanoid, built from the same URDF as the kinematic model.
+"""The MuJoCo scene of a standing humanoid, built from the same URDF as the kinematic model.
 
-Construction (MjSpec directly, not dm_control.mjcf): `mujoco.MjSpec.from_file` imports
-`robot/humanoid27.urdf`. MuJoCo's URDF importer keeps the root link (`pelvis`) as a body
-without a joint, which `compile()` then fuses into the world body (fusestatic), so the robot
-would be bolted to the ground. We give that body a free joint *inside the imported spec*
-(`spec.body("pelvis").add_freejoint()`) and place it at `robot.BASE_POSITION_STANDING`: the
-tree stays exactly the importer's, with no XML rewriting and no re-parenting of bodies. The
-rest is added to the same spec: sites at the URDF's massless frames (hands, spine top, soles,
-head top; the importer keeps them only as anonymous `<frame>`s, so their offsets are read from
-the URDF's fixed joints with yourdfpy), the floor, lights, a camera, visual-only goal sites,
-visual-only joint housings, the 27 position actuators and the contact filter. The compiled
-`MjModel` is handed to dm_control through `dm_control.mujoco.Physics.from_model` (see
-`dyn_test.env`). dm_control.mjcf would need a round trip through XML text and has no URDF
-importer of its own; MjSpec is MuJoCo's native model-editing API and keeps one source of truth.
+Construction (MjSpec directly, not dm_control.mjcf): MuJoCo's URDF importer reads the robot's
+URDF (`RobotModel.source.clean_text`: meshes resolved, floating base joints removed) with static
+bodies kept as bodies (`fusestatic="false"`), so every URDF link is a body of the same name.
+The base body (the URDF's root) gets a free joint *inside the imported spec* and is placed at
+`RobotModel.T_world_base`: the tree stays exactly the importer's, with no re-parenting of
+bodies. The rest is added to the same spec from the robot's config: sites at the hand and spine
+points and the sole centres, the floor, lights, a camera scaled to the robot's height,
+visual-only goal sites, visual-only joint housings, a position actuator per movable joint and
+the contact filter. The compiled `MjModel` is handed to dm_control through
+`dm_control.mujoco.Physics.from_model` (see `dyn_test.env`). dm_control.mjcf would need a round
+trip through XML text and has no URDF importer of its own; MjSpec is MuJoCo's native
+model-editing API and keeps one source of truth.
 
 Contacts: every robot geom collides with the floor. Self-contacts are generated between every
-pair of robot geoms except (a) geometric neighbours: the nearest ancestors that carry geometry,
-across the massless-shape joint housings (the same rule as the kinematic model's collision
-boxes), and (b) pairs already touching in the standing pose. Which of the generated
-self-contacts *count* as a self-collision is decided by `dyn_test.contacts` from the kinematic
-model's checked pairs.
+pair of robot geoms except (a) geometric neighbours: the nearest ancestors that carry geometry
+(the same rule as the kinematic model's collision boxes), and (b) pairs already touching in
+the standing pose. Which of the generated self-contacts *count* as a self-collision is decided
+by `dyn_test.contacts` from the kinematic model's checked pairs. MuJoCo collides meshes by
+their convex hulls, which lie inside the kinematic model's boxes.
 
-Actuators: one MuJoCo `position` actuator per joint (all 27), force-limited to the URDF effort
-limit. Gains and servo parameters are per joint group (legs, torso, arms, head), see
-`SceneConfig`.
+Actuators: one MuJoCo `position` actuator per movable joint, force-limited to the URDF effort
+limit, with gains by the joint's role (held, shared by both arms, arm; `SceneConfig`):
+kp = effort / saturation, kv = time_constant * kp, so the same settings serve robots of any
+size (a servo reaches its effort limit at `saturation` rad of error).
 """
 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
 
-import robot
+from robot import RobotModel
 
 FLOOR = "floor"
 GOAL_SITES: tuple[str, str] = ("goal_left", "goal_right")
+HAND_SITES: tuple[str, str] = ("hand_left", "hand_right")
+SOLE_SITES: tuple[str, str] = ("sole_left", "sole_right")
+SPINE_SITE = "spine_point"
 CAMERA = "front"
 ROOT_JOINT = "root"
 #: Servo commands may exceed the joint limits by this much (rad): room for the controller's
@@ -48,7 +51,7 @@ CTRL_MARGIN = 0.5
 
 @dataclass(frozen=True)
 class ServoClass:
-    """Position-servo parameters of one actuator class (one URDF effort limit)."""
+    """Position-servo parameters of one actuator."""
 
     kp: float
     """Position gain, N m / rad."""
@@ -63,25 +66,46 @@ class ServoClass:
 
 
 @dataclass(frozen=True)
+class ServoRole:
+    """Servo settings of a joint role, scaled by each joint's effort limit."""
+
+    saturation: float
+    """Position error (rad) at which the servo reaches its effort limit: kp = effort / this."""
+    time_constant: float
+    """kv = time_constant * kp (s)."""
+    armature: float
+    """Reflected rotor inertia added to the joint, kg m^2."""
+    damping: float
+    """Passive joint damping, N m s / rad."""
+    frictionloss: float
+    """Dry joint friction, N m."""
+
+    def servo(self, effort: float) -> ServoClass:
+        kp = effort / self.saturation
+        return ServoClass(kp, self.time_constant * kp, self.armature, self.damping,
+                          self.frictionloss)
+
+
+@dataclass(frozen=True)
 class SceneConfig:
-    """Physics and actuation settings of the scene."""
+    """Physics and actuation settings of the scene (the servo roles may be overridden per
+    robot by its config's `[servo]` table)."""
 
     timestep: float = 0.002
-    """Physics timestep in s (at most 2 ms; robot.CONTROL_DT must be a whole multiple)."""
-    leg_servo: ServoClass = ServoClass(kp=400.0, kv=20.0, armature=0.01, damping=0.1,
-                                       frictionloss=0.01)
-    """Servo of the 12 leg joints. They hold the standing pose and carry the whole body, so
-    they are stiff (a compliant stance tilts the robot onto its toes or heels and moves the
-    CoP by centimetres) and damped far more than the light upper-body links."""
-    torso_servo: ServoClass = ServoClass(kp=300.0, kv=6.0, armature=0.01, damping=0.1,
-                                         frictionloss=0.01)
-    """Servo of the 5 torso joints (they carry the arms, chest and head)."""
-    arm_servo: ServoClass = ServoClass(kp=60.0, kv=1.0, armature=0.005, damping=0.05,
-                                       frictionloss=0.005)
-    """Servo of the 8 arm joints."""
-    head_servo: ServoClass = ServoClass(kp=60.0, kv=1.0, armature=0.005, damping=0.05,
-                                        frictionloss=0.005)
-    """Servo of the 2 head joints (they hold the standing pose)."""
+    """Physics timestep in s (at most 2 ms; the robot's control period must be a whole
+    multiple)."""
+    held_servo: ServoRole = ServoRole(saturation=0.015, time_constant=0.05, armature=0.01,
+                                      damping=0.1, frictionloss=0.01)
+    """Servo of the held joints (legs, head). They hold the standing pose and the legs carry
+    the whole body, so they are stiff (a compliant stance tilts the robot onto its toes or
+    heels and moves the CoP by centimetres) and well damped."""
+    shared_servo: ServoRole = ServoRole(saturation=0.02, time_constant=0.02, armature=0.01,
+                                        damping=0.1, frictionloss=0.01)
+    """Servo of the controlled joints that move both hands (the torso: it carries the arms,
+    chest and head)."""
+    arm_servo: ServoRole = ServoRole(saturation=1 / 24, time_constant=1 / 60, armature=0.005,
+                                     damping=0.05, frictionloss=0.005)
+    """Servo of the controlled joints of one arm."""
     sole_friction: tuple[float, float, float] = (1.0, 0.01, 0.0001)
     """Sliding, torsional and rolling friction of the foot geoms (rubber soles)."""
     floor_friction: tuple[float, float, float] = (0.8, 0.005, 0.0001)
@@ -106,47 +130,51 @@ class SceneConfig:
                              f"the timestep ({2 * self.timestep} s)")
         if not 0 < self.timestep <= 0.002:
             raise ValueError(f"SceneConfig: timestep must be in (0, 0.002] s, got {self.timestep}")
-        ratio = robot.CONTROL_DT / self.timestep
-        if abs(ratio - round(ratio)) > 1e-9:
-            raise ValueError(f"SceneConfig: robot.CONTROL_DT={robot.CONTROL_DT} is not a whole "
-                             f"multiple of timestep={self.timestep}")
         if self.integrator not in ("euler", "implicit", "implicitfast", "rk4"):
             raise ValueError(f"SceneConfig: unknown integrator {self.integrator!r}")
 
-    @property
-    def n_substeps(self) -> int:
-        return int(round(robot.CONTROL_DT / self.timestep))
+    def for_robot(self, robot: RobotModel) -> SceneConfig:
+        """These settings with the robot config's `[servo]` overrides applied."""
+        roles = {}
+        for role, values in robot.config.servo.items():
+            roles[f"{role}_servo"] = replace(getattr(self, f"{role}_servo"), **values)
+        return replace(self, **roles)
 
-    def servo(self, joint: str) -> ServoClass:
-        """The servo settings of a joint, by its group in robot/ (legs, torso, arms, head)."""
-        if joint in robot.LEG_JOINTS:
-            return self.leg_servo
-        if joint in robot.TORSO_JOINTS:
-            return self.torso_servo
-        if joint in robot.HEAD_JOINTS:
-            return self.head_servo
-        if joint in robot.LEFT_ARM_JOINTS + robot.RIGHT_ARM_JOINTS:
-            return self.arm_servo
-        raise KeyError(f"joint {joint!r} is in no joint group of robot/")
+    def n_substeps(self, robot: RobotModel) -> int:
+        """Physics steps per control period of `robot`."""
+        ratio = robot.control_dt / self.timestep
+        if abs(ratio - round(ratio)) > 1e-9:
+            raise ValueError(f"SceneConfig: the control period of {robot.name} "
+                             f"({robot.control_dt} s) is not a whole multiple of timestep="
+                             f"{self.timestep}")
+        return int(round(ratio))
+
+    def servo(self, robot: RobotModel, joint: str) -> ServoClass:
+        """The servo of a movable joint of `robot`, by its role."""
+        groups = robot.joint_groups
+        if joint in groups["held"]:
+            role = self.held_servo
+        elif joint in groups["shared"]:
+            role = self.shared_servo
+        elif joint in robot.controlled:
+            role = self.arm_servo
+        else:
+            raise KeyError(f"joint {joint!r} is not a movable joint of {robot.name}")
+        effort = robot.effort[joint]
+        if not effort > 0:
+            raise ValueError(f"joint {joint!r} of {robot.name} has no effort limit (<limit "
+                             "effort=...>): the servo needs one")
+        return role.servo(effort)
 
 
-def fixed_frames() -> dict[str, tuple[str, np.ndarray]]:
-    """Massless URDF frames: `{frame: (parent link, T_parent_frame (4, 4))}`."""
-    urdf = robot.load_urdf()
-    return {j.child: (j.parent, np.asarray(j.origin, dtype=float))
-            for j in urdf.joint_map.values() if j.type == "fixed"}
-
-
-def _geometric_parents() -> dict[str, str | None]:
+def _geometric_parents(robot: RobotModel) -> dict[str, str | None]:
     """For each link with collision geometry, its nearest ancestor that also has some."""
-    urdf = robot.load_urdf()
-    parent = {j.child: j.parent for j in urdf.joint_map.values()}
-    shaped = {n for n, link in urdf.link_map.items() if link.collisions}
+    shaped = set(robot.collision)
     out: dict[str, str | None] = {}
     for name in shaped:
-        p = parent.get(name)
+        p = robot.parent_joint[name].parent if name in robot.parent_joint else None
         while p is not None and p not in shaped:
-            p = parent.get(p)
+            p = robot.parent_joint[p].parent if p in robot.parent_joint else None
         out[name] = p
     return out
 
@@ -167,11 +195,11 @@ def _look_at_quat(eye: np.ndarray, target: np.ndarray) -> list[float]:
     return _quat_from_rotation(np.stack([right, up, back], axis=1))
 
 
-def _standing_touch_pairs(spec: mujoco.MjSpec) -> set[tuple[str, str]]:
+def _standing_touch_pairs(spec: mujoco.MjSpec, robot: RobotModel) -> set[tuple[str, str]]:
     """Body pairs whose geoms touch in the standing pose (given the current exclusions)."""
     model = spec.compile()
     data = mujoco.MjData(model)
-    set_standing(model, data)
+    set_standing(model, data, robot)
     mujoco.mj_forward(model, data)
     floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, FLOOR)
     out = set()
@@ -183,11 +211,22 @@ def _standing_touch_pairs(spec: mujoco.MjSpec) -> set[tuple[str, str]]:
     return out
 
 
-def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
-    """The scene as an editable MjSpec (see the module docstring)."""
-    cfg = config or SceneConfig()
-    spec = mujoco.MjSpec.from_file(str(robot.URDF_PATH))
-    spec.modelname = "humanoid27_scene"
+def robot_height(robot: RobotModel) -> float:
+    """Height (m) of the highest collision-box corner in the standing pose."""
+    poses = robot.link_poses()
+    tops = [(poses[k][:3, :3] @ box.corners().T).T[:, 2].max() + poses[k][2, 3]
+            for k, box in robot.boxes.items()]
+    return float(max(tops))
+
+
+def build_spec(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.MjSpec:
+    """The scene of `robot` as an editable MjSpec (see the module docstring)."""
+    cfg = (config or SceneConfig()).for_robot(robot)
+    cfg.n_substeps(robot)  # the control period must be a whole number of physics steps
+    text = robot.source.clean_text(
+        mujoco='<compiler fusestatic="false" discardvisual="true" strippath="false"/>')
+    spec = mujoco.MjSpec.from_string(text)
+    spec.modelname = f"{robot.name}_scene"
     # The URDF importer sets discardvisual (it imported only the collision shapes); keep the
     # visual-only elements added below (floor texture, skybox, joint housings).
     spec.compiler.discardvisual = False
@@ -198,13 +237,14 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
     spec.visual.global_.offheight = 960
 
     # Free-floating base at its standing pose (see module docstring).
-    pelvis = spec.body(robot.BASE_LINK)
-    pelvis.add_freejoint(name=ROOT_JOINT)
-    pelvis.pos = list(robot.BASE_POSITION_STANDING)
-    pelvis.quat = [1.0, 0.0, 0.0, 0.0]
+    base = spec.body(robot.base_link)
+    base.add_freejoint(name=ROOT_JOINT)
+    T = robot.T_world_base
+    base.pos = T[:3, 3].tolist()
+    base.quat = _quat_from_rotation(T[:3, :3])
 
     # Name every imported (collision) geom after its body; set frictions.
-    feet = set(robot.FOOT_FRAMES)
+    feet = set(robot.feet)
     for body in spec.bodies:
         for k, geom in enumerate(body.geoms):
             geom.name = body.name if k == 0 else f"{body.name}_{k}"
@@ -214,9 +254,8 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
             geom.condim = 3
             geom.contype, geom.conaffinity = 1, 1
 
-    # Visual-only housings for the links that have a visual but no collision shape.
-    urdf = robot.load_urdf()
-    for name, link in urdf.link_map.items():
+    # Visual-only housings for the links that have a visual sphere but no collision shape.
+    for name, link in robot.urdf.link_map.items():
         if link.collisions or not link.visuals:
             continue
         sphere = link.visuals[0].geometry.sphere
@@ -226,29 +265,35 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
                                  size=[sphere.radius, 0, 0], contype=0, conaffinity=0, group=1,
                                  rgba=list(cfg.housing_rgba), mass=0.0, density=0.0)
 
-    # Sites at the massless URDF frames (hands, spine top, soles, head top).
-    for frame, (parent, T) in fixed_frames().items():
-        spec.body(parent).add_site(name=frame, pos=T[:3, 3].tolist(),
-                                   quat=_quat_from_rotation(T[:3, :3]),
-                                   size=[0.008, 0, 0], rgba=[1.0, 0.8, 0.1, 1.0], group=3)
+    # Sites at the hand and spine points and at the sole centres.
+    marker = dict(size=[0.008, 0, 0], rgba=[1.0, 0.8, 0.1, 1.0], group=3)
+    for name, point in ((HAND_SITES[0], robot.hands[0]), (HAND_SITES[1], robot.hands[1]),
+                        (SPINE_SITE, robot.spine)):
+        spec.body(point.link).add_site(name=name, pos=list(point.offset), **marker)
+    standing = robot.link_poses()
+    for name, foot, centre in zip(SOLE_SITES, robot.feet, robot.sole_centres, strict=True):
+        T_foot_world = np.linalg.inv(standing[foot])
+        spec.body(foot).add_site(name=name, pos=(T_foot_world @ np.append(centre, 1))[:3].tolist(),
+                                 quat=_quat_from_rotation(T_foot_world[:3, :3]), **marker)
 
-    # Joints and position actuators (all 27).
-    for name in robot.ALL_JOINTS:
-        servo = cfg.servo(name)
+    # Joints and position actuators (every movable joint).
+    for name in robot.movable:
+        servo = cfg.servo(robot, name)
         joint = spec.joint(name)
         joint.armature = servo.armature
         joint.damping = [servo.damping, 0.0, 0.0]  # MuJoCo 4: polynomial coefficients
         joint.frictionloss = servo.frictionloss
-        lo, hi = robot.JOINT_LIMITS[name]
-        effort = robot.EFFORT_LIMITS[name]
+        j = robot.joints[name]
+        effort = robot.effort[name]
         act = spec.add_actuator(name=name, target=name, trntype=mujoco.mjtTrn.mjTRN_JOINT)
         act.set_to_position(kp=servo.kp, kv=servo.kv)
         act.ctrllimited = True  # targets stay within the limits; the controller's feedforward
-        act.ctrlrange = [lo - CTRL_MARGIN, hi + CTRL_MARGIN]  # terms may reach a bit beyond
+        act.ctrlrange = [j.lower - CTRL_MARGIN, j.upper + CTRL_MARGIN]  # terms may go beyond
         act.forcelimited = True
         act.forcerange = [-effort, effort]
 
-    # Floor, light, camera, goal markers.
+    # Floor, light, camera, goal markers (sizes follow the robot's height).
+    H = robot_height(robot)
     world = spec.worldbody
     spec.add_texture(name="grid", type=mujoco.mjtTexture.mjTEXTURE_2D,
                      builtin=mujoco.mjtBuiltin.mjBUILTIN_CHECKER, width=256, height=256,
@@ -258,39 +303,43 @@ def build_spec(config: SceneConfig | None = None) -> mujoco.MjSpec:
                      rgb1=[0.92, 0.94, 0.97], rgb2=[0.55, 0.62, 0.72])
     spec.add_material(name="grid", texrepeat=[8, 8],
                       textures=["", "grid", "", "", "", "", "", "", "", ""])
-    world.add_geom(name=FLOOR, type=mujoco.mjtGeom.mjGEOM_PLANE, size=[2.0, 2.0, 0.05],
+    world.add_geom(name=FLOOR, type=mujoco.mjtGeom.mjGEOM_PLANE,
+                   size=[max(2.0, 3 * H), max(2.0, 3 * H), 0.05],
                    friction=list(cfg.floor_friction), material="grid", condim=3,
                    contype=1, conaffinity=1, solref=list(cfg.ground_solref),
                    solimp=list(cfg.ground_solimp))
-    world.add_light(name="key", pos=[0.6, -0.8, 2.0], dir=[-0.3, 0.4, -1.0], diffuse=[0.8] * 3,
-                    castshadow=True)
-    world.add_light(name="fill", pos=[-1.0, 1.0, 1.5], dir=[0.5, -0.5, -1.0], diffuse=[0.3] * 3,
-                    castshadow=False)
-    eye, target = np.array([1.05, -0.85, 0.62]), np.array([0.0, 0.0, 0.36])
+    world.add_light(name="key", pos=[0.7 * H, -0.95 * H, 2.4 * H], dir=[-0.3, 0.4, -1.0],
+                    diffuse=[0.8] * 3, castshadow=True)
+    world.add_light(name="fill", pos=[-1.2 * H, 1.2 * H, 1.8 * H], dir=[0.5, -0.5, -1.0],
+                    diffuse=[0.3] * 3, castshadow=False)
+    eye, target = np.array([1.25, -1.01, 0.74]) * H, np.array([0.0, 0.0, 0.43]) * H
     world.add_camera(name=CAMERA, pos=eye.tolist(), quat=_look_at_quat(eye, target), fovy=45.0)
     for name, rgba in zip(GOAL_SITES, cfg.goal_rgba, strict=True):
-        world.add_site(name=name, pos=[0.0, 0.0, -1.0], size=[0.012, 0, 0],
+        world.add_site(name=name, pos=[0.0, 0.0, -1.0], size=[0.014 * H, 0, 0],
                        type=mujoco.mjtGeom.mjGEOM_SPHERE, rgba=list(rgba), group=2)
 
     # Self-contact filter: exclude geometric neighbours, then pairs touching when standing.
-    for child, parent in _geometric_parents().items():
+    for child, parent in _geometric_parents(robot).items():
         if parent is not None:
             spec.add_exclude(bodyname1=parent, bodyname2=child)
-    for b1, b2 in sorted(_standing_touch_pairs(spec)):
+    for b1, b2 in sorted(_standing_touch_pairs(spec, robot)):
         spec.add_exclude(bodyname1=b1, bodyname2=b2)
     return spec
 
 
-def set_standing(model: mujoco.MjModel, data: mujoco.MjData,
-                 q_upper: np.ndarray | None = None) -> None:
-    """Base at its standing pose, all joints at robot.STANDING_POSE (the upper body at
-    `q_upper (13,)` when given), zero velocity, actuator targets equal to the joint angles."""
-    idx = SceneIndex(model)
+def set_standing(model: mujoco.MjModel, data: mujoco.MjData, robot: RobotModel,
+                 q: np.ndarray | None = None) -> None:
+    """Base at its standing pose, every joint at the robot's standing pose (the controlled
+    joints at `q (n,)` when given), zero velocity, actuator targets equal to the joint
+    angles."""
+    idx = SceneIndex(model, robot)
     data.qpos[:] = model.qpos0
-    data.qpos[idx.root_qpos:idx.root_qpos + 7] = [*robot.BASE_POSITION_STANDING, 1, 0, 0, 0]
-    q_all = np.array([robot.STANDING_POSE[n] for n in robot.ALL_JOINTS])
-    if q_upper is not None:
-        q_all[idx.upper_in_all] = q_upper
+    T = robot.T_world_base
+    data.qpos[idx.root_qpos:idx.root_qpos + 3] = T[:3, 3]
+    data.qpos[idx.root_qpos + 3:idx.root_qpos + 7] = _quat_from_rotation(T[:3, :3])
+    q_all = np.array([robot.standing[n] for n in robot.movable])
+    if q is not None:
+        q_all[idx.upper_in_all] = q
     data.qpos[idx.joint_qpos] = q_all
     data.qvel[:] = 0.0
     data.ctrl[idx.actuators] = q_all
@@ -302,22 +351,25 @@ class SceneIndex:
     """Addresses into MjModel/MjData of the things the env and metrics read."""
 
     model: mujoco.MjModel
+    robot: RobotModel
     root_qpos: int = field(init=False)
-    joint_qpos: np.ndarray = field(init=False)  # (27,) qpos address per robot.ALL_JOINTS
-    joint_dof: np.ndarray = field(init=False)  # (27,) dof address
-    actuators: np.ndarray = field(init=False)  # (27,) actuator id per robot.ALL_JOINTS
-    upper_in_all: np.ndarray = field(init=False)  # (13,) index of UPPER_BODY_JOINTS in ALL
+    joint_qpos: np.ndarray = field(init=False)  # (J,) qpos address per robot.movable joint
+    joint_dof: np.ndarray = field(init=False)  # (J,) dof address
+    actuators: np.ndarray = field(init=False)  # (J,) actuator id per robot.movable joint
+    upper_in_all: np.ndarray = field(init=False)  # (n,) index of the controlled joints in J
     hand_sites: np.ndarray = field(init=False)  # (2,) left, right
     spine_site: int = field(init=False)
     sole_sites: np.ndarray = field(init=False)  # (2,) left, right
     goal_sites: np.ndarray = field(init=False)  # (2,) left, right
     base_body: int = field(init=False)
+    foot_bodies: np.ndarray = field(init=False)  # (2,) left, right
+    sole_local: list[np.ndarray] = field(init=False)  # per foot: sole polygon (V, 3), body frame
     floor_geom: int = field(init=False)
     foot_geoms: np.ndarray = field(init=False)  # geoms of the two foot bodies
     robot_geoms: np.ndarray = field(init=False)  # every colliding robot geom
 
     def __post_init__(self) -> None:
-        m = self.model
+        m, robot = self.model, self.robot
 
         def oid(kind, name: str) -> int:
             i = mujoco.mj_name2id(m, kind, name)
@@ -329,41 +381,69 @@ class SceneIndex:
                          mujoco.mjtObj.mjOBJ_SITE, mujoco.mjtObj.mjOBJ_BODY,
                          mujoco.mjtObj.mjOBJ_GEOM)
         self.root_qpos = int(m.jnt_qposadr[oid(J, ROOT_JOINT)])
-        jids = [oid(J, n) for n in robot.ALL_JOINTS]
+        jids = [oid(J, n) for n in robot.movable]
         self.joint_qpos = np.array([m.jnt_qposadr[j] for j in jids])
         self.joint_dof = np.array([m.jnt_dofadr[j] for j in jids])
-        self.actuators = np.array([oid(A, n) for n in robot.ALL_JOINTS])
-        self.upper_in_all = np.array([robot.ALL_JOINTS.index(n) for n in robot.UPPER_BODY_JOINTS])
-        self.hand_sites = np.array([oid(S, n) for n in robot.HAND_FRAMES])
-        self.spine_site = oid(S, robot.SPINE_TOP_FRAME)
-        self.sole_sites = np.array([oid(S, n) for n in robot.SOLE_FRAMES])
+        self.actuators = np.array([oid(A, n) for n in robot.movable])
+        self.upper_in_all = np.array([robot.movable.index(n) for n in robot.controlled])
+        self.hand_sites = np.array([oid(S, n) for n in HAND_SITES])
+        self.spine_site = oid(S, SPINE_SITE)
+        self.sole_sites = np.array([oid(S, n) for n in SOLE_SITES])
         self.goal_sites = np.array([oid(S, n) for n in GOAL_SITES])
-        self.base_body = oid(B, robot.BASE_LINK)
+        self.base_body = oid(B, robot.base_link)
+        self.foot_bodies = np.array([oid(B, n) for n in robot.feet])
+        standing = robot.link_poses()
+        self.sole_local = []
+        for foot, poly in zip(robot.feet, robot.sole_polygons, strict=True):
+            pts = np.c_[poly, np.zeros(len(poly)), np.ones(len(poly))]
+            self.sole_local.append((np.linalg.inv(standing[foot]) @ pts.T).T[:, :3])
         self.floor_geom = oid(G, FLOOR)
-        feet = {oid(B, n) for n in robot.FOOT_FRAMES}
+        feet = set(self.foot_bodies.tolist())
         colliding = [g for g in range(m.ngeom)
                      if g != self.floor_geom and (m.geom_contype[g] or m.geom_conaffinity[g])]
         self.robot_geoms = np.array(colliding)
         self.foot_geoms = np.array([g for g in colliding if m.geom_bodyid[g] in feet])
 
 
-def build_model(config: SceneConfig | None = None) -> mujoco.MjModel:
-    """Compile the scene; the keyframe `standing` holds the standing pose."""
-    spec = build_spec(config)
+@dataclass
+class Scene:
+    """A robot's compiled scene: the robot, the settings, the MjModel and its addresses."""
+
+    robot: RobotModel
+    config: SceneConfig
+    model: mujoco.MjModel
+    index: SceneIndex
+
+    @classmethod
+    def build(cls, robot: RobotModel, config: SceneConfig | None = None) -> Scene:
+        cfg = (config or SceneConfig()).for_robot(robot)
+        model = build_model(robot, cfg)
+        return cls(robot, cfg, model, SceneIndex(model, robot))
+
+    @property
+    def n_substeps(self) -> int:
+        return self.config.n_substeps(self.robot)
+
+
+def build_model(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.MjModel:
+    """Compile the scene of `robot`; the keyframe `standing` holds the standing pose."""
+    spec = build_spec(robot, config)
     model = spec.compile()
     data = mujoco.MjData(model)
-    set_standing(model, data)
+    set_standing(model, data, robot)
     spec.add_key(name="standing", qpos=data.qpos.tolist(), ctrl=data.ctrl.tolist())
     return spec.compile()
 
 
-def robot_body_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
+def robot_body_pairs(model: mujoco.MjModel, robot: RobotModel) -> list[tuple[str, str]]:
     """Body pairs (sorted names) for which the compiled model generates self-contacts."""
     excluded = {tuple(sorted((model.body(int(s) >> 16).name, model.body(int(s) & 0xFFFF).name)))
                 for s in model.exclude_signature}
-    idx = SceneIndex(model)
+    idx = SceneIndex(model, robot)
     bodies = sorted({model.body(model.geom_bodyid[g]).name for g in idx.robot_geoms})
     parent = {model.body(b).name: model.body(model.body_parentid[b]).name
               for b in range(1, model.nbody)}
+    weld = {model.body(b).name: int(model.body_weldid[b]) for b in range(1, model.nbody)}
     return [(a, b) for a, b in itertools.combinations(bodies, 2)
-            if (a, b) not in excluded and parent.get(a) != b and parent.get(b) != a]
+            if (a, b) not in excluded and parent.get(a) != b and parent.get(b) != a
+            and weld[a] != weld[b]]

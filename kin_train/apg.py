@@ -55,9 +55,10 @@ from kin_train.episodes import EpisodeTracker
 from kin_train.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, DLSFeatures, build_actor, compiled_actor
-from kin_train.observation import OBS_SLICES, build_observation, split_observation
+from kin_train.observation import build_observation, split_observation
 from kin_train.policy import policy_payload
 from kin_train.sampling import observation_statistics
+from robot import load_robot
 
 
 class APGTrainer:
@@ -77,14 +78,16 @@ class APGTrainer:
         # Dropout draws from torch's global generator: seed it from the run, save it in
         # checkpoints (everything else uses self.generator).
         torch.manual_seed(cfg.seed)
-        self.model = KinematicModel(device=device, dtype=torch.float32, compile=a.compile)
+        self.robot = load_robot(cfg.robot)
+        self.model = KinematicModel(self.robot, device=device, dtype=torch.float32,
+                                    compile=a.compile)
         self.env = ReachEnv(cfg.env, self.generator, model=self.model)
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
                               dls_features=a.dls_features, dls_residual=a.dls_residual,
                               dls_limits=a.dls_limits, dls_gate=a.dls_gate,
                               dls_gate_gain=a.dls_gate_gain, dls_gate_null=a.dls_gate_null,
                               dls_gate_clip=a.dls_gate_clip, collision_repel=a.collision_repel)
-        self.actor = build_actor(self.spec).to(device)
+        self.actor = build_actor(self.spec, self.robot).to(device)
         self.actor.repel_enabled = a.repel_in_training  # the average below copies the switch
         # The compiled actor (its DLS features hold a whole FK + Jacobian) shares the eager
         # module's parameters; checkpoints and the shipped policy use the eager module.
@@ -103,7 +106,7 @@ class APGTrainer:
         self.teacher: Teacher | None = None
         # The hint teachers' target (`gated_step`): the limit-aware DLS step, whatever the
         # actor's own input, through the gate's gain and clip (the step an open gate takes).
-        self.hint = DLSFeatures(limits=True).to(device) \
+        self.hint = DLSFeatures(self.robot, limits=True).to(device) \
             if (a.w_hint > 0 or (a.w_teacher > 0 and a.teacher_dls_steps > 0)) else None
         self.hint_gain = a.dls_gate_gain if a.dls_gate else 1.0
         self.hint_clip = a.dls_gate_clip if a.dls_gate else 1.0
@@ -118,7 +121,7 @@ class APGTrainer:
         # and its extra model pass per step are not paid when the hinge is off).
         self.zmp: MomentumZMP | None = None
         if a.w_dynamic > 0:
-            self.zmp = MomentumZMP(self.model, cfg.env.dt, compile=a.compile)
+            self.zmp = MomentumZMP(self.model, self.robot.control_dt, compile=a.compile)
             self.zmp.restart(self.env.q)
 
     def _lr(self) -> float:
@@ -161,7 +164,7 @@ class APGTrainer:
                 self.prev_action = torch.where(done.unsqueeze(-1), torch.zeros_like(action), action)
             lim = torch.zeros_like(reach)
             if a.w_limit > 0:
-                q_after = info["final_obs"][:, OBS_SLICES["q"]]  # pre-reset, like info["dist"]
+                q_after = info["final_obs"][:, :env.act_dim]  # pre-reset, like info["dist"]
                 room = torch.minimum(q_after - self.model.lower, self.model.upper - q_after)
                 lim = torch.relu(a.limit_buffer - room).sum(-1)
                 step_loss = step_loss + a.w_limit * lim
@@ -173,7 +176,7 @@ class APGTrainer:
             step_loss = step_loss + a.w_hint * hint
             dyn = torch.zeros_like(reach)
             if self.zmp is not None:
-                _, margin_dyn = self.zmp.step(info["final_obs"][:, OBS_SLICES["q"]])  # pre-reset
+                _, margin_dyn = self.zmp.step(info["final_obs"][:, :env.act_dim])  # pre-reset
                 self.zmp.restart(env.q, done)
                 # with dynamic_dip_gain c the clearance grows with the momentum terms' dip
                 dip = torch.relu(info["margin"] - margin_dyn)  # static margin: pre-reset too
@@ -222,7 +225,7 @@ class APGTrainer:
 
     @torch.no_grad()
     def gated_step(self, obs: torch.Tensor) -> torch.Tensor:
-        """clip(k h, -c, c) `(N, 13)` at observations `obs (N, 30)`: h the limit-aware DLS
+        """clip(k h, -c, c) `(N, n)` at observations `obs (N, n + 17)`: h the limit-aware DLS
         step, k and c the gated actor's `dls_gate_gain` and `dls_gate_clip` (1 without the
         gate), i.e. the step its open gate takes. No gradient: a teacher's target."""
         return (self.hint_gain * self.hint(obs)).clamp(-self.hint_clip, self.hint_clip)
@@ -230,7 +233,7 @@ class APGTrainer:
     def _hint_loss(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Hint teacher `(N,)`: sum_j (a_j - a*_j)^2 with a* = `gated_step(obs)` on the stalled
         environments (at least `teacher_after` steps in, a hand outside the tolerance, no
-        segment teacher), zero elsewhere and when `w_hint` is 0. `obs (N, 30)` is where the
+        segment teacher), zero elsewhere and when `w_hint` is 0. `obs (N, n + 17)` is where the
         step starts."""
         if self.cfg.apg.w_hint == 0:
             return torch.zeros(action.shape[0], device=action.device)
@@ -281,11 +284,11 @@ class APGTrainer:
         return {"live": self.actor} | ({"ema": self.ema} if self.ema is not None else {})
 
     def policy(self, weights: str = "live") -> dict:
-        return policy_payload(self.actors()[weights], self.spec, to_dict(self.cfg))
+        return policy_payload(self.actors()[weights], self.spec, to_dict(self.cfg), self.robot)
 
 
 def _goal_distance(obs: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-    """The farther hand's distance (m) to its goal `(N,)`, from observations `(N, 30)` and
+    """The farther hand's distance (m) to its goal `(N,)`, from observations `(N, n + 17)` and
     goals `(N, 2, 3)`."""
     o = split_observation(obs)
     hands = torch.stack([o["hand_left"], o["hand_right"]], dim=1)
@@ -317,16 +320,17 @@ class Teacher:
     def __init__(self, cfg: TrainConfig, n: int, device: torch.device,
                  gated_step: Callable[[torch.Tensor], torch.Tensor] | None = None):
         self.cfg = cfg
-        self.model = KinematicModel(device=device, dtype=torch.float32, compile=False)
+        self.model = KinematicModel(load_robot(cfg.robot), device=device, dtype=torch.float32,
+                                    compile=False)
         self.pool = ConfigurationPool(self.model, cfg.apg.teacher_pool, seed=cfg.seed + 7919,
                                       min_margin=cfg.env.min_margin)
         if cfg.apg.teacher_dls_steps > 0 and gated_step is None:
             raise ValueError("Teacher: teacher_dls_steps needs the gated DLS step")
         self.gated_step = gated_step
-        self.q_star = torch.zeros(n, 13, device=device)
+        self.q_star = torch.zeros(n, self.model.n_joints, device=device)
         self.active = torch.zeros(n, dtype=torch.bool, device=device)
         self.dls = torch.zeros(n, dtype=torch.bool, device=device)  # a* is the gated DLS step
-        self.step = self.model.velocity_limit * cfg.env.dt
+        self.step = self.model.velocity_limit * self.model.robot.control_dt
         self.assigned = 0
         self.assigned_dls = 0
 
@@ -380,7 +384,7 @@ class Teacher:
         return ok & ((s.hands - goals).norm(dim=-1).amax(-1) < self.cfg.env.tolerance)
 
     def target(self, q: torch.Tensor, obs: torch.Tensor | None = None) -> torch.Tensor:
-        """a* `(N, 13)` at configurations `q (N, 13)` (observations `obs (N, 30)` for the `dls`
+        """a* `(N, n)` at configurations `q (N, n)` (observations `obs (N, n + 17)` for the `dls`
         rows): towards q* along the straight segment, at the velocity limits (the step that
         lands on q* when it is within one), or on the `dls` rows the gated DLS step."""
         d = (self.q_star - q) / self.step

@@ -39,9 +39,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-import robot
 from kin_train.fk import Pose
 from kin_train.model import static_chunks
+from robot import RobotModel
 
 
 class CollisionRepulsion(nn.Module):
@@ -53,8 +53,8 @@ class CollisionRepulsion(nn.Module):
     only. With `compile_parts()` both run under torch.compile, the rows after the screen padded
     to multiples of `bucket` so that one graph serves every step (as kin_train.shield does)."""
 
-    def __init__(self, clearance: float, damping: float = 0.002, bucket: int = 64,
-                 iterations: int = 2):
+    def __init__(self, robot: RobotModel, clearance: float, damping: float = 0.002,
+                 bucket: int = 64, iterations: int = 2):
         super().__init__()
         if not clearance > 0:
             raise ValueError(f"CollisionRepulsion: clearance must be > 0 m, got {clearance}")
@@ -63,19 +63,18 @@ class CollisionRepulsion(nn.Module):
         if iterations < 1:
             raise ValueError(f"CollisionRepulsion: iterations must be >= 1, got {iterations}")
         from kin_train.collision import CollisionBoxes
-        from kin_train.fk import FastFK, build_chain
+        from kin_train.fk import FastFK
 
         self.clearance, self.damping, self.bucket = float(clearance), float(damping), bucket
         self.iterations = iterations
-        self.fk = FastFK(build_chain())
-        self.boxes = CollisionBoxes()
+        self.robot = robot
+        self.fk = FastFK(robot)
+        self.boxes = CollisionBoxes(robot)
         tensor = dict(dtype=torch.float32)
-        self.register_buffer("step_scale", torch.as_tensor(
-            robot.UPPER_BODY_VELOCITY * robot.CONTROL_DT, **tensor), persistent=False)
-        self.register_buffer("lower", torch.as_tensor(robot.UPPER_BODY_LOWER, **tensor),
-                             persistent=False)
-        self.register_buffer("upper", torch.as_tensor(robot.UPPER_BODY_UPPER, **tensor),
-                             persistent=False)
+        self.register_buffer("step_scale", torch.as_tensor(robot.velocity * robot.control_dt,
+                                                           **tensor), persistent=False)
+        self.register_buffer("lower", torch.as_tensor(robot.lower, **tensor), persistent=False)
+        self.register_buffer("upper", torch.as_tensor(robot.upper, **tensor), persistent=False)
         self.compiled = False
         self._compiled_parts: tuple | None = None  # made on first use (a deepcopy stays clean)
 
@@ -100,18 +99,18 @@ class CollisionRepulsion(nn.Module):
         return torch.relu(depth + self.clearance).sum(1)
 
     def screen(self, q: torch.Tensor) -> torch.Tensor:
-        """The clearance deficit s `(N,)` (m, summed over pairs) at `q (N, 13)`."""
+        """The clearance deficit s `(N,)` (m, summed over pairs) at `q (N, n)`."""
         return self._deficit_at(self.fk(q), q)
 
     def deficit(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The deficit s `(N,)` at `q (N, 13)` and the hands' Jacobian `(N, 6, 13)` there
+        """The deficit s `(N,)` at `q (N, n)` and the hands' Jacobian `(N, 6, n)` there
         (differentiable in q)."""
         poses = self.fk(q)
-        J = torch.cat([self.fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)
+        J = torch.cat([self.fk.point_jacobian(poses, h) for h in self.robot.hands], dim=1)
         return self._deficit_at(poses, q), J
 
     def _solve(self, q: torch.Tensor) -> torch.Tensor:
-        """The repulsion as an action `(M, 13)` in [-1, 1] at next configurations `q (M, 13)`:
+        """The repulsion as an action `(M, n)` in [-1, 1] at next configurations `q (M, n)`:
         the null space's largest share that fits the velocity limits, the rest of the
         deficit in the full joint space (see the module docstring)."""
         with torch.enable_grad():
@@ -137,12 +136,12 @@ class CollisionRepulsion(nn.Module):
 
     @staticmethod
     def shortened(r: torch.Tensor) -> torch.Tensor:
-        """`r (M, 13)` divided by max(1, max_j |r_j|): within the velocity limits, along its
+        """`r (M, n)` divided by max(1, max_j |r_j|): within the velocity limits, along its
         own direction (a joint-wise clip would change the direction of a long step)."""
         return r / r.abs().amax(1, keepdim=True).clamp(min=1.0)
 
     def _bucketed(self, fn, q: torch.Tensor) -> torch.Tensor:
-        """`fn` at `q (M, 13)`, row by row the same; in padded buckets of `bucket` rows when
+        """`fn` at `q (M, n)`, row by row the same; in padded buckets of `bucket` rows when
         the parts are compiled (one graph for every M)."""
         if not self.compiled:
             return fn(q)
@@ -155,15 +154,15 @@ class CollisionRepulsion(nn.Module):
 
     @staticmethod
     def compose(r: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The repulsion `r (N, 13)` (actions, in [-1, 1]) ahead of `action`:
+        """The repulsion `r (N, n)` (actions, in [-1, 1]) ahead of `action`:
         r + (1 - max_j |r_j|) action."""
         return r + (1.0 - r.abs().amax(1, keepdim=True)) * action
 
     @torch.no_grad()
     @torch.compiler.disable  # data-dependent rows; the parts compile on their own
     def repulsion(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The repulsion r `(N, 13)` as an action in [-1, 1] for the proposed `action (N, 13)`
-        at `q (N, 13)`: zero for the rows whose next configuration keeps every clearance. For
+        """The repulsion r `(N, n)` as an action in [-1, 1] for the proposed `action (N, n)`
+        at `q (N, n)`: zero for the rows whose next configuration keeps every clearance. For
         the others the step is taken at the configuration the composed action reaches and
         added, `iterations` times (Newton steps on the linearised deficit: one leaves about a
         quarter of a deep deficit)."""
@@ -185,5 +184,5 @@ class CollisionRepulsion(nn.Module):
         return r.index_copy_(0, rows, self.shortened(r_r))
 
     def forward(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """`action (N, 13)` with the repulsion put first (`compose`)."""
+        """`action (N, n)` with the repulsion put first (`compose`)."""
         return self.compose(self.repulsion(q, action.detach()), action)

@@ -224,6 +224,9 @@ class TrainConfig:
 
     algo: str = "apg"
     """'apg' (analytic policy gradient) or 'ddpg' (DDPG family, see `ddpg`)."""
+    robot: str = "humanoid27"
+    """Robot: a name in robot/configs/ (humanoid27, poppy_humanoid, unitree_g1) or a config
+    file path."""
     seed: int = 0
     """Seed of every random generator of the run."""
     device: str = "cpu"

@@ -24,17 +24,17 @@ from kin_train.env import ReachEnv
 from kin_train.episodes import EpisodeTracker
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, MLPCritic, PaperCritic, build_actor
-from kin_train.observation import ACT_DIM, OBS_DIM
 from kin_train.policy import policy_payload
 from kin_train.replay import ReplayBuffer
 from kin_train.sampling import observation_statistics
+from robot import load_robot
 
 
-def make_critic(kind: str, hidden: tuple[int, ...]) -> nn.Module:
+def make_critic(kind: str, hidden: tuple[int, ...], n_joints: int) -> nn.Module:
     if kind == "paper":
-        return PaperCritic(tuple(hidden))
+        return PaperCritic(n_joints, tuple(hidden))
     if kind == "mlp":
-        return MLPCritic(tuple(hidden))
+        return MLPCritic(n_joints, tuple(hidden))
     raise ValueError(f"unknown critic kind {kind!r} (expected 'paper' or 'mlp')")
 
 
@@ -57,12 +57,13 @@ class DDPGTrainer:
         # Dropout draws from torch's global generator: seed it from the run, save it in
         # checkpoints (everything else uses self.generator).
         torch.manual_seed(cfg.seed)
-        self.model = KinematicModel(device=device, dtype=torch.float32)
+        self.robot = load_robot(cfg.robot)
+        self.model = KinematicModel(self.robot, device=device, dtype=torch.float32)
         self.env = ReachEnv(cfg.env, self.generator, model=self.model)
         self.spec = ActorSpec(kind=d.actor, hidden=tuple(d.actor_hidden))
-        self.actor = build_actor(self.spec).to(device)
+        self.actor = build_actor(self.spec, self.robot).to(device)
         n_critics = 2 if d.twin_critics else 1
-        self.critics = nn.ModuleList(make_critic(d.critic, d.critic_hidden)
+        self.critics = nn.ModuleList(make_critic(d.critic, d.critic_hidden, self.robot.n)
                                      for _ in range(n_critics)).to(device)
         if d.obs_norm:
             mean, std = observation_statistics(self.model, self.generator, cfg.env.min_margin)
@@ -80,7 +81,8 @@ class DDPGTrainer:
         self._critic_targets = [wrap(c) for c in self.critic_targets]
         self.actor_opt = _optimizer(d.optimizer, self.actor.parameters(), d.actor_lr)
         self.critic_opt = _optimizer(d.optimizer, self.critics.parameters(), d.critic_lr)
-        self.buffer = ReplayBuffer(d.buffer_size, cfg.env.num_envs, OBS_DIM, ACT_DIM, device)
+        self.buffer = ReplayBuffer(d.buffer_size, cfg.env.num_envs, self.env.obs_dim,
+                                   self.env.act_dim, device)
         self.episode_id = torch.arange(cfg.env.num_envs, device=device)
         self.next_episode_id = cfg.env.num_envs
         self.updates = 0
@@ -218,4 +220,4 @@ class DDPGTrainer:
         return {"live": self.actor}
 
     def policy(self, weights: str = "live") -> dict:
-        return policy_payload(self.actors()[weights], self.spec, to_dict(self.cfg))
+        return policy_payload(self.actors()[weights], self.spec, to_dict(self.cfg), self.robot)

@@ -22,10 +22,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-import robot
 from kin_train.fk import Scalar
 from kin_train.model import KinematicModel, polygon_margin
-from kin_train.observation import ACT_DIM
 
 GRAVITY = 9.81  # m/s^2, as in the MuJoCo scene
 
@@ -41,16 +39,14 @@ class MomentumZMP:
 
     def __init__(self, model: KinematicModel, dt: float, compile: bool = False):
         self.model, self.dt = model, float(dt)
-        probe = model.fast_fk(torch.zeros(1, ACT_DIM, dtype=model.dtype, device=model.device))
+        probe = model.fast_fk(torch.zeros(1, model.n_joints, dtype=model.dtype,
+                                          device=model.device))
         self.moving = [name for name, (_, local) in model.masses.items()
                        if any(isinstance(x, torch.Tensor) for x in probe[name].apply(local))]
         tensor = dict(dtype=model.dtype, device=model.device)
         self.mass = torch.tensor([model.masses[n][0] for n in self.moving], **tensor)
-        links = robot.load_urdf().link_map
-        inertia = []  # (M, 3, 3) about the centre of mass, in the link frame
-        for n in self.moving:
-            R = links[n].inertial.origin[:3, :3]
-            inertia.append(R @ np.asarray(links[n].inertial.inertia, dtype=float) @ R.T)
+        # (M, 3, 3) about the centre of mass, in the link frame
+        inertia = [model.robot.inertials[n].inertia for n in self.moving]
         self.inertia = torch.as_tensor(np.array(inertia), **tensor)
         self.total_mass = model.total_mass
         self._points = torch.compile(self._points_tensors, dynamic=False) if compile \
@@ -77,7 +73,7 @@ class MomentumZMP:
         return points, rot, vec(self.model._com(poses))
 
     def restart(self, q: torch.Tensor, mask: torch.Tensor | None = None) -> None:
-        """Put the environments where `mask (N,)` is True (all when None) at rest at `q (N, 13)`."""
+        """Put the environments where `mask (N,)` is True (all when None) at rest at `q (N, n)`."""
         with torch.no_grad():
             p, R, c = self._points(q.detach())
         L, Pz = torch.zeros_like(c), torch.zeros_like(c[:, 0])
@@ -92,7 +88,7 @@ class MomentumZMP:
         self.L1, self.Pz1 = pick(L, self.L1), pick(Pz, self.Pz1)
 
     def step(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The next configuration `q (N, 13)` -> its period-mean ZMP (N, 2) (world x-y) and
+        """The next configuration `q (N, n)` -> its period-mean ZMP (N, 2) (world x-y) and
         signed support-polygon margin (N,) (m, + inside). Differentiable in q."""
         zmp, margin, *state = self._step(q, self.p1, self.R1, self.c1, self.L1, self.Pz1)
         self.p1, self.R1, self.c1, self.L1, self.Pz1 = state

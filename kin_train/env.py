@@ -1,8 +1,9 @@
 """The batched multi-goal reach environment (paper §3.2, §4): N standing robots at once.
 
-The 13 upper-body joints move; legs and head hold the standing pose (double support). Actions
-are joint velocities in [-1, 1] scaled by each joint's velocity limit; the next configuration
-is q + v * dt clipped to the joint limits. Everything stays on the env's device: `step` has no
+The robot's n controlled joints (the upper body) move; every other joint holds the standing
+pose (double support). Actions are joint velocities in [-1, 1] scaled by each joint's velocity
+limit; the next configuration is q + v * dt clipped to the joint limits, dt the robot's control
+period. Everything stays on the env's device: `step` has no
 Python loop over environments and no host round-trip.
 """
 
@@ -12,9 +13,8 @@ from dataclasses import dataclass
 
 import torch
 
-import robot
 from kin_train.model import KinematicModel, KinematicState
-from kin_train.observation import ACT_DIM, OBS_DIM, build_observation
+from kin_train.observation import build_observation, obs_dim
 from kin_train.sampling import sample_valid
 
 
@@ -26,8 +26,6 @@ class EnvConfig:
     """Number of environments stepped at once (N)."""
     episode_length: int = 150
     """Steps per episode before time-out (paper: 150)."""
-    dt: float = robot.CONTROL_DT
-    """Control period in seconds; the same under dynamics (robot.CONTROL_DT)."""
     alpha: float = 10.0
     """Eq. 8: per-hand reward -alpha * dist_i (dist in m) when stable and collision-free."""
     kappa: float = 10.0
@@ -61,7 +59,7 @@ class EnvConfig:
     def __post_init__(self) -> None:
         checks = {
             "num_envs": self.num_envs >= 1, "episode_length": self.episode_length >= 1,
-            "dt": self.dt > 0, "tolerance": self.tolerance > 0, "pool_size": self.pool_size >= 1,
+            "tolerance": self.tolerance > 0, "pool_size": self.pool_size >= 1,
             "alpha": self.alpha >= 0, "kappa": self.kappa >= 0, "pool_refresh_steps":
             self.pool_refresh_steps >= 1, "retry_failed": 0.0 <= self.retry_failed <= 1.0,
         }
@@ -91,9 +89,9 @@ def reward_terms(
 
 
 class ReachEnv:
-    """N reach environments on `device` in `dtype`.
+    """N reach environments of `model`'s robot, on its device and in its dtype.
 
-    State: q (N, 13), goals (N, 2, 3), step counter t (N,). See `reset` and `step`.
+    State: q (N, n), goals (N, 2, 3), step counter t (N,). See `reset` and `step`.
     """
 
     def __init__(
@@ -101,12 +99,13 @@ class ReachEnv:
         config: EnvConfig | None = None,
         generator: torch.Generator | None = None,
         model: KinematicModel | None = None,
-        device: torch.device | str = "cpu",
-        dtype: torch.dtype = torch.float32,
         compile: bool = False,
     ):
+        if not isinstance(model, KinematicModel):
+            raise TypeError("ReachEnv needs model=KinematicModel(robot, device, dtype)")
         self.cfg = config or EnvConfig()
-        self.model = model or KinematicModel(device=device, dtype=dtype)
+        self.model = model
+        self.dt = model.robot.control_dt
         # torch.compile the whole pure transition (model, reward, observation) when asked,
         # or when the given model was built compiled.
         compile = compile or self.model.compiled
@@ -116,15 +115,16 @@ class ReachEnv:
         self.generator = generator or torch.Generator(self.device).manual_seed(0)
         n = self.cfg.num_envs
         self.num_envs = n
-        self.obs_dim, self.act_dim = OBS_DIM, ACT_DIM
+        self.act_dim = model.n_joints
+        self.obs_dim = obs_dim(self.act_dim)
         self._steps_since_pool = 0
         self._refill_pool()
         tensor = dict(dtype=self.dtype, device=self.device)
-        self.q = torch.zeros(n, ACT_DIM, **tensor)
+        self.q = torch.zeros(n, self.act_dim, **tensor)
         self.goals = torch.zeros(n, 2, 3, **tensor)
         self.t = torch.zeros(n, dtype=torch.long, device=self.device)
         self.episode_return = torch.zeros(n, **tensor)
-        self.obs = torch.zeros(n, OBS_DIM, **tensor)
+        self.obs = torch.zeros(n, self.obs_dim, **tensor)
         self._q0, self._obs0 = self.q, self.obs  # episode starts (used by retry_failed)
         self.state: KinematicState | None = None
         self.reset()
@@ -164,14 +164,14 @@ class ReachEnv:
 
     def reset(self, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Reset the environments where `mask (N,)` is True (all when None); others are left
-        untouched. Returns the observation (N, 30)."""
+        untouched. Returns the observation (N, n + 17)."""
         if mask is None:
             mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         self._draw(mask.to(self.device))
         return self.obs
 
     def set_state(self, q: torch.Tensor, goals: torch.Tensor) -> torch.Tensor:
-        """Put all N environments at configurations `q (N, 13)` with goals `(N, 2, 3)`, t = 0.
+        """Put all N environments at configurations `q (N, n)` with goals `(N, 2, 3)`, t = 0.
         Returns the observation."""
         self.q = q.to(self.device, self.dtype).clone()
         self.goals = goals.to(self.device, self.dtype).clone()
@@ -205,7 +205,7 @@ class ReachEnv:
 
     def replace_rows(self, rows: torch.Tensor, q: torch.Tensor, state: KinematicState,
                      reward: torch.Tensor) -> torch.Tensor:
-        """Overwrite the configurations of `rows (R,)` after a step with `q (R, 13)` and their
+        """Overwrite the configurations of `rows (R,)` after a step with `q (R, n)` and their
         model `state` (e.g. a safety shield's shortened steps): q, state, observation and the
         episode return follow. `reward (N,)` is the step's reward; returns it with the rows'
         rewards recomputed at their new configurations. Only without auto-reset (as in
@@ -229,7 +229,7 @@ class ReachEnv:
     def integrate(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """q + v * dt with v = clip(action, -1, 1) * velocity limit, clipped to joint limits."""
         v = action.clamp(-1.0, 1.0) * self.model.velocity_limit
-        return torch.minimum(torch.maximum(q + v * self.cfg.dt, self.model.lower), self.model.upper)
+        return torch.minimum(torch.maximum(q + v * self.dt, self.model.lower), self.model.upper)
 
     def _transition_tensors(self, q: torch.Tensor, action: torch.Tensor, goals: torch.Tensor):
         """The pure part of a step (integration, model, reward, observation): no state, no
@@ -248,10 +248,10 @@ class ReachEnv:
     def step(self, action: torch.Tensor):
         """Advance all N environments by one control period.
 
-        action (N, 13) in [-1, 1]. Returns obs (N, 30), reward (N,), terminated (N,) bool
+        action (N, n) in [-1, 1]. Returns obs (N, n + 17), reward (N,), terminated (N,) bool
         (self-collision or instability), truncated (N,) bool (time limit) and info: reward
         terms, `dist (N, 2)`, `reached (N, 2)`, `collided`, `unstable`, `margin`, and with
-        auto-reset `final_obs (N, 30)` (the pre-reset observation; valid where done),
+        auto-reset `final_obs (N, n + 17)` (the pre-reset observation; valid where done),
         `episode_return`, `episode_length`.
         """
         cfg = self.cfg

@@ -17,6 +17,7 @@ it starts from each pair's goal configuration perturbed by joint noise (re-drawn
 from __future__ import annotations
 
 import argparse
+import contextlib
 import io
 import json
 import sys
@@ -27,20 +28,21 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import robot
 from kin_train.env import EnvConfig
 from kin_train.goals import GOAL_SEED_OFFSET, load_goal_file
-from kin_train.metrics import compute_metrics, evaluate_path, per_pair_arrays
+from kin_train.metrics import compute_metrics, evaluate_path, metrics_from_arrays, per_pair_arrays
 from kin_train.model import KinematicModel
 from kin_train.networks import MLPActor, compiled_actor
+from kin_train.outputs import prepare_prefix, replace_together
 from kin_train.policy import (
     CheckpointError,
-    atomic_write_bytes,
-    atomic_write_json,
     default_policy_path,
+    json_bytes,
     load_policy,
 )
 from kin_train.rollout import InputError
+from robot import DEFAULT_ROBOT, RobotDescriptionError, RobotModel, load_robot
+from robot.cli import add_robot_argument
 
 #: name -> description (the table's legend).
 SOLVERS: dict[str, str] = {
@@ -102,6 +104,16 @@ REFINE_AFTER_STEPS = 60
 #: solved 99.9 % (99.9 %), 6 took 0.54 s (0.63 s) for 100.0 % (99.9 %), 12 took 0.70 s for
 #: 100.0 % on the default set.
 HYBRID_REFINE_ITERS = 4
+#: Most pairs per chunk of the policy solvers: a larger set runs in equal chunks (multiples
+#: of 64 rows, so that the vectorised float32 kernels see a chunk's rows in the lanes the
+#: unchunked run gives them; see join_evaluations for what stays equal), with a progress bar,
+#: its per-pair results joined and judged as one set, so that memory is bounded by one
+#: chunk's paths: a 150-step policy rollout and its judging take some 75 kB per pair. Larger
+#: batches amortise the actor's per-step overhead (its collision repulsion): 51 us per pair
+#: and step at 4096 pairs, 39 us at 8192 (docs/benchmarks_reliability.md).
+EVAL_CHUNK = 8192
+#: Per-step arrays `(T+1, N)` of an evaluation; the others are per pair `(N, ...)`.
+STEP_ARRAYS = ("violation", "unstable", "collided")
 NEAR_GOAL_SIGMA = 0.03  # rad
 
 
@@ -124,8 +136,9 @@ class Evaluation:
 
 
 # --- goal configurations (for refine-near-goal) ---------------------------------------------
-def goal_configurations(path: Path | str, model: KinematicModel | None = None) -> np.ndarray:
-    """The joint configurations whose hands are the goals of a goal file `(N, 13)`.
+def goal_configurations(path: Path | str, model: KinematicModel) -> np.ndarray:
+    """The joint configurations whose hands are the goals of a goal file `(N, n)` (of the
+    robot of `model`, a float64 model).
 
     Goal files store only hand positions; the configurations are regenerated from the file's
     seed by the procedure of `kin_train.goals.generate_goal_set` and checked against the file
@@ -134,7 +147,7 @@ def goal_configurations(path: Path | str, model: KinematicModel | None = None) -
     from kin_train.sampling import sample_valid
 
     path = Path(path)
-    q_start, goals = load_goal_file(path)
+    q_start, goals = load_goal_file(path, model.robot)
     with np.load(path, allow_pickle=False) as f:
         if "q_goal" in f.files:
             q_goal = np.asarray(f["q_goal"], dtype=np.float64)
@@ -146,7 +159,6 @@ def goal_configurations(path: Path | str, model: KinematicModel | None = None) -
             raise EvaluationError(f"goal file {path} has no seed: cannot rebuild its goal "
                                   "configurations")
         seed = int(f["seed"])
-    model = model or KinematicModel(dtype=torch.float64)
     g = torch.Generator().manual_seed(GOAL_SEED_OFFSET + seed)
     n = q_start.shape[0]
     q_s, _, _ = sample_valid(model, n, g, EnvConfig().min_margin)
@@ -173,7 +185,7 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
     return Evaluation(solver, metrics, arrays, info or {})
 
 
-def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
+def _policy_rollout(checkpoint, q_start, goals, steps, robot: RobotModel, compile: bool = True,
                     matmul: str = "auto", shield: bool = False, repel: bool = True):
     """Roll the policy out on all pairs at once. With `compile`, the kinematic model and the
     actor run under torch.compile; a 2-step warm-up on the same batch pays the one-off
@@ -187,20 +199,27 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
     every step is valid anyway, and the repulsion would double their rollout's time."""
     from kin_train.rollout import rollout
 
-    path = Path(checkpoint) if checkpoint is not None else default_policy_path()
-    policy = load_policy(path)
-    matmul = resolve_matmul(matmul)
-    if not isinstance(policy.actor, MLPActor):
-        matmul = "float32"
-    if matmul != "float32":
-        policy.set_matmul_dtype(MATMUL_DTYPES[matmul])
-    repulsion = getattr(policy.actor, "repel", None) is not None
-    if repulsion and not repel:
-        policy.actor.repel_enabled = repulsion = False
-    model32 = KinematicModel(dtype=torch.float32, compile=compile)
+    key = (str(checkpoint), id(robot), compile, matmul, repel)
+    if _PREPARED is not None and key in _PREPARED:  # a later chunk of the same run
+        policy, model32, path, matmul, repulsion = _PREPARED[key]
+    else:
+        path = Path(checkpoint) if checkpoint is not None else default_policy_path(robot)
+        policy = load_policy(path, robot)
+        matmul = resolve_matmul(matmul)
+        if not isinstance(policy.actor, MLPActor):
+            matmul = "float32"
+        if matmul != "float32":
+            policy.set_matmul_dtype(MATMUL_DTYPES[matmul])
+        repulsion = getattr(policy.actor, "repel", None) is not None
+        if repulsion and not repel:
+            policy.actor.repel_enabled = repulsion = False
+        model32 = KinematicModel(robot, dtype=torch.float32, compile=compile)
+        if compile:
+            policy.actor = compiled_actor(policy.actor)
+        if _PREPARED is not None:
+            _PREPARED[key] = (policy, model32, path, matmul, repulsion)
     compile_time = 0.0
     if compile:
-        policy.actor = compiled_actor(policy.actor)
         t0 = time.perf_counter()
         rollout(policy, q_start, goals, steps=2, model=model32, shield=shield)
         compile_time = time.perf_counter() - t0
@@ -218,6 +237,31 @@ def _policy_rollout(checkpoint, q_start, goals, steps, compile: bool = True,
     return q_path, elapsed, info
 
 
+#: While a chunked run is on: the prepared policies and models (`_policy_rollout`) and the
+#: fallback's pool, kept from one chunk to the next.
+_PREPARED: dict | None = None
+
+
+@contextlib.contextmanager
+def _prepared_once():
+    global _PREPARED
+    outer = _PREPARED
+    _PREPARED = {} if outer is None else outer
+    try:
+        yield _PREPARED
+    finally:
+        _PREPARED = outer
+
+
+def chunk_rows(chunk: int | None) -> int | None:
+    """`chunk` rounded up to a multiple of 64 (None: no chunking)."""
+    if chunk is None:
+        return None
+    if chunk < 1:
+        raise InputError(f"the chunk size must be positive, got {chunk}")
+    return -(-chunk // 64) * 64
+
+
 def run_solver(
     solver: str,
     q_start: np.ndarray | torch.Tensor,
@@ -230,8 +274,15 @@ def run_solver(
     model64: KinematicModel | None = None,
     compile_policy: bool = False,
     policy_matmul: str = "auto",
+    chunk: int | None = EVAL_CHUNK,
+    progress: bool = True,
 ) -> Evaluation:
-    """Run `solver` (a key of SOLVERS) on all pairs and judge it.
+    """Run `solver` (a key of SOLVERS) on all pairs and judge it with the float64 `model64`
+    (default: one of the checkpoint's robot, else of the default robot).
+
+    The policy solvers run sets of more than `chunk` pairs (rounded up to a multiple of 64;
+    None: all at once) in equal chunks of at most that many, with a progress bar on stderr
+    unless not `progress` (`join_evaluations`).
 
     Raises CheckpointError for a bad or missing policy, InputError for bad inputs and
     EvaluationError when the solver cannot run on this file."""
@@ -239,16 +290,37 @@ def run_solver(
 
     if solver not in SOLVERS:
         raise InputError(f"unknown solver {solver!r}; choose from {', '.join(SOLVERS)}")
-    model64 = model64 or KinematicModel(dtype=torch.float64)
+    if model64 is None:
+        robot = load_policy(checkpoint).robot if checkpoint is not None else \
+            load_robot(DEFAULT_ROBOT)
+        model64 = KinematicModel(robot, dtype=torch.float64)
     q0 = torch.as_tensor(np.asarray(q_start), dtype=torch.float64)
     g = torch.as_tensor(np.asarray(goals), dtype=torch.float64)
     n = q0.shape[0]
+
+    rows = chunk_rows(chunk)
+    if solver in POLICY_SOLVERS and rows is not None and n > rows:
+        from tqdm import tqdm
+
+        count = -(-n // rows)
+        rows = chunk_rows(-(-n // count))  # equal chunks: no small last one
+        parts = []
+        with _prepared_once(), tqdm(total=n, desc=solver, unit="pairs", file=sys.stderr,
+                                    disable=not progress, dynamic_ncols=True) as bar:
+            for lo in range(0, n, rows):
+                parts.append(run_solver(solver, q0[lo:lo + rows], g[lo:lo + rows],
+                                        checkpoint=checkpoint, steps=steps, model64=model64,
+                                        compile_policy=compile_policy,
+                                        policy_matmul=policy_matmul, chunk=None))
+                bar.update(min(rows, n - lo))
+        return join_evaluations(parts, rows)
 
     if solver in POLICY_SOLVERS:
         refined = solver in ("policy+refine", "hybrid")
         if steps is None and refined:
             steps = REFINE_AFTER_STEPS
-        q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, compile_policy,
+        q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, model64.robot,
+                                                compile_policy,
                                                 policy_matmul, shield=solver != "policy",
                                                 repel=not refined)
         iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
@@ -266,7 +338,15 @@ def run_solver(
 
             # the pool is built only if a row needs it; its one-off sampling, like the
             # compile, is reported (pool_setup_s) and not in time_s
-            q_path, iterations, finfo = with_fallback(q_path, iterations, q0, g, model64)
+            pool = None
+            if _PREPARED is not None:  # a chunked run: one pool for every chunk
+                from kin_train.fallback import ConfigurationPool
+
+                if ("pool", id(model64)) not in _PREPARED:
+                    _PREPARED[("pool", id(model64))] = ConfigurationPool(
+                        model64, min_margin=EnvConfig().min_margin)
+                pool = _PREPARED[("pool", id(model64))]
+            q_path, iterations, finfo = with_fallback(q_path, iterations, q0, g, model64, pool)
             info["fallback"] = finfo
             elapsed += finfo["time_s"]
         return _judge(solver, model64, q_path, g, iterations, elapsed, info=info)
@@ -306,15 +386,70 @@ def run_solver(
                   r.time_per_pair_s, info=r.info)
 
 
+# --- chunks ---------------------------------------------------------------------------------
+#: info entries of a chunk that add up over chunks, and those whose largest value counts
+_INFO_SUMS = {"compile_time_s", "policy_time_s", "refine_time_s", "refine_invalid_start",
+              "shielded_steps", "shielded_pairs", "held_pairs", "rows", "replaced", "from_end",
+              "from_start", "goal_configs", "time_s", "pool_setup_s", "per_stage"}
+_INFO_MAX = {"segment_steps_max", "steps"}
+
+
+def _join_info(infos: list[dict]) -> dict:
+    out = {}
+    for key, first in infos[0].items():
+        values = [i.get(key) for i in infos]
+        if isinstance(first, dict):
+            out[key] = _join_info(values)
+        elif key == "per_stage":  # rows replaced per fallback stage
+            width = max(len(v) for v in values)
+            out[key] = [sum(v[k] for v in values if k < len(v)) for k in range(width)]
+        elif key in _INFO_SUMS and all(isinstance(v, (int, float)) for v in values):
+            out[key] = sum(values)
+        elif key in _INFO_MAX and all(isinstance(v, (int, float)) for v in values):
+            out[key] = max(values)
+        else:
+            out[key] = first
+    return out
+
+
+def join_evaluations(parts: list[Evaluation], chunk: int | None = None) -> Evaluation:
+    """One evaluation of the pairs of `parts` (chunks of one set, in order): per-pair arrays
+    joined (per-step ones padded with each row's last step, as `evaluate_path` holds a row
+    that stopped), the metrics recomputed from them, times and counts added up.
+
+    Every pair is judged exactly as in one run of the whole set; its path is the same as
+    there up to the last bits of the float32 rollout, whose kernels depend on the batch (its
+    size, where a row sits in it, and which rows the collision repulsion gathers): on 130
+    pairs of the shipped policy in chunks of 64, every flag, step count and rate was the
+    same and positions agreed within 2e-6 rad (tests/kin_train/test_reliability.py)."""
+    first = parts[0]
+    steps = max(p.arrays["violation"].shape[0] for p in parts)
+    arrays = {}
+    for key in first.arrays:
+        values = [p.arrays[key] for p in parts]
+        if key in STEP_ARRAYS:
+            values = [np.concatenate([v, np.repeat(v[-1:], steps - v.shape[0], axis=0)])
+                      for v in values]
+            arrays[key] = np.concatenate(values, axis=1)
+        else:
+            arrays[key] = np.concatenate(values, axis=0)
+    solve_time = sum(p.metrics["solve_time_s"] for p in parts)
+    metrics = metrics_from_arrays(arrays, solve_time, arrays.get("iterations"),
+                                  arrays.get("time_per_pair_s"), first.metrics["tolerance_m"])
+    info = _join_info([p.info for p in parts]) | {"chunks": len(parts), "chunk_pairs": chunk}
+    return Evaluation(first.solver, metrics, arrays, info)
+
+
 # --- results files --------------------------------------------------------------------------
 def save_evaluation(prefix: Path | str, ev: Evaluation, extra: dict | None = None) -> None:
-    """PREFIX.npz (per-pair arrays) and PREFIX.json (summary), both written atomically."""
+    """PREFIX.npz (per-pair arrays) and PREFIX.json (summary, strict JSON), replaced together:
+    both are written to temporaries first, so a failed write leaves the old pair as it was."""
     prefix = Path(prefix)
     buffer = io.BytesIO()
     np.savez_compressed(buffer, **ev.arrays)
-    atomic_write_bytes(prefix.with_name(prefix.name + ".npz"), buffer.getvalue())
-    atomic_write_json(prefix.with_name(prefix.name + ".json"),
-                      _jsonable({**ev.summary(), **(extra or {})}))
+    replace_together({prefix.with_name(prefix.name + ".npz"): buffer.getvalue(),
+                      prefix.with_name(prefix.name + ".json"):
+                      json_bytes({**ev.summary(), **(extra or {})})})
 
 
 def load_evaluation(prefix: Path | str) -> tuple[dict, dict[str, np.ndarray]]:
@@ -324,18 +459,6 @@ def load_evaluation(prefix: Path | str) -> tuple[dict, dict[str, np.ndarray]]:
     with np.load(prefix.with_name(prefix.name + ".npz"), allow_pickle=False) as f:
         arrays = {k: f[k] for k in f.files}
     return summary, arrays
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.generic,)):
-        return x.item()
-    if isinstance(x, float) and not np.isfinite(x):
-        return None
-    return x
 
 
 # --- the table ------------------------------------------------------------------------------
@@ -377,7 +500,7 @@ def machine_info() -> dict:
     load = os.getloadavg() if hasattr(os, "getloadavg") else None
     return {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
             "load_average": list(load) if load else None, "platform": platform.platform(),
-            "torch": torch.__version__, "robot_hash": robot.description_hash(),
+            "torch": torch.__version__,
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "native_bfloat16": native_bfloat16()}
 
@@ -403,6 +526,10 @@ def add_policy_arguments(parser: argparse.ArgumentParser) -> None:
                              "same success on the default set, benchmarks/bench_policy.py; "
                              "float32 elsewhere, where bfloat16 is emulated and some 45x "
                              "slower; the rest stays float32, and so does the paper's actor)")
+    parser.add_argument("--chunk", type=positive_int, default=EVAL_CHUNK,
+                        help="policy solvers: most pairs per chunk (rounded up to a multiple "
+                             "of 64); larger sets run in equal chunks with a progress bar and "
+                             f"bounded memory (default {EVAL_CHUNK})")
 
 
 def add_threads_argument(parser: argparse.ArgumentParser) -> None:
@@ -412,8 +539,9 @@ def add_threads_argument(parser: argparse.ArgumentParser) -> None:
                         "the shared 2-core machine 1 thread was 3-4x faster than 2)")
 
 
-def load_pairs(goals: Path, limit: int | None) -> tuple[np.ndarray, np.ndarray]:
-    q_start, g = load_goal_file(goals)
+def load_pairs(goals: Path, limit: int | None, robot: RobotModel
+               ) -> tuple[np.ndarray, np.ndarray]:
+    q_start, g = load_goal_file(goals, robot)
     if limit is not None:
         q_start, g = q_start[:limit], g[:limit]
     return q_start, g
@@ -427,7 +555,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True,
                         help="output prefix: writes PREFIX.npz and PREFIX.json")
     parser.add_argument("--checkpoint", type=Path, default=None,
-                        help="policy or training checkpoint (default: default_policy_path())")
+                        help="policy or training checkpoint (default: the robot's shipped "
+                             "policy, kin_train/policies/ROBOT.pt)")
     parser.add_argument("--solver", default="policy", choices=list(SOLVERS),
                         help="which solver to evaluate (default: policy)")
     parser.add_argument("--steps", type=positive_int, default=None,
@@ -440,24 +569,31 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of refine-near-goal's noise")
     add_policy_arguments(parser)
     add_threads_argument(parser)
+    add_robot_argument(parser)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     try:
-        q_start, goals = load_pairs(args.goals, args.limit)
-        model64 = KinematicModel(dtype=torch.float64)
+        prepare_prefix(args.out, (".npz", ".json"), "--out")
+        robot = load_robot(args.robot)
+        q_start, goals = load_pairs(args.goals, args.limit, robot)
+        model64 = KinematicModel(robot, dtype=torch.float64)
         goal_configs = None
         if args.solver == "refine-near-goal":
             goal_configs = goal_configurations(args.goals, model64)[:len(q_start)]
         ev = run_solver(args.solver, q_start, goals, checkpoint=args.checkpoint,
                         steps=args.steps, goal_configs=goal_configs, sigma=args.sigma,
                         seed=args.seed, model64=model64, compile_policy=args.compile,
-                        policy_matmul=args.policy_matmul)
+                        policy_matmul=args.policy_matmul, chunk=args.chunk)
         save_evaluation(args.out, ev, {"goal_file": str(args.goals), "limit": args.limit,
+                                       "robot": robot.name, "robot_hash": robot.hash,
                                        "machine": machine_info()})
-    except (InputError, CheckpointError, EvaluationError, robot.RobotDescriptionError,
+    except (InputError, CheckpointError, EvaluationError, RobotDescriptionError,
             OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: {args.out}.npz and .json are as they were", file=sys.stderr)
+        return 130
     print(format_table([(ev.solver, ev.metrics)]))
     print(f"\nwrote {args.out}.npz and {args.out}.json")
     return 0

@@ -20,7 +20,6 @@ from pathlib import Path
 
 import torch
 
-import robot
 from kin_train.evaluate import (
     POLICY_SOLVERS,
     SOLVERS,
@@ -36,13 +35,16 @@ from kin_train.evaluate import (
     run_solver,
     save_evaluation,
 )
-from kin_train.goals import DEFAULT_EVAL_PATH, default_eval_set
+from kin_train.goals import default_eval_path, default_eval_set
 from kin_train.model import KinematicModel
+from kin_train.outputs import prepare_output
 from kin_train.plots import plot_success_vs_tolerance
 from kin_train.policy import CheckpointError, atomic_write_bytes, atomic_write_json, default_policy_path
 from kin_train.rollout import InputError
+from robot import RobotDescriptionError, load_robot
+from robot.cli import add_robot_argument
 
-DEFAULT_RUN_DIR = Path("runs/eval")
+DEFAULT_RUN_DIR = "runs/eval"  # runs/eval_<robot> for another robot than humanoid27
 DEFAULT_SOLVERS = ("policy", "policy+shield", "policy+refine", "hybrid", "dls", "constrained",
                    "mink", "refine-near-goal", "refine-start")
 
@@ -59,39 +61,47 @@ def _solver_list(text: str) -> list[str]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Evaluate the default policy and every "
                                      "baseline on the default evaluation set.")
-    parser.add_argument("--run-dir", type=Path, default=DEFAULT_RUN_DIR,
-                        help=f"where results go (default {DEFAULT_RUN_DIR})")
+    parser.add_argument("--run-dir", type=Path, default=None,
+                        help=f"where results go (default {DEFAULT_RUN_DIR}, or "
+                             f"{DEFAULT_RUN_DIR}_ROBOT for another robot)")
     parser.add_argument("--goals", type=Path, default=None,
-                        help=f"goal file (default {DEFAULT_EVAL_PATH}, generated if missing)")
+                        help="goal file (default runs/eval_goals.npz, or "
+                             "runs/eval_goals_ROBOT.npz; generated if missing)")
     parser.add_argument("--solvers", type=_solver_list, default=list(DEFAULT_SOLVERS),
                         help="comma-separated solvers (default: " + ",".join(DEFAULT_SOLVERS)
                         + ")")
     parser.add_argument("--limit", type=positive_int, default=None,
                         help="evaluate only the first N pairs")
     parser.add_argument("--checkpoint", type=Path, default=None,
-                        help="policy to evaluate (default: default_policy_path())")
+                        help="policy to evaluate (default: the robot's shipped policy)")
     parser.add_argument("--steps", type=positive_int, default=None,
                         help="policy rollout steps (default: the episode length, 150; "
                         "policy+refine and hybrid: 60 steps, then refinement)")
     add_policy_arguments(parser)
     add_threads_argument(parser)
+    add_robot_argument(parser)
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     command = "python -m kin_train.evaluate_all " + " ".join(sys.argv[1:] if argv is None
                                                                else argv)
     notes: list[str] = []
     try:
-        goals_path = args.goals if args.goals is not None else default_eval_set()
-        q_start, goals = load_pairs(goals_path, args.limit)
+        robot = load_robot(args.robot)
+        if args.run_dir is None:
+            args.run_dir = Path(DEFAULT_RUN_DIR if default_eval_path(robot).name ==
+                                "eval_goals.npz" else f"{DEFAULT_RUN_DIR}_{robot.name}")
+        prepare_output(args.run_dir, "--run-dir")  # before any solver runs
+        goals_path = args.goals if args.goals is not None else default_eval_set(robot)
+        q_start, goals = load_pairs(goals_path, args.limit, robot)
         solvers = list(args.solvers)
         if args.checkpoint is None and any(s in POLICY_SOLVERS for s in solvers):
             try:
-                default_policy_path()
+                default_policy_path(robot)
             except CheckpointError as exc:
                 notes.append(f"{exc}: skipped the policy rows")
                 print(f"note: {exc}: skipping the policy rows", file=sys.stderr)
                 solvers = [s for s in solvers if s not in POLICY_SOLVERS]
-        model64 = KinematicModel(dtype=torch.float64)
+        model64 = KinematicModel(robot, dtype=torch.float64)
         goal_configs = None
         if "refine-near-goal" in solvers:
             try:
@@ -106,10 +116,12 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             ev = run_solver(solver, q_start, goals, checkpoint=args.checkpoint,
                             steps=args.steps, goal_configs=goal_configs, model64=model64,
-                            compile_policy=args.compile, policy_matmul=args.policy_matmul)
+                            compile_policy=args.compile, policy_matmul=args.policy_matmul,
+                            chunk=args.chunk)
             wall = time.perf_counter() - t0
             name = solver.replace("+", "_")
-            extra = {"goal_file": str(goals_path), "limit": args.limit, "wall_time_s": wall}
+            extra = {"goal_file": str(goals_path), "limit": args.limit, "wall_time_s": wall,
+                     "robot": robot.name}
             save_evaluation(args.run_dir / name, ev, extra)
             rows.append((solver, ev.metrics))
             curves[solver] = (ev.arrays["dist_final"], ev.arrays["violation"].any(0))
@@ -123,7 +135,7 @@ def main(argv: list[str] | None = None) -> int:
             curves, args.run_dir / "success_vs_tolerance.png",
             f"Success against tolerance ({len(q_start)} pairs of {goals_path.name})")
         md = [
-            f"# Evaluation on {goals_path} ({len(q_start)} pairs)", "",
+            f"# Evaluation of {robot.name} on {goals_path} ({len(q_start)} pairs)", "",
             f"Command: `{command}`", "",
             table, "",
             f"![success against tolerance]({figure.name})", "",
@@ -145,13 +157,19 @@ def main(argv: list[str] | None = None) -> int:
         ]
         atomic_write_bytes(args.run_dir / "results.md", ("\n".join(md) + "\n").encode())
         atomic_write_json(args.run_dir / "results.json",
-                          {"command": command, "goal_file": str(goals_path),
+                          {"command": command, "robot": robot.name, "robot_hash": robot.hash,
+                           "goal_file": str(goals_path),
                            "n_pairs": len(q_start), "notes": notes, "results": summaries,
                            "machine": {"start": started, "end": finished}})
-    except (InputError, CheckpointError, EvaluationError, robot.RobotDescriptionError,
+    except (InputError, CheckpointError, EvaluationError, RobotDescriptionError,
             OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"interrupted: {args.run_dir}/results.md and results.json were not updated; "
+              "every file there is whole (a solver's .npz/.json pair is replaced only once "
+              "both are written)", file=sys.stderr)
+        return 130
     print(table)
     for n in notes:
         print(f"\nnote: {n}")

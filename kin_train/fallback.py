@@ -38,7 +38,6 @@ from dataclasses import dataclass
 
 import torch
 
-import robot
 from kin_train.baselines.dls import DLSConfig, solve_dls
 from kin_train.env import EnvConfig
 from kin_train.model import KinematicModel
@@ -147,7 +146,7 @@ def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
     q_goal = q_goal.reshape(r, k, 13).to("cpu", torch.float64)
     # candidates (origin, goal configuration): from the end first (if valid), then from the
     # start; fewest steps first within each
-    step = (model.velocity_limit * robot.CONTROL_DT).to("cpu", torch.float64)
+    step = (model.velocity_limit * model.robot.control_dt).to("cpu", torch.float64)
     cand_from = torch.stack([q_end, q_start], 1)[:, :, None].expand(r, 2, k, 13).reshape(r, -1, 13)
     cand_to = q_goal[:, None].expand(r, 2, k, 13).reshape(r, -1, 13)
     cand_steps = segment_steps(cand_from, cand_to, step)  # (R, 2k)

@@ -1,25 +1,30 @@
-"""Forward kinematics of the standing humanoid: a pytorch-kinematics reference and a fast path.
+"""Forward kinematics of a standing humanoid: a pytorch-kinematics reference and a fast path.
 
-Legs and head are held at the standing pose and the pelvis is fixed in the world frame, so
-only the 13 upper-body joints move. Both paths return world-frame link poses.
+Every joint but the robot's controlled ones is held at the standing pose and the base is fixed
+in the world frame (`RobotModel.T_world_base`). Both paths return world-frame link poses.
 
-The fast path is a structure-of-arrays program generated once from the same
-pytorch-kinematics chain: every rotation entry and position coordinate is either a Python
-float (a constant, folded at build time) or a `(N,)` tensor. Rotating about a principal axis
-touches only two columns (four multiply-adds per entry pair), fixed links cost nothing, and the
-generated program has no indexing or host round-trips, so it also compiles well with
-`torch.compile`. Tests prove it equal to pytorch-kinematics.
+The fast path is a structure-of-arrays program generated once from the robot's joint tree:
+every rotation entry and position coordinate is either a Python float (a constant, folded at
+build time) or a `(N,)` tensor. A joint is R_child = R_parent R_origin Rot(axis, q), with
+Rot(a, q) = a a^T + cos q (I - a a^T) + sin q [a]x written as constant matrices, so rotated
+joint origins and arbitrary axes cost only their non-zero terms (a principal axis touches two
+columns), fixed and held joints cost nothing below the first controlled joint, and the program
+has no indexing or host round-trips, so it also compiles well with `torch.compile`. Tests prove
+it equal to pytorch-kinematics and MuJoCo.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
+import numpy as np
 import pytorch_kinematics as pk
 import torch
 
-import robot
+if TYPE_CHECKING:
+    from robot import Point, RobotModel
 
 Scalar = float | torch.Tensor  # a folded constant or a (N,) tensor
 
@@ -84,53 +89,65 @@ class Pose:
         return [add(self.p[i], dot(self.R[i], list(v))) for i in range(3)]
 
 
-def _rotate_principal(R: list[list[Scalar]], axis: int, sign: float, c: Scalar, s: Scalar):
-    """R @ Rot(sign * e_axis, q), with c = cos q, s = sin q."""
-    s = mul(s, sign)
-    j1, j2 = (axis + 1) % 3, (axis + 2) % 3  # Rot mixes the two other columns
-    out = [row[:] for row in R]
-    for i in range(3):
-        a, b = R[i][j1], R[i][j2]
-        out[i][j1] = add(mul(a, c), mul(b, s))
-        out[i][j2] = sub(mul(b, c), mul(a, s))
-    return out
+def mat_const(R: list[list[Scalar]], M: np.ndarray) -> list[list[Scalar]]:
+    """R @ M for a constant matrix `M (3, 3)` (zeros and ones folded)."""
+    return [[dot(R[i], [float(M[k, j]) for k in range(3)]) for j in range(3)] for i in range(3)]
 
 
 @dataclass(frozen=True)
 class _JointStep:
     parent: str
     child: str
-    offset: tuple[float, float, float]  # joint origin in the parent frame
-    axis: int  # 0, 1, 2 (x, y, z); -1 for fixed
-    sign: float
-    upper_index: int  # index in UPPER_BODY_JOINTS, or -1 when held at the standing pose
+    origin_p: tuple[float, float, float]  # joint origin in the parent frame
+    origin_R: np.ndarray | None  # rotation of the joint origin (None: identity)
+    axis: tuple[float, float, float] | None  # unit axis in the joint frame; None: no motion
+    index: int  # index among the controlled joints, or -1 (held or fixed: a constant)
     held_angle: float  # the standing-pose angle of a held joint
+    prismatic: bool = False
 
 
-def _principal_axis(axis: torch.Tensor, name: str) -> tuple[int, float]:
-    a = axis.detach().double().flatten()
-    k = int(a.abs().argmax())
-    if not torch.allclose(a.abs(), torch.nn.functional.one_hot(torch.tensor(k), 3).double()):
-        raise NotImplementedError(f"joint {name}: the fast path needs a principal axis, got {a}")
-    return k, float(a[k].sign())
+def _rotation_terms(axis: tuple[float, float, float]):
+    """Rot(a, q) = P + cos(q) Q + sin(q) K with constant `(3, 3)` P = a a^T, Q = I - a a^T,
+    K = [a]x."""
+    a = np.asarray(axis, dtype=float)
+    P = np.outer(a, a)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]], dtype=float)
+    return P, np.eye(3) - P, K
 
 
-def build_chain(
-    dtype: torch.dtype = torch.float64,
-    device: torch.device | str = "cpu",
-    urdf_path=robot.URDF_PATH,
-) -> pk.Chain:
-    """The pytorch-kinematics chain of the whole robot (27 joints), rooted at the pelvis."""
-    # pytorch-kinematics parses joint origins in float32; re-read them in float64 (yourdfpy)
-    # and rebuild the chain so that a float64 chain is exact to rounding.
-    urdf = robot.load_urdf(urdf_path)
-    chain = pk.build_chain_from_urdf(open(urdf_path, "rb").read())
+def _clean(M: np.ndarray) -> np.ndarray:
+    """Entries within 1e-12 of 0 or +-1 set exactly, so that folding drops them."""
+    M = np.array(M, dtype=float)
+    for target in (0.0, 1.0, -1.0):
+        M[np.abs(M - target) < 1e-12] = target
+    return M
+
+
+def _rotate(R: list[list[Scalar]], axis, c: Scalar, s: Scalar) -> list[list[Scalar]]:
+    """R @ Rot(axis, q) with c = cos q, s = sin q (constant terms folded: a principal axis
+    costs four multiply-adds per column pair, as a hand-written rotation would)."""
+    P, Q, K = (_clean(M) for M in _rotation_terms(axis))
+    out = [[0.0] * 3 for _ in range(3)]
+    for i in range(3):
+        for j in range(3):
+            out[i][j] = add(add(dot(R[i], [float(P[k, j]) for k in range(3)]),
+                                mul(c, dot(R[i], [float(Q[k, j]) for k in range(3)]))),
+                            mul(s, dot(R[i], [float(K[k, j]) for k in range(3)])))
+    return out
+
+
+def build_chain(robot: RobotModel, dtype: torch.dtype = torch.float64,
+                device: torch.device | str = "cpu") -> pk.Chain:
+    """The pytorch-kinematics chain of the whole robot (every joint), rooted at its base."""
+    # pytorch-kinematics parses joint origins in float32; set them from the robot's float64
+    # origins (yourdfpy) and rebuild the chain so that a float64 chain is exact to rounding.
+    chain = pk.build_chain_from_urdf(robot.source.clean_text().encode())
     stack = [chain._root]
     while stack:
         frame = stack.pop()
         frame.link.offset = pk.Transform3d(dtype=torch.float64)  # URDF links have none
         for child in frame.children:
-            origin = urdf.joint_map[child.joint.name].origin
+            origin = robot.joints[child.joint.name].origin
             child.joint.offset = pk.Transform3d(
                 matrix=torch.as_tensor(origin, dtype=torch.float64), dtype=torch.float64)
             stack.append(child)
@@ -139,112 +156,121 @@ def build_chain(
 
 
 class FastFK:
-    """Generated structure-of-arrays FK for the frames named at construction.
+    """Generated structure-of-arrays FK of every link of `robot` (see the module docstring).
 
-    `__call__(q (N, 13))` returns `{frame: Pose}` in the world frame.
+    `__call__(q (N, n))` (controlled joints in the robot's order) returns `{link: Pose}` in the
+    world frame; links that no controlled joint moves are constants.
     """
 
-    def __init__(self, chain: pk.Chain):
-        upper = {n: i for i, n in enumerate(robot.UPPER_BODY_JOINTS)}
+    def __init__(self, robot: RobotModel):
+        self.robot = robot
+        index = {name: i for i, name in enumerate(robot.controlled)}
+        children: dict[str, list] = {}
+        for j in robot.joints.values():
+            children.setdefault(j.parent, []).append(j)
         self.steps: list[_JointStep] = []
-        self.frame_names: list[str] = [chain._root.name]
-
-        def walk(frame) -> None:
-            for child in frame.children:
-                off = child.joint.offset
-                if off is None:
-                    M = torch.eye(4, dtype=torch.float64)
-                else:
-                    M = off.get_matrix()[0].double()
-                if not torch.allclose(M[:3, :3], torch.eye(3, dtype=torch.float64)):
-                    raise NotImplementedError(
-                        f"joint {child.joint.name}: the fast path needs unrotated joint origins"
-                    )
-                lo = child.link.offset
-                if lo is not None and not torch.allclose(
-                    lo.get_matrix()[0].double(), torch.eye(4, dtype=torch.float64)
-                ):
-                    raise NotImplementedError(f"link {child.name}: link offsets are unsupported")
-                name = child.joint.name
-                if child.joint.joint_type == "fixed":
-                    axis, sign = -1, 1.0
-                else:
-                    axis, sign = _principal_axis(child.joint.axis, name)
+        pending = [robot.base_link]
+        while pending:
+            link = pending.pop(0)
+            for j in children.get(link, []):
+                R0 = _clean(j.origin[:3, :3])
+                moves = j.type != "fixed"
                 self.steps.append(_JointStep(
-                    parent=frame.name, child=child.name,
-                    offset=tuple(float(x) for x in M[:3, 3]), axis=axis, sign=sign,
-                    upper_index=upper.get(name, -1),
-                    held_angle=float(robot.STANDING_POSE.get(name, 0.0)),
-                ))
-                self.frame_names.append(child.name)
-                walk(child)
-
-        walk(chain._root)
-        self.base_name = chain._root.name
+                    parent=j.parent, child=j.child,
+                    origin_p=tuple(float(x) for x in j.origin[:3, 3]),
+                    origin_R=None if np.array_equal(R0, np.eye(3)) else R0,
+                    axis=tuple(float(x) for x in j.axis) if moves else None,
+                    index=index.get(j.name, -1),
+                    held_angle=float(robot.standing.get(j.name, 0.0)),
+                    prismatic=j.type == "prismatic"))
+                pending.append(j.child)
+        self.base_name = robot.base_link
+        T = _clean(robot.T_world_base)
+        self._base = Pose([[float(T[i, k]) for k in range(3)] for i in range(3)],
+                          [float(T[i, 3]) for i in range(3)])
+        self._by_child = {st.child: st for st in self.steps}
 
     def __call__(self, q: torch.Tensor) -> dict[str, Pose]:
         cos, sin = torch.cos(q).unbind(-1), torch.sin(q).unbind(-1)
-        eye: list[list[Scalar]] = [[1.0 if i == j else 0.0 for j in range(3)] for i in range(3)]
-        poses = {self.base_name: Pose(eye, [float(x) for x in robot.BASE_POSITION_STANDING])}
+        qs = q.unbind(-1)
+        poses = {self.base_name: self._base}
         for st in self.steps:
             parent = poses[st.parent]
-            p = parent.apply(st.offset)
-            R = parent.R
-            if st.axis >= 0:
-                if st.upper_index >= 0:
-                    c, s = cos[st.upper_index], sin[st.upper_index]
+            p = parent.apply(st.origin_p)
+            R = parent.R if st.origin_R is None else mat_const(parent.R, st.origin_R)
+            if st.axis is not None:
+                if st.prismatic:
+                    d = qs[st.index] if st.index >= 0 else st.held_angle
+                    p = [add(p[i], mul(d, dot(R[i], list(st.axis)))) for i in range(3)]
                 else:
-                    c, s = math.cos(st.held_angle), math.sin(st.held_angle)
-                R = _rotate_principal(R, st.axis, st.sign, c, s)
+                    if st.index >= 0:
+                        c, s = cos[st.index], sin[st.index]
+                    else:
+                        c, s = math.cos(st.held_angle), math.sin(st.held_angle)
+                    R = _rotate(R, st.axis, c, s)
             poses[st.child] = Pose(R, p)
         return poses
 
+    def point(self, poses: dict[str, Pose], point: Point) -> list[Scalar]:
+        """World position of a point rigidly attached to a link."""
+        return poses[point.link].apply(point.offset)
 
-    def point_jacobian(self, poses: dict[str, Pose], frame: str) -> torch.Tensor:
-        """Jacobian `(N, 3, 13)` of the world position of `frame`'s origin w.r.t. the 13
-        upper-body joints: column k is axis_k x (p - o_k) for an ancestor joint k, else 0."""
-        target = poses[frame].p
-        ancestors = self._ancestor_steps(frame)
-        ref = next(x for x in target if isinstance(x, torch.Tensor))
-        cols = [torch.zeros_like(ref).unsqueeze(-1).expand(-1, 3)] * len(robot.UPPER_BODY_JOINTS)
-        for st in ancestors:
-            child = poses[st.child]
-            axis = [mul(x, st.sign) for x in child.column(st.axis)]
-            r = [sub(target[i], child.p[i]) for i in range(3)]
+    def joint_axes(self, poses: dict[str, Pose]) -> list[tuple[list[Scalar], list[Scalar]]]:
+        """Per controlled joint (in order): its world axis and origin (3 Scalars each)."""
+        out: list = [None] * self.robot.n
+        for st in self.steps:
+            if st.index >= 0:
+                child = poses[st.child]
+                axis = [dot(child.R[i], list(st.axis)) for i in range(3)]
+                out[st.index] = (axis, child.p)
+        return out
+
+    def point_jacobian(self, poses: dict[str, Pose], point: Point) -> torch.Tensor:
+        """Jacobian `(N, 3, n)` of the world position of `point` w.r.t. the controlled
+        joints: column k is axis_k x (p - o_k) for an ancestor joint k, else 0."""
+        target = self.point(poses, point)
+        ref = next(x for pose in poses.values() for x in pose.p if isinstance(x, torch.Tensor))
+        cols = [torch.zeros_like(ref).unsqueeze(-1).expand(-1, 3)] * self.robot.n
+        axes = self.joint_axes(poses)
+        for st in self._ancestor_steps(point.link):
+            axis, origin = axes[st.index]
+            r = [sub(target[i], origin[i]) for i in range(3)]
             cross = [sub(mul(axis[1], r[2]), mul(axis[2], r[1])),
                      sub(mul(axis[2], r[0]), mul(axis[0], r[2])),
                      sub(mul(axis[0], r[1]), mul(axis[1], r[0]))]
-            cols[st.upper_index] = torch.stack(
+            cols[st.index] = torch.stack(
                 [c if isinstance(c, torch.Tensor) else torch.full_like(ref, c) for c in cross], -1)
         return torch.stack(cols, dim=-1)
 
-    def _ancestor_steps(self, frame: str) -> list[_JointStep]:
-        by_child = {st.child: st for st in self.steps}
-        out, link = [], frame
-        while link in by_child:
-            st = by_child[link]
-            if st.upper_index >= 0:
+    def _ancestor_steps(self, link: str) -> list[_JointStep]:
+        out = []
+        while link in self._by_child:
+            st = self._by_child[link]
+            if st.index >= 0:
                 out.append(st)
             link = st.parent
         return out
 
 
-def full_configuration(q_upper: torch.Tensor, names: list[str]) -> torch.Tensor:
-    """(N, 13) upper-body angles -> (N, 27) in the joint order `names` (e.g. a
-    pytorch-kinematics chain's), the other joints at the standing pose."""
-    standing = torch.tensor([robot.STANDING_POSE[n] for n in names],
-                            dtype=q_upper.dtype, device=q_upper.device)
-    full = standing.expand(q_upper.shape[0], -1).clone()
-    idx = torch.tensor([names.index(n) for n in robot.UPPER_BODY_JOINTS], device=q_upper.device)
-    full[:, idx] = q_upper
+def full_configuration(robot: RobotModel, q: torch.Tensor, names: list[str]) -> torch.Tensor:
+    """(N, n) controlled angles -> (N, len(names)) in the joint order `names` (e.g. a
+    pytorch-kinematics chain's), the other joints at the standing pose (mimic joints follow
+    their masters)."""
+    if any(robot.joints[n].mimic is not None for n in names):
+        rows = [robot.full_pose(x) for x in q.detach().cpu().double().numpy()]
+        return torch.tensor([[r[n] for n in names] for r in rows], dtype=q.dtype,
+                            device=q.device)
+    standing = torch.tensor([robot.standing[n] for n in names], dtype=q.dtype, device=q.device)
+    full = standing.expand(q.shape[0], -1).clone()
+    idx = torch.tensor([names.index(n) for n in robot.controlled], device=q.device)
+    full[:, idx] = q
     return full
 
 
-def reference_link_poses(chain: pk.Chain, q_upper: torch.Tensor) -> dict[str, torch.Tensor]:
-    """World-frame 4x4 poses `(N, 4, 4)` of every frame by pytorch-kinematics (reference)."""
+def reference_link_poses(robot: RobotModel, chain: pk.Chain, q: torch.Tensor
+                         ) -> dict[str, torch.Tensor]:
+    """World-frame 4x4 poses `(N, 4, 4)` of every link by pytorch-kinematics (reference)."""
     names = list(chain.get_joint_parameter_names())
-    rel = chain.forward_kinematics(full_configuration(q_upper, names))
-    T_world_base = torch.eye(4, dtype=q_upper.dtype, device=q_upper.device)
-    T_world_base[:3, 3] = torch.tensor(robot.BASE_POSITION_STANDING, dtype=q_upper.dtype)
+    rel = chain.forward_kinematics(full_configuration(robot, q, names))
+    T_world_base = torch.as_tensor(robot.T_world_base, dtype=q.dtype, device=q.device)
     return {name: T_world_base @ tf.get_matrix() for name, tf in rel.items()}
-

@@ -94,12 +94,14 @@ def evaluate_path(
     goals: torch.Tensor,
     iterations: torch.Tensor | None = None,
     min_margin: float | None = None,
-    chunk: int = 32768,
+    chunk: int = 8192,
 ) -> PathStates:
     """Judge configurations `q_path (T+1, N, 13)` towards `goals (N, 2, 3)` with `model`.
 
     With `iterations (N,)`, row n is taken to stand still after step iterations[n] (its
-    later entries must repeat that configuration); only the distinct steps are evaluated.
+    later entries must repeat that configuration); only the distinct steps are evaluated,
+    `chunk` configurations per model call (8192: a float64 call on 32768 took some 500 MB at
+    its peak, on 8192 under 200 MB, and judging 2000 150-step paths was no slower).
     """
     min_margin = EnvConfig().min_margin if min_margin is None else min_margin
     T1, n, d = q_path.shape

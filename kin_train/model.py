@@ -1,23 +1,23 @@
-"""The batched, differentiable kinematic model of the standing humanoid.
+"""The batched, differentiable kinematic model of a standing humanoid.
 
-For upper-body configurations `q (N, 13)` (robot.UPPER_BODY_JOINTS order, radians) one call
-gives, in the world frame: both hands, the spine top, the whole-body CoM, the quasi-static ZMP
-(paper Eq. 10 with zero momentum rates: the CoM's ground projection), the signed stability
-margin to the double-support polygon and the signed SAT penetration depth of every checked
-link-box pair. Legs and head are held at the standing pose; the pelvis is fixed in the world.
+For configurations `q (N, n)` of the robot's n controlled joints (its config's order, radians)
+one call gives, in the world frame: both hand points, the spine point, the whole-body CoM, the
+quasi-static ZMP (paper Eq. 10 with zero momentum rates: the CoM's ground projection), the
+signed stability margin to the double-support polygon and the signed SAT penetration depth of
+every checked link-box pair. Every other joint is held at the standing pose; the base is fixed
+in the world.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
-import numpy as np
 import torch
-from scipy.spatial import ConvexHull
 
-import robot
 from kin_train.collision import CollisionBoxes
 from kin_train.fk import FastFK, Pose, Scalar, add, build_chain, mul, reference_link_poses
+from robot import RobotModel, load_robot
 
 
 @dataclass
@@ -77,22 +77,6 @@ def is_valid(margin: torch.Tensor, pair_depth: torch.Tensor, min_margin: float,
     return (margin >= min_margin + eps) & (pair_depth.amax(-1) <= -eps)
 
 
-def support_polygon() -> np.ndarray:
-    """Vertices `(V, 2)` (counter-clockwise, world x-y) of the convex hull of both soles in the
-    standing pose."""
-    chain = build_chain()
-    q = torch.tensor(robot.UPPER_BODY_STANDING, dtype=torch.float64).unsqueeze(0)
-    poses = reference_link_poses(chain, q)
-    hx, hy = robot.SOLE_HALF_EXTENTS
-    corners = []
-    for sole in robot.SOLE_FRAMES:
-        T = poses[sole][0].numpy()
-        for sx, sy in ((-hx, -hy), (hx, -hy), (hx, hy), (-hx, hy)):
-            corners.append((T @ np.array([sx, sy, 0.0, 1.0]))[:2])
-    corners = np.array(corners)
-    return corners[ConvexHull(corners).vertices]  # scipy gives 2-D hulls counter-clockwise
-
-
 def polygon_margin(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
     """Signed distance `(N,)` from `points (N, 2)` to the boundary of the convex polygon
     `vertices (V, 2)` (counter-clockwise): positive inside, negative outside (exact Euclidean
@@ -111,7 +95,7 @@ def polygon_margin(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor
 
 
 class KinematicModel:
-    """The upper-body kinematic model on a device and dtype (both belong to the object).
+    """The kinematic model of `robot` on a device and dtype (both belong to the object).
 
     `compile=True` wraps the fast path in `torch.compile` (worth it for large N on CPU; the
     first call per batch size compiles).
@@ -119,37 +103,49 @@ class KinematicModel:
 
     def __init__(
         self,
+        robot: RobotModel | str | Path,
         device: torch.device | str = "cpu",
         dtype: torch.dtype = torch.float32,
         compile: bool = False,
     ):
+        self.robot = load_robot(robot)
         self.device = torch.device(device)
         self.dtype = dtype
-        urdf = robot.load_urdf()
-        self.chain = build_chain()  # float64 reference, CPU
-        self.fast_fk = FastFK(self.chain)
-        self.boxes = CollisionBoxes(urdf)
+        self.fast_fk = FastFK(self.robot)
+        self.boxes = CollisionBoxes(self.robot)
         self.pairs = self.boxes.pairs
-        self.masses = {name: (float(link.inertial.mass),
-                             tuple(float(x) for x in link.inertial.origin[:3, 3]))
-                       for name, link in urdf.link_map.items()
-                       if link.inertial is not None and link.inertial.mass > 0}
-        self.total_mass = sum(m for m, _ in self.masses.values())
-        self.polygon = torch.as_tensor(support_polygon(), dtype=dtype, device=self.device)
+        self.masses = {name: (x.mass, tuple(float(v) for v in x.com))
+                       for name, x in self.robot.inertials.items()}
+        self.total_mass = self.robot.total_mass
+        self.polygon = torch.as_tensor(self.robot.support_polygon, dtype=dtype, device=self.device)
         tensor = dict(dtype=dtype, device=self.device)
-        self.lower = torch.as_tensor(robot.UPPER_BODY_LOWER, **tensor)
-        self.upper = torch.as_tensor(robot.UPPER_BODY_UPPER, **tensor)
-        self.velocity_limit = torch.as_tensor(robot.UPPER_BODY_VELOCITY, **tensor)
+        self.lower = torch.as_tensor(self.robot.lower, **tensor)
+        self.upper = torch.as_tensor(self.robot.upper, **tensor)
+        self.velocity_limit = torch.as_tensor(self.robot.velocity, **tensor)
+        self.standing = torch.as_tensor(self.robot.q_standing, **tensor)
         self.compiled = compile
         self._forward = torch.compile(self._forward_tensors, dynamic=False) if compile \
             else self._forward_tensors
+        self._chain = None
+
+    @property
+    def n_joints(self) -> int:
+        """Number of controlled joints (the action's size)."""
+        return self.robot.n
 
     @property
     def n_pairs(self) -> int:
         return len(self.pairs)
 
+    @property
+    def chain(self):
+        """The pytorch-kinematics chain (float64, CPU): the FK reference, built on first use."""
+        if self._chain is None:
+            self._chain = build_chain(self.robot)
+        return self._chain
+
     def __call__(self, q: torch.Tensor) -> KinematicState:
-        """Kinematic state of `q (N, 13)` (the model's dtype and device)."""
+        """Kinematic state of `q (N, n)` (the model's dtype and device)."""
         return KinematicState(*self._forward(q))
 
     def eager(self, q: torch.Tensor) -> KinematicState:
@@ -164,6 +160,15 @@ class KinematicModel:
             moment = [add(moment[k], mul(world[k], mass)) for k in range(3)]
         return [mul(m, 1.0 / self.total_mass) for m in moment]
 
+    def points(self, poses: dict[str, Pose], q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Hands `(N, 2, 3)` and spine point `(N, 3)` (world) from fast-FK poses of `q`."""
+        def stack(xs: list[Scalar]) -> torch.Tensor:
+            return torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
+                                for x in xs], dim=-1)
+
+        hands = torch.stack([stack(self.fast_fk.point(poses, h)) for h in self.robot.hands], 1)
+        return hands, stack(self.fast_fk.point(poses, self.robot.spine))
+
     def _forward_tensors(self, q: torch.Tensor):
         poses = self.fast_fk(q)
 
@@ -171,8 +176,7 @@ class KinematicModel:
             return torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
                                 for x in xs], dim=-1)
 
-        hands = torch.stack([stack(poses[f].p) for f in robot.HAND_FRAMES], dim=1)
-        spine_top = stack(poses[robot.SPINE_TOP_FRAME].p)
+        hands, spine_top = self.points(poses, q)
         com = stack(self._com(poses))
         zmp = com[:, :2]
         margin = polygon_margin(zmp, self.polygon)
@@ -184,9 +188,14 @@ class KinematicModel:
         """The same quantities by pytorch-kinematics and python-fcl (slow; float64, CPU).
         pair_depth here is +1 / -1 for colliding / free (fcl gives no signed depth)."""
         q64 = q.detach().to("cpu", torch.float64)
-        poses = reference_link_poses(self.chain, q64)
-        hands = torch.stack([poses[f][:, :3, 3] for f in robot.HAND_FRAMES], dim=1)
-        spine_top = poses[robot.SPINE_TOP_FRAME][:, :3, 3]
+        poses = reference_link_poses(self.robot, self.chain, q64)
+
+        def point(p) -> torch.Tensor:
+            T = poses[p.link]
+            return T[:, :3, :3] @ torch.tensor(p.offset, dtype=torch.float64) + T[:, :3, 3]
+
+        hands = torch.stack([point(h) for h in self.robot.hands], dim=1)
+        spine_top = point(self.robot.spine)
         moment = torch.zeros(q64.shape[0], 3, dtype=torch.float64)
         for name, (mass, local) in self.masses.items():
             T = poses[name]

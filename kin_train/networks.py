@@ -1,7 +1,9 @@
 """Actor and critic networks: the paper's (§3.2.1, Fig. 3) and a plain MLP actor.
 
-Every actor maps observations `(N, 30)` to actions `(N, 13)` in [-1, 1] and carries its own
-observation normaliser (fixed mean/std buffers), so a checkpoint is enough to act.
+Every actor maps observations `(N, n + 17)` to actions `(N, n)` in [-1, 1] for a robot with n
+controlled joints (the paper's: 30 -> 13) and carries its own observation normaliser (fixed
+mean/std buffers), so a policy file and its robot are enough to act. Networks with kinematic
+inputs (the DLS step, the collision repulsion) are built for one `KinematicModel`'s robot.
 """
 
 from __future__ import annotations
@@ -11,7 +13,8 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from kin_train.observation import ACT_DIM, OBS_DIM
+from kin_train.observation import hand_errors, obs_dim
+from robot import RobotModel
 
 
 class CReLU(nn.Module):
@@ -24,7 +27,7 @@ class CReLU(nn.Module):
 class ObsNormalizer(nn.Module):
     """(obs - mean) / std with fixed buffers (identity until `set`)."""
 
-    def __init__(self, dim: int = OBS_DIM):
+    def __init__(self, dim: int):
         super().__init__()
         self.register_buffer("mean", torch.zeros(dim))
         self.register_buffer("std", torch.ones(dim))
@@ -73,17 +76,17 @@ class ActorSpec:
 
 class PaperActor(nn.Module):
     """Paper actor: 30 -> FC 700 -> BN -> CReLU (1400) -> dropout 0.2 -> FC 400 -> BN -> CReLU
-    (800) -> dropout 0.2 -> FC 13 -> tanh."""
+    (800) -> dropout 0.2 -> FC 13 -> tanh (for n joints: n + 17 in, n out)."""
 
-    def __init__(self, spec: ActorSpec):
+    def __init__(self, spec: ActorSpec, n_joints: int):
         super().__init__()
         h1, h2 = spec.hidden
         d1, d2 = spec.dropout
-        self.normalizer = ObsNormalizer()
+        self.normalizer = ObsNormalizer(obs_dim(n_joints))
         self.net = nn.Sequential(
-            nn.Linear(OBS_DIM, h1), nn.BatchNorm1d(h1), CReLU(), nn.Dropout(d1),
+            nn.Linear(obs_dim(n_joints), h1), nn.BatchNorm1d(h1), CReLU(), nn.Dropout(d1),
             nn.Linear(2 * h1, h2), nn.BatchNorm1d(h2), CReLU(), nn.Dropout(d2),
-            nn.Linear(2 * h2, ACT_DIM), nn.Tanh(),
+            nn.Linear(2 * h2, n_joints), nn.Tanh(),
         )
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
@@ -95,12 +98,12 @@ class PaperCritic(nn.Module):
     FC 400 -> CReLU (800) -> dropout 0.2 -> FC 1 (linear). L2 0.01 on all layers' weights is
     applied by the trainer through `l2_penalty`."""
 
-    def __init__(self, hidden: tuple[int, int] = (700, 400), dropout=(0.3, 0.2)):
+    def __init__(self, n_joints: int, hidden: tuple[int, int] = (700, 400), dropout=(0.3, 0.2)):
         super().__init__()
         h1, h2 = hidden
-        self.normalizer = ObsNormalizer()
+        self.normalizer = ObsNormalizer(obs_dim(n_joints))
         self.net = nn.Sequential(
-            nn.Linear(OBS_DIM + ACT_DIM, h1), nn.BatchNorm1d(h1), CReLU(), nn.Dropout(dropout[0]),
+            nn.Linear(obs_dim(n_joints) + n_joints, h1), nn.BatchNorm1d(h1), CReLU(), nn.Dropout(dropout[0]),
             nn.Linear(2 * h1, h2), CReLU(), nn.Dropout(dropout[1]),
             nn.Linear(2 * h2, 1),
         )
@@ -122,7 +125,7 @@ class ReachFeatures(nn.Module):
         self.scale = scale
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        err = (obs[:, 19:25] - obs[:, 13:19]).reshape(-1, 2, 3)
+        err = hand_errors(obs).reshape(-1, 2, 3)
         norm = err.norm(dim=-1)
         feats = [err.reshape(-1, 6) / self.scale, torch.log(norm + 1e-4) + 4.0]
         return torch.cat(feats, dim=-1)
@@ -131,7 +134,7 @@ class ReachFeatures(nn.Module):
 class DLSFeatures(nn.Module):
     """Kinematic hint computed from the observation: the damped-least-squares joint step that
     would move both hands towards their goals, dq = J^T (J J^T + damping^2 I)^-1 e, with J the
-    (6, 13) hand Jacobian at the observed joint angles (fast FK of the same robot) and e the
+    (6, n) hand Jacobian at the observed joint angles (fast FK of the same robot) and e the
     observed goal - hand errors, expressed as the action that takes that step in one control
     period (dq / (velocity limit * dt)), clipped to [-clip, clip]. Differentiable.
 
@@ -140,40 +143,38 @@ class DLSFeatures(nn.Module):
     says how the other joints reach the goals, where the plain step would push a joint the
     env's clamp holds still (one pass of the usual clamping loop of IK solvers)."""
 
-    def __init__(self, damping: float = 0.02, clip: float = 3.0, limits: bool = False,
-                 limit_eps: float = 0.02):
+    def __init__(self, robot: RobotModel, damping: float = 0.02, clip: float = 3.0,
+                 limits: bool = False, limit_eps: float = 0.02):
         super().__init__()
-        import robot
-        from kin_train.fk import FastFK, build_chain
+        from kin_train.fk import FastFK
 
-        self.fk = FastFK(build_chain())
+        self.robot = robot
+        self.fk = FastFK(robot)
         self.damping, self.clip = damping, clip
         self.limits, self.limit_eps = limits, limit_eps
-        scale = torch.as_tensor(robot.UPPER_BODY_VELOCITY * robot.CONTROL_DT, dtype=torch.float32)
+        scale = torch.as_tensor(robot.velocity * robot.control_dt, dtype=torch.float32)
         self.register_buffer("step_scale", scale, persistent=False)
-        self.register_buffer("lower", torch.as_tensor(robot.UPPER_BODY_LOWER, dtype=torch.float32),
+        self.register_buffer("lower", torch.as_tensor(robot.lower, dtype=torch.float32),
                              persistent=False)
-        self.register_buffer("upper", torch.as_tensor(robot.UPPER_BODY_UPPER, dtype=torch.float32),
+        self.register_buffer("upper", torch.as_tensor(robot.upper, dtype=torch.float32),
                              persistent=False)
 
     def _solve(self, J: torch.Tensor, err: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """dq (N, 13) = J^T A^-1 err and A = J J^T + damping^2 I (N, 6, 6) for J (N, 6, 13),
+        """dq (N, n) = J^T A^-1 err and A = J J^T + damping^2 I (N, 6, 6) for J (N, 6, n),
         err (N, 6)."""
         A = J @ J.transpose(1, 2) + self.damping**2 * torch.eye(6, dtype=J.dtype,
                                                                  device=J.device)
         return (J.transpose(1, 2) @ torch.linalg.solve(A, err.unsqueeze(-1))).squeeze(-1), A
 
     def solve(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The hint `(N, 13)` (see the class docstring) with the hands' Jacobian J `(N, 6, 13)`
+        """The hint `(N, n)` (see the class docstring) with the hands' Jacobian J `(N, 6, n)`
         (all joints, also those the hint leaves out: a null-space motion of a left-out joint
         that moves inwards moves the hands) and its A = J J^T + damping^2 I `(N, 6, 6)`, for
         `null_space`."""
-        import robot
-
-        q = obs[:, :13]
+        q = obs[:, :self.robot.n]
         poses = self.fk(q)
-        J = torch.cat([self.fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)
-        err = obs[:, 19:25] - obs[:, 13:19]  # (N, 6) goal - hand
+        J = torch.cat([self.fk.point_jacobian(poses, h) for h in self.robot.hands], dim=1)
+        err = hand_errors(obs)  # (N, 6) goal - hand
         dq, A = self._solve(J, err)
         if self.limits:
             lo, hi = self.lower.to(q.dtype), self.upper.to(q.dtype)
@@ -185,7 +186,7 @@ class DLSFeatures(nn.Module):
         return self.solve(obs)[0]
 
     def null_space(self, J: torch.Tensor, A: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The part of `action (N, 13)` that leaves the hands where they are: its joint step
+        """The part of `action (N, n)` that leaves the hands where they are: its joint step
         dq = action * (velocity limit * dt) less J^T A^-1 J dq (the damped projection on the
         null space of the hands' Jacobian J, with J and A from `solve`), as an action again."""
         scale = self.step_scale.to(action.dtype)
@@ -202,7 +203,7 @@ class MLPActor(nn.Module):
 
     With `dls_gate` the network has one more output z, and the action is the mixture
     (1 - g) tanh(u) + g clip(k hint, -1, 1) with g = sigmoid(z): following the kinematic step is
-    one unit's decision rather than a precise 13-dimensional output, where a stalled policy
+    one unit's decision rather than a precise n-dimensional output, where a stalled policy
     would have to reproduce the step that finishes the reach. g starts near 0 (bias
     `GATE_BIAS`), so the untrained actor is the plain one. The gain k = `dls_gate_gain`: with
     k = 1 the gated step lands on the goal in one period, so an arm moving at full speed
@@ -223,11 +224,13 @@ class MLPActor(nn.Module):
 
     GATE_BIAS = -4.0
 
-    def __init__(self, spec: ActorSpec):
+    def __init__(self, spec: ActorSpec, robot: RobotModel):
         super().__init__()
-        self.normalizer = ObsNormalizer()
+        n = robot.n
+        self.n_joints = n
+        self.normalizer = ObsNormalizer(obs_dim(n))
         self.features = ReachFeatures() if spec.reach_features else None
-        self.dls = DLSFeatures(limits=spec.dls_limits) \
+        self.dls = DLSFeatures(robot, limits=spec.dls_limits) \
             if (spec.dls_features or spec.dls_residual or spec.dls_gate) else None
         self.residual = spec.dls_residual
         self.gate = spec.dls_gate
@@ -252,29 +255,29 @@ class MLPActor(nn.Module):
         if spec.collision_repel > 0.0:
             from kin_train.avoidance import CollisionRepulsion
 
-            self.repel = CollisionRepulsion(spec.collision_repel)
+            self.repel = CollisionRepulsion(robot, spec.collision_repel)
         layers: list[nn.Module] = []
-        width = OBS_DIM + (8 if self.features is not None else 0) + (13 if self.dls else 0)
+        width = obs_dim(n) + (8 if self.features is not None else 0) + (n if self.dls else 0)
         for h in spec.hidden:
             layers += [nn.Linear(width, h), nn.ELU()]
             width = h
-        last = nn.Linear(width, ACT_DIM + (1 if self.gate else 0))
+        last = nn.Linear(width, n + (1 if self.gate else 0))
         nn.init.uniform_(last.weight, -1e-3, 1e-3)  # start near zero velocity
         nn.init.zeros_(last.bias)
         if self.gate:
-            nn.init.constant_(last.bias[ACT_DIM:], self.GATE_BIAS)
+            nn.init.constant_(last.bias[n:], self.GATE_BIAS)
         self.net = nn.Sequential(*layers, last)
         # dtype of the layers' matmuls under autocast (None: the actor's own dtype)
         self.matmul_dtype: torch.dtype | None = None
 
     def gate_value(self, obs: torch.Tensor) -> torch.Tensor:
-        """The gate g `(N,)` at observations `obs (N, 30)` (only with `dls_gate`)."""
+        """The gate g `(N,)` at observations `obs (N, n + 17)` (only with `dls_gate`)."""
         if not self.gate:
             raise ValueError("gate_value: this actor has no gate (dls_gate is off)")
-        return torch.sigmoid(self._head(obs)[0][:, ACT_DIM])
+        return torch.sigmoid(self._head(obs)[0][:, self.n_joints])
 
     def _head(self, obs: torch.Tensor) -> tuple[torch.Tensor, tuple | None]:
-        """The last layer's output `(N, 13 [+1])` and `DLSFeatures.solve`'s (hint `(N, 13)`,
+        """The last layer's output `(N, n [+1])` and `DLSFeatures.solve`'s (hint `(N, n)`,
         J, A) (None without the DLS input)."""
         x = self.normalizer(obs)
         if self.features is not None:
@@ -293,18 +296,18 @@ class MLPActor(nn.Module):
         action = self._policy_action(obs)
         if self.repel is None or not self.repel_enabled:
             return action
-        return self.repel(obs[:, :13], action)
+        return self.repel(obs[:, :self.n_joints], action)
 
     def _policy_action(self, obs: torch.Tensor) -> torch.Tensor:
-        """The network's (gated) action `(N, 13)`, before the collision repulsion."""
+        """The network's (gated) action `(N, n)`, before the collision repulsion."""
         out, dls = self._head(obs)
         if self.residual:
             out = out + dls[0]  # the network learns a correction to the kinematic prior
         if self.gate:
             hint, J, A = dls
-            g = torch.sigmoid(out[:, ACT_DIM:])
+            g = torch.sigmoid(out[:, self.n_joints:])
             step = (self.gate_gain * hint).clamp(-self.gate_clip, self.gate_clip)
-            u = torch.tanh(out[:, :ACT_DIM])
+            u = torch.tanh(out[:, :self.n_joints])
             if self.gate_null:
                 return g * step + (1.0 - g) * u + g * self.dls.null_space(J, A, u)
             return (1.0 - g) * u + g * step
@@ -314,11 +317,11 @@ class MLPActor(nn.Module):
 class MLPCritic(nn.Module):
     """Plain critic for the DDPG-family default: normaliser ⊕ action -> MLP -> Q."""
 
-    def __init__(self, hidden: tuple[int, ...] = (256, 256)):
+    def __init__(self, n_joints: int, hidden: tuple[int, ...] = (256, 256)):
         super().__init__()
-        self.normalizer = ObsNormalizer()
+        self.normalizer = ObsNormalizer(obs_dim(n_joints))
         layers: list[nn.Module] = []
-        width = OBS_DIM + ACT_DIM
+        width = obs_dim(n_joints) + n_joints
         for h in hidden:
             layers += [nn.Linear(width, h), nn.ReLU()]
             width = h
@@ -340,9 +343,10 @@ def compiled_actor(actor: nn.Module) -> nn.Module:
     return torch.compile(actor, dynamic=False)
 
 
-def build_actor(spec: ActorSpec) -> nn.Module:
+def build_actor(spec: ActorSpec, robot: RobotModel) -> nn.Module:
+    """The actor `spec` describes, for `robot`."""
     if spec.kind == "paper":
-        return PaperActor(spec)
+        return PaperActor(spec, robot.n)
     if spec.kind == "mlp":
-        return MLPActor(spec)
+        return MLPActor(spec, robot)
     raise ValueError(f"unknown actor kind {spec.kind!r} (expected 'paper' or 'mlp')")

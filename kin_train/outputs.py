@@ -13,7 +13,9 @@ the old pair as it was.
 
 from __future__ import annotations
 
+import contextlib
 import errno
+import fcntl
 import json
 import math
 import os
@@ -178,10 +180,32 @@ def _write_temporary(path: Path, data: bytes) -> str:
     return tmp
 
 
+@contextlib.contextmanager
+def _folders_locked(folders: list[Path]):
+    """An exclusive flock on each folder (sorted), so that two processes replacing files of
+    the same folders rename their sets one after the other, never interleaved."""
+    fds = []
+    try:
+        for folder in sorted(set(folders)):
+            try:
+                fd = os.open(folder, os.O_RDONLY)
+            except OSError:
+                continue
+            fds.append(fd)
+            with contextlib.suppress(OSError):
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        for fd in fds:
+            os.close(fd)  # releases the lock
+
+
 def replace_together(files: dict[Path | str, bytes]) -> None:
     """Write every `path: data` of `files` to a temporary beside it, and only when all are
-    written rename them over their targets. A failed write (full disk, a size limit, Ctrl-C)
-    removes the temporaries and leaves every target as it was. Raises OutputError."""
+    written rename them over their targets (under a lock of their folders when there are
+    several, so that two writers of the same pair never leave a mix of both). A failed write
+    (full disk, a size limit, Ctrl-C) removes the temporaries and leaves every target as it
+    was. Raises OutputError."""
     done: list[tuple[str, Path]] = []
     try:
         for path, data in files.items():
@@ -191,11 +215,13 @@ def replace_together(files: dict[Path | str, bytes]) -> None:
                 done.append((_write_temporary(path, data), path))
             except OSError as exc:
                 raise output_error(path, exc) from exc
-        for tmp, path in done:
-            try:
-                os.replace(tmp, path)
-            except OSError as exc:
-                raise output_error(path, exc) from exc
+        folders = [p.parent for _, p in done] if len(done) > 1 else []
+        with _folders_locked(folders):
+            for tmp, path in done:
+                try:
+                    os.replace(tmp, path)
+                except OSError as exc:
+                    raise output_error(path, exc) from exc
     except BaseException:
         for tmp, _ in done:
             if os.path.exists(tmp):

@@ -19,14 +19,13 @@ from typing import Any
 
 import torch
 
-import robot
 from kin_train.networks import ActorSpec, MLPActor, build_actor
-from kin_train.observation import ACT_DIM, OBS_DIM, OBS_LAYOUT_VERSION
+from kin_train.observation import OBS_LAYOUT_VERSION, obs_dim
 from kin_train.outputs import replace_together, strict_json
+from robot import DEFAULT_ROBOT, RobotDescriptionError, RobotModel, load_robot
 
 POLICY_FORMAT = "humanoid-multi-ik/policy/v1"
 PACKAGE_POLICY_DIR = Path(__file__).with_name("policies")
-SHIPPED_POLICY = PACKAGE_POLICY_DIR / "default.pt"
 RUNS_DIR = Path("runs")
 
 
@@ -122,31 +121,35 @@ def state_mismatch(expected: Any, got: Any, where: str = "") -> str | None:
     return None
 
 
-def policy_payload(actor: torch.nn.Module, spec: ActorSpec, config: dict) -> dict:
-    """The policy part of a checkpoint (DESIGN.md contract)."""
+def policy_payload(actor: torch.nn.Module, spec: ActorSpec, config: dict,
+                   robot: RobotModel) -> dict:
+    """The policy part of a checkpoint (docs/design.md contract)."""
     return {
         "format": POLICY_FORMAT,
         "actor_spec": spec.to_dict(),
         "actor_state": {k: v.detach().cpu().clone() for k, v in actor.state_dict().items()},
         "config": config,
         "obs_layout_version": OBS_LAYOUT_VERSION,
-        "obs_dim": OBS_DIM,
-        "act_dim": ACT_DIM,
-        "robot_hash": robot.description_hash(),
+        "obs_dim": obs_dim(robot.n),
+        "act_dim": robot.n,
+        "robot": robot.name,
+        "robot_hash": robot.hash,
     }
 
 
-def save_policy(path: Path | str, actor: torch.nn.Module, spec: ActorSpec, config: dict) -> None:
-    atomic_torch_save(policy_payload(actor, spec, config), path)
+def save_policy(path: Path | str, actor: torch.nn.Module, spec: ActorSpec, config: dict,
+                robot: RobotModel) -> None:
+    atomic_torch_save(policy_payload(actor, spec, config, robot), path)
 
 
 class Policy:
-    """A loaded actor: `policy(obs (N, 30)) -> action (N, 13)` in [-1, 1], greedy (eval mode,
-    no gradients), on the device and dtype of `obs`."""
+    """A loaded actor of `robot`: `policy(obs (N, n + 17)) -> action (N, n)` in [-1, 1], greedy
+    (eval mode, no gradients), on the device and dtype of `obs`."""
 
-    def __init__(self, actor: torch.nn.Module, spec: ActorSpec, config: dict, path: Path | None):
+    def __init__(self, actor: torch.nn.Module, spec: ActorSpec, config: dict, path: Path | None,
+                 robot: RobotModel):
         self.actor = actor.eval()
-        self.spec, self.config, self.path = spec, config, path
+        self.spec, self.config, self.path, self.robot = spec, config, path, robot
         first = next(itertools.chain(actor.parameters(), actor.buffers()), None)
         # the device and dtype the actor's inputs are cast to (Policy.to changes both)
         self.device = first.device if first is not None else torch.device("cpu")
@@ -172,8 +175,10 @@ class Policy:
         return self.actor(obs.to(self.device, self.dtype)).to(obs.dtype)
 
 
-def policy_from_payload(payload: dict, path: Path | None = None) -> Policy:
-    """Validate a policy payload and build the Policy."""
+def policy_from_payload(payload: dict, path: Path | None = None,
+                        robot: RobotModel | str | Path | None = None) -> Policy:
+    """Validate a policy payload and build the Policy for `robot` (default: the robot the
+    payload names, from robot/configs/)."""
     where = f"policy {path}" if path else "policy"
     if not isinstance(payload, dict):
         raise CheckpointError(f"{where}: not a policy file (its policy entry is a "
@@ -185,17 +190,24 @@ def policy_from_payload(payload: dict, path: Path | None = None) -> Policy:
         raise CheckpointError(f"{where}: made for observation layout "
                               f"v{payload.get('obs_layout_version')}, this code uses "
                               f"v{OBS_LAYOUT_VERSION}")
-    if payload.get("robot_hash") != robot.description_hash():
-        raise CheckpointError(f"{where}: made for another robot description (hash "
-                              f"{str(payload.get('robot_hash'))[:12]}…, this robot's is "
-                              f"{robot.description_hash()[:12]}…); retrain it for this robot")
+    name = str(payload.get("robot", DEFAULT_ROBOT))
+    try:
+        robot = load_robot(name if robot is None else robot)
+    except RobotDescriptionError as exc:
+        raise CheckpointError(f"{where}: made for robot {name!r}, which cannot be loaded "
+                              f"({exc}); pass its config with --robot") from exc
+    if payload.get("robot_hash") != robot.hash:
+        raise CheckpointError(f"{where}: made for robot {name!r} with description hash "
+                              f"{str(payload.get('robot_hash'))[:12]}…, but {robot.name!r} "
+                              f"here hashes {robot.hash[:12]}… (another robot, or its URDF or "
+                              "config changed); retrain it for this robot")
     for key in ("actor_spec", "actor_state"):
         if not isinstance(payload.get(key), dict):
             raise CheckpointError(f"{where}: not a usable policy file (it has no {key} "
                                   "dictionary)")
     try:
         spec = ActorSpec.from_dict(payload["actor_spec"])
-        actor = build_actor(spec)
+        actor = build_actor(spec, robot)
     except Exception as exc:
         raise CheckpointError(f"{where}: its actor_spec does not describe an actor "
                               f"({type(exc).__name__}: {_first_line(exc)})") from exc
@@ -207,23 +219,39 @@ def policy_from_payload(payload: dict, path: Path | None = None) -> Policy:
     except Exception as exc:
         raise CheckpointError(f"{where}: actor weights do not fit its spec "
                               f"({type(exc).__name__}: {_first_line(exc)})") from exc
-    return Policy(actor, spec, payload.get("config", {}), path)
+    return Policy(actor, spec, payload.get("config", {}), path, robot)
 
 
-def load_policy(path: Path | str) -> Policy:
-    """Load a policy from a policy file or from a training checkpoint (its `policy` entry)."""
+def load_policy(path: Path | str, robot: RobotModel | str | Path | None = None) -> Policy:
+    """Load a policy from a policy file or from a training checkpoint (its `policy` entry),
+    for `robot` (default: the robot the file names)."""
     path = Path(path)
     obj = safe_torch_load(path, "policy")
     payload = obj.get("policy", obj)  # a full training checkpoint nests it
-    return policy_from_payload(payload, path)
+    return policy_from_payload(payload, path, robot)
 
 
-def default_policy_path() -> Path:
-    """The shipped policy if present, else the newest `runs/*/policy.pt`."""
-    if SHIPPED_POLICY.is_file():
-        return SHIPPED_POLICY
+def shipped_policy(robot_name: str) -> Path:
+    """Where the shipped policy of a robot lives (kin_train/policies/<robot>.pt)."""
+    return PACKAGE_POLICY_DIR / f"{robot_name}.pt"
+
+
+def default_policy_path(robot: RobotModel | str = DEFAULT_ROBOT) -> Path:
+    """The robot's shipped policy if present, else the newest `runs/*/policy.pt` made for it."""
+    name = robot.name if isinstance(robot, RobotModel) else load_robot(robot).name
+    if shipped_policy(name).is_file():
+        return shipped_policy(name)
     runs = sorted(RUNS_DIR.glob("*/policy.pt"), key=lambda p: p.stat().st_mtime)
-    if runs:
-        return runs[-1]
-    raise CheckpointError("no policy: none is shipped at kin_train/policies/default.pt and no "
-                          "runs/*/policy.pt exists; train one with `make train`")
+    for run in reversed(runs):
+        sidecar = run.with_name("summary.json")
+        made_for = DEFAULT_ROBOT
+        if sidecar.is_file():
+            try:
+                made_for = json.loads(sidecar.read_text()).get("robot", DEFAULT_ROBOT)
+            except (OSError, ValueError):
+                continue
+        if made_for == name:
+            return run
+    raise CheckpointError(f"no policy for robot {name!r}: none is shipped at "
+                          f"{shipped_policy(name)} and no runs/*/policy.pt was made for it; "
+                          f"train one with `make train ROBOT={name}`")

@@ -10,10 +10,7 @@ from __future__ import annotations
 import torch
 
 from kin_train.env import EnvConfig, reward_terms
-from kin_train.observation import OBS_SLICES
-
-_GOALS = slice(OBS_SLICES["goal_left"].start, OBS_SLICES["goal_right"].stop)
-_HANDS = slice(OBS_SLICES["hand_left"].start, OBS_SLICES["hand_right"].stop)
+from kin_train.observation import obs_slices
 
 
 class ReplayBuffer:
@@ -34,6 +31,10 @@ class ReplayBuffer:
         self.episode = torch.zeros(self.capacity, dtype=torch.long, **z)
         self.ptr = 0
         self.size = 0
+        s = obs_slices(act_dim)
+        self._goals = slice(s["goal_left"].start, s["goal_right"].stop)
+        self._hands = slice(s["hand_left"].start, s["hand_right"].stop)
+        self._flags = (s["collided"], s["unstable"])
 
     def add(self, obs, action, reward, next_obs, terminal, episode_id) -> None:
         """Add one vectorised step: every argument has N rows."""
@@ -61,13 +62,14 @@ class ReplayBuffer:
             age = (self.ptr - 1 - idx) % self.capacity  # rows written after idx
             ok = (k * self.num_envs <= age) & (self.episode[future] == self.episode[idx])
             future = torch.where(ok, future, idx)
-            goals = self.next_obs[future][:, _HANDS]
-            obs[:, _GOALS] = torch.where(relabel[:, None], goals, obs[:, _GOALS])
-            next_obs[:, _GOALS] = torch.where(relabel[:, None], goals, next_obs[:, _GOALS])
-            hands = next_obs[:, _HANDS].reshape(-1, 2, 3)
-            dist = (hands - next_obs[:, _GOALS].reshape(-1, 2, 3)).norm(dim=-1)
-            violation = (next_obs[:, OBS_SLICES["collided"]] > 0.5).squeeze(-1) | \
-                (next_obs[:, OBS_SLICES["unstable"]] > 0.5).squeeze(-1)
+            G, H = self._goals, self._hands
+            goals = self.next_obs[future][:, H]
+            obs[:, G] = torch.where(relabel[:, None], goals, obs[:, G])
+            next_obs[:, G] = torch.where(relabel[:, None], goals, next_obs[:, G])
+            hands = next_obs[:, H].reshape(-1, 2, 3)
+            dist = (hands - next_obs[:, G].reshape(-1, 2, 3)).norm(dim=-1)
+            violation = (next_obs[:, self._flags[0]] > 0.5).squeeze(-1) | \
+                (next_obs[:, self._flags[1]] > 0.5).squeeze(-1)
             new_reward = sum(reward_terms(dist, violation, env_cfg or EnvConfig()).values())
             reward = torch.where(relabel, new_reward, reward)
         return obs, action, reward, next_obs, terminal

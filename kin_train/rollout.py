@@ -4,6 +4,8 @@
     traj = rollout("kin_train/policies/default.pt", q_start, goals, steps=150)
     traj.hands[-1]   # (N, 2, 3) final hand positions, world frame
 
+The robot is the policy file's (or `model`'s, for a callable policy: default humanoid27).
+
 All N pairs run at once on the kinematic model; inputs are validated here (the training hot
 path skips these checks).
 """
@@ -17,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-import robot
 from kin_train.env import EnvConfig, ReachEnv
 from kin_train.model import KinematicModel
 from kin_train.policy import Policy, load_policy
 from kin_train.shield import SafetyShield, ShieldConfig
+from robot import DEFAULT_ROBOT, RobotModel, load_robot
 
 PolicyLike = Callable[[torch.Tensor], torch.Tensor] | str | Path
 
@@ -30,7 +32,7 @@ PolicyLike = Callable[[torch.Tensor], torch.Tensor] | str | Path
 class Trajectory:
     """Whole trajectories of N rollouts over T steps (index 0 is the start)."""
 
-    q: torch.Tensor  # (T+1, N, 13) rad
+    q: torch.Tensor  # (T+1, N, n) rad
     hands: torch.Tensor  # (T+1, N, 2, 3) world frame
     goals: torch.Tensor  # (N, 2, 3)
     margin: torch.Tensor  # (T+1, N) ZMP stability margin, m (+ inside)
@@ -50,13 +52,24 @@ class Trajectory:
 
 
 class InputError(ValueError):
-    """Bad user input (shapes, dtypes, non-finite values, joint limits)."""
+    """Bad user input (shapes, dtypes, non-finite values, joint limits, goals out of reach)."""
 
 
-def validate_inputs(q_start, goals, where: str = "input") -> tuple[torch.Tensor, torch.Tensor]:
-    """Check `q_start (N, 13)` and `goals (N, 2, 3)`; returns float64 tensors."""
+def hand_reach_m(robot: RobotModel) -> float:
+    """An upper bound (m) on how far either hand point can be from the world origin: the
+    base's distance from it, plus every joint offset from the base to the hand's link, plus
+    the hand point's offset (triangle inequality: rotations keep lengths)."""
+    base = float(np.linalg.norm(robot.T_world_base[:3, 3]))
+    return base + max(sum(float(np.linalg.norm(robot.joints[j].origin[:3, 3]))
+                          for j in robot.joints_above(hand.link))
+                      + float(np.linalg.norm(hand.offset)) for hand in robot.hands)
+
+
+def validate_inputs(q_start, goals, where: str, robot: RobotModel
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Check `q_start (N, n)` and `goals (N, 2, 3)` for `robot`; returns float64 tensors."""
     out = []
-    for name, x, shape in (("q_start", q_start, (13,)), ("goals", goals, (2, 3))):
+    for name, x, shape in (("q_start", q_start, (robot.n,)), ("goals", goals, (2, 3))):
         x = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
         if not (x.is_floating_point()):
             raise InputError(f"{where}: {name} must be floating point, got {x.dtype}")
@@ -72,14 +85,21 @@ def validate_inputs(q_start, goals, where: str = "input") -> tuple[torch.Tensor,
         raise InputError(f"{where}: q_start has {q.shape[0]} rows but goals has {g.shape[0]}")
     if q.shape[0] == 0:
         raise InputError(f"{where}: no rows")
-    lo = torch.as_tensor(robot.UPPER_BODY_LOWER) - 1e-6
-    hi = torch.as_tensor(robot.UPPER_BODY_UPPER) + 1e-6
+    reach = 1.05 * hand_reach_m(robot) + 0.01  # a generous bound: no hand gets there
+    far = g.norm(dim=-1) > reach  # (N, 2)
+    if far.any():
+        row, hand = (int(v) for v in far.nonzero()[0])
+        raise InputError(f"{where}: goals row {row} ({('left', 'right')[hand]} hand) is "
+                         f"{float(g[row, hand].norm()):.3g} m from the world origin, beyond "
+                         f"the robot's reach ({reach:.2f} m at most)")
+    lo = torch.as_tensor(robot.lower) - 1e-6
+    hi = torch.as_tensor(robot.upper) + 1e-6
     outside = (q < lo) | (q > hi)
     if outside.any():
         row, col = (int(v) for v in outside.nonzero()[0])
-        raise InputError(f"{where}: q_start row {row} joint {robot.UPPER_BODY_JOINTS[col]} = "
+        raise InputError(f"{where}: q_start row {row} joint {robot.controlled[col]} = "
                          f"{q[row, col]:.4f} rad is outside its limits "
-                         f"[{robot.UPPER_BODY_LOWER[col]:.4f}, {robot.UPPER_BODY_UPPER[col]:.4f}]")
+                         f"[{robot.lower[col]:.4f}, {robot.upper[col]:.4f}]")
     return q, g
 
 
@@ -103,29 +123,33 @@ def rollout(
     dtype: torch.dtype = torch.float32,
     shield: bool | ShieldConfig = False,
 ) -> Trajectory:
-    """Roll N start configurations `q_start (N, 13)` towards `goals (N, 2, 3)` for `steps`
+    """Roll N start configurations `q_start (N, n)` towards `goals (N, 2, 3)` for `steps`
     (default: the episode length, 150) with `policy`, all at once. Episodes are not cut short
     by violations: they are recorded so that the whole trajectory can be judged. With
     `shield`, a `kin_train.shield.SafetyShield` shortens every step that would leave the
     valid set (so a valid start gives a valid path); `Trajectory.shielded` marks those. The
     shield's hold assumes a deterministic, memoryless policy (see kin_train.shield)."""
-    q, g = validate_inputs(q_start, goals, "rollout")
     act = as_policy(policy)
+    if model is None:
+        robot = act.robot if isinstance(act, Policy) else load_robot(DEFAULT_ROBOT)
+        model = KinematicModel(robot, device=device, dtype=dtype)
+    elif isinstance(act, Policy) and act.robot.hash != model.robot.hash:
+        raise InputError(f"rollout: the policy is for robot {act.robot.name}, the model for "
+                         f"{model.robot.name}")
+    q, g = validate_inputs(q_start, goals, "rollout", model.robot)
     if isinstance(act, Policy):
-        act.to(device, dtype)
+        act.to(model.device, model.dtype)
     n = q.shape[0]
     # no resets happen here (set_state puts every env at its start), so the reset pool is minimal
     cfg = replace(config or EnvConfig(), num_envs=n, auto_reset=False,
                   terminate_on_violation=False, pool_size=1)
     steps = cfg.episode_length if steps is None else int(steps)
-    if model is None:
-        model = KinematicModel(device=device, dtype=dtype)
     env = ReachEnv(cfg, torch.Generator(model.device).manual_seed(0), model=model)
     safety = None
     if shield:
         shield_cfg = shield if isinstance(shield, ShieldConfig) else ShieldConfig()
         safety = SafetyShield(model, replace(shield_cfg, min_margin=cfg.min_margin),
-                              step_bound=model.velocity_limit * cfg.dt)
+                              step_bound=model.velocity_limit * model.robot.control_dt)
     obs = env.set_state(q, g)
     state = env.state
     qs, hands, margins, collided = [env.q], [state.hands], [state.margin], [state.collided]

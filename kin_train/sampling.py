@@ -15,7 +15,7 @@ from kin_train.model import KinematicModel
 def uniform_configurations(
     model: KinematicModel, n: int, generator: torch.Generator
 ) -> torch.Tensor:
-    """`(n, 13)` configurations uniform within the joint limits (model dtype and device)."""
+    """`(n, n_joints)` configurations uniform within the joint limits (model dtype and device)."""
     u = torch.rand(n, model.lower.shape[0], generator=generator,
                    dtype=model.dtype, device=model.device)
     return model.lower + (model.upper - model.lower) * u
@@ -30,7 +30,7 @@ def sample_valid(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rejection-sample `n` valid configurations.
 
-    Returns q (n, 13), hands (n, 2, 3) and spine_top (n, 3), world frame. Not for hot paths:
+    Returns q (n, n_joints), hands (n, 2, 3) and spine_top (n, 3), world frame. Not for hot paths:
     it synchronises with the host to count accepted samples.
     """
     qs, hands, spines, have = [], [], [], 0
@@ -54,9 +54,9 @@ def sample_valid(
 def observation_statistics(
     model: KinematicModel, generator: torch.Generator, min_margin: float, n: int = 8192
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Mean and std `(30,)` of observations of valid configurations with independent valid
+    """Mean and std `(n + 17,)` of observations of valid configurations with independent valid
     goal pairs (the distribution resets draw from). Flags keep mean 0, std 1."""
-    from kin_train.observation import OBS_SLICES, build_observation
+    from kin_train.observation import build_observation, obs_slices
 
     q, hands, spine = sample_valid(model, n, generator, min_margin)
     _, goals, _ = sample_valid(model, n, generator, min_margin)
@@ -64,5 +64,6 @@ def observation_statistics(
     obs = build_observation(q, hands, goals, zero, zero, spine)
     mean, std = obs.mean(0), obs.std(0)
     for flag in ("collided", "unstable"):
-        mean[OBS_SLICES[flag]], std[OBS_SLICES[flag]] = 0.0, 1.0
+        s = obs_slices(model.n_joints)[flag]
+        mean[s], std[s] = 0.0, 1.0
     return mean, std

@@ -17,13 +17,16 @@ import json
 import shutil
 from pathlib import Path
 
-from kin_train.policy import SHIPPED_POLICY, atomic_write_json, load_policy
+from kin_train.policy import atomic_write_json, load_policy, shipped_policy
 
 
-def ship(run_dir: Path, evals: list[Path], dest: Path = SHIPPED_POLICY,
+def ship(run_dir: Path, evals: list[Path], dest: Path | None = None,
          invocation: str | None = None) -> Path:
+    """Copy RUN_DIR/policy.pt to `dest` (default: kin_train/policies/<robot>.pt) with a JSON
+    sidecar of how it was made."""
     policy_path = run_dir / "policy.pt"
-    load_policy(policy_path)  # validates format, layout and robot hash
+    robot = load_policy(policy_path).robot  # validates format, layout and robot hash
+    dest = dest or shipped_policy(robot.name)
     summary = json.loads((run_dir / "summary.json").read_text())
     config = json.loads((run_dir / "config.json").read_text())
     # read everything before writing anything: a bad path leaves the shipped files as they were
@@ -34,6 +37,8 @@ def ship(run_dir: Path, evals: list[Path], dest: Path = SHIPPED_POLICY,
     tmp.replace(dest)
     sidecar = {
         "source_run": run_dir.name,
+        "robot": robot.name,
+        "robot_hash": robot.hash,
         "command": summary.get("command"),
         "invocation": invocation,
         "wall_clock_s": summary.get("wall_clock_s"),
@@ -57,15 +62,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--eval", type=Path, nargs="*", default=[],
                         help="evaluation JSON files to record in the sidecar")
-    parser.add_argument("--name", default=SHIPPED_POLICY.stem,
-                        help="file name in kin_train/policies/ (default: 'default', the policy "
-                             "make eval and make transfer-test use)")
+    parser.add_argument("--name", default=None,
+                        help="file name in kin_train/policies/ (default: the robot's name, the "
+                             "policy make eval and make transfer-test use)")
     parser.add_argument("--invocation", default=None,
                         help="how the run was started, as typed (e.g. 'make train')")
     args = parser.parse_args(argv)
-    if not args.name.isidentifier():
+    if args.name is not None and not args.name.isidentifier():
         parser.error(f"--name must be a plain identifier, got {args.name!r}")
-    dest = SHIPPED_POLICY.with_name(f"{args.name}.pt")
+    dest = shipped_policy(args.name) if args.name else None
     print(f"wrote {ship(args.run_dir, args.eval, dest=dest, invocation=args.invocation)}")
     return 0
 

@@ -39,6 +39,7 @@ from kin_train.policy import (
     safe_torch_load,
     state_mismatch,
 )
+from robot import DEFAULT_ROBOT, RobotDescriptionError
 
 EPISODE_FIELDS = ["episode", "env_steps", "updates", "wall_s", "avg_reward", "return", "length",
                   "err_left_mm", "err_right_mm", "terminated", "collided", "success"]
@@ -238,7 +239,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
     if cfg.validate_every:
         from kin_train.validation import Validator
 
-        validator = Validator(cfg.validate_pairs, cfg.validate_seed, cfg.device)
+        validator = Validator(trainer.model.robot, cfg.validate_pairs, cfg.validate_seed,
+                              cfg.device)
         if resume:
             best, validation_rows = sd.get("best_validation"), sd.get("validation_rows", 0)
         validation_log = CsvLog(run_dir / "validation.csv",
@@ -352,7 +354,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
         updates_log.close()
     if validator is not None:
         validation_log.close()
-    summary = {"run_dir": str(run_dir), "episodes": trainer.tracker.episodes,
+    summary = {"run_dir": str(run_dir), "robot": trainer.model.robot.name,
+               "episodes": trainer.tracker.episodes,
                "updates": trainer.updates, "env_steps": trainer.env_steps,
                "wall_clock_s": round(elapsed(), 1), "budget_s": round(budget_used(), 1),
                "warmup_s": round(warmup_s, 1), "machine": machine_description(),
@@ -392,12 +395,13 @@ def main(argv: list[str] | None = None) -> int:
             preset = args.preset or "default"
             cfg = make_config(preset, config_overrides(args, CLI_ARGS))
             stamp = time.strftime("%Y%m%d-%H%M%S")
-            run_dir, resume = args.run_dir or Path("runs") / f"{preset}-{stamp}", False
+            name = preset if cfg.robot == DEFAULT_ROBOT else f"{preset}-{Path(cfg.robot).stem}"
+            run_dir, resume = args.run_dir or Path("runs") / f"{name}-{stamp}", False
             if (run_dir / "checkpoint.pt").exists():
                 raise CheckpointError(f"{run_dir} already holds a run: use --resume {run_dir} "
                                       "or another --run-dir")
         summary = train(cfg, run_dir, resume=resume, quiet=args.quiet)
-    except (CheckpointError, ValueError) as exc:
+    except (CheckpointError, ValueError, RobotDescriptionError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full disk, a file-size limit, a folder it cannot write

@@ -17,6 +17,7 @@ from kin_train.goals import generate_goal_set
 from kin_train.metrics import from_trajectory, success_summary
 from kin_train.model import KinematicModel
 from kin_train.rollout import rollout
+from robot import RobotModel
 
 
 @dataclass
@@ -35,9 +36,10 @@ class Validator:
     """Rolls a policy out on `pairs` fixed held-out goal pairs (eager model: no compile for a
     new batch size; one validation of 256 pairs takes about a second)."""
 
-    def __init__(self, pairs: int, seed: int, device: torch.device | str = "cpu"):
-        goals = generate_goal_set(pairs, seed)
-        self.model = KinematicModel(device=device, dtype=torch.float32)
+    def __init__(self, robot: RobotModel, pairs: int, seed: int,
+                 device: torch.device | str = "cpu"):
+        goals = generate_goal_set(robot, pairs, seed)
+        self.model = KinematicModel(robot, device=device, dtype=torch.float32)
         self.q_start = torch.as_tensor(goals["q_start"], dtype=torch.float32)
         self.goals = torch.as_tensor(goals["goals"], dtype=torch.float32)
 

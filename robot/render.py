@@ -1,6 +1,6 @@
-"""Software rendering of the robot (yourdfpy scene + matplotlib), no OpenGL needed.
+"""Software rendering of a robot (its collision geometry and boxes, matplotlib), no OpenGL.
 
-    python -m robot.render --out docs/robot_standing.png
+    python -m robot.render --robot poppy_humanoid --out docs/poppy_standing.png
 """
 
 from __future__ import annotations
@@ -9,54 +9,82 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+import trimesh
 
-import robot
+from robot import RobotModel, load_robot
+from robot.cli import add_robot_argument
 
-
-def draw_robot(ax, cfg: dict[str, float] | None = None, alpha: float = 0.9) -> None:
-    """Draw the robot's visual geometry at joint configuration `cfg` (default: standing) on a
-    matplotlib 3-D axis, in the world frame (pelvis at robot.BASE_POSITION_STANDING)."""
-    import yourdfpy
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
-
-    urdf = yourdfpy.URDF.load(str(robot.URDF_PATH), build_scene_graph=True, load_meshes=True)
-    urdf.update_cfg({**robot.STANDING_POSE, **(cfg or {})})
-    scene = urdf.scene
-    offset = np.array(robot.BASE_POSITION_STANDING)
-    light = np.array([0.4, -0.5, 0.8]) / np.linalg.norm([0.4, -0.5, 0.8])
-    for name, geom in scene.geometry.items():
-        T, _ = scene.graph.get(next(n for n in scene.graph.nodes_geometry
-                                    if scene.graph[n][1] == name))
-        mesh = geom.copy()
-        mesh.apply_transform(T)
-        tris = mesh.vertices[mesh.faces] + offset
-        rgba = np.array(mesh.visual.face_colors[0], dtype=float) / 255.0
-        shade = 0.55 + 0.45 * np.clip(mesh.face_normals @ light, 0, 1)
-        colors = np.clip(rgba[None, :3] * shade[:, None], 0, 1)
-        ax.add_collection3d(Poly3DCollection(tris, facecolors=colors, edgecolor="none",
-                                             alpha=alpha))
+_LIGHT = np.array([0.4, -0.5, 0.8]) / np.linalg.norm([0.4, -0.5, 0.8])
 
 
-def render_png(path: Path | str, cfg: dict[str, float] | None = None, title: str = "") -> Path:
+def _mesh(kind: str, data) -> trimesh.Trimesh:
+    if kind == "box":
+        return trimesh.creation.box(extents=data)
+    if kind == "sphere":
+        return trimesh.creation.icosphere(subdivisions=2, radius=data)
+    if kind == "cylinder":
+        return trimesh.creation.cylinder(radius=data[0], height=data[1], sections=24)
+    return data
+
+
+def draw_robot(ax, robot: RobotModel, q: np.ndarray | None = None, boxes: bool = False,
+               alpha: float = 0.9) -> None:
+    """Draw the robot's collision geometry at controlled-joint angles `q (n,)` (default:
+    standing) on a matplotlib 3-D axis, in the world frame; with `boxes`, the checked boxes as
+    wireframes (red for moving links, grey for the others)."""
+    from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
+
+    poses = robot.link_poses(q)
+    for link, items in robot.collision.items():
+        moving = link in robot.moving_links
+        rgba = np.array([0.25, 0.45, 0.85] if moving else [0.72, 0.72, 0.76])
+        for kind, T_link_geom, data in items:
+            mesh = _mesh(kind, data).copy()
+            if len(mesh.faces) > 4000:  # keep the drawing light
+                mesh = mesh.convex_hull
+            mesh.apply_transform(poses[link] @ T_link_geom)
+            shade = 0.55 + 0.45 * np.clip(mesh.face_normals @ _LIGHT, 0, 1)
+            ax.add_collection3d(Poly3DCollection(
+                mesh.vertices[mesh.faces], facecolors=np.clip(rgba[None] * shade[:, None], 0, 1),
+                edgecolor="none", alpha=alpha))
+    if boxes:
+        edges = [(0, 1), (0, 2), (0, 4), (1, 3), (1, 5), (2, 3), (2, 6), (3, 7), (4, 5), (4, 6),
+                 (5, 7), (6, 7)]
+        for link, box in robot.boxes.items():
+            c = box.corners() @ poses[link][:3, :3].T + poses[link][:3, 3]
+            color = "tab:red" if link in robot.moving_links else "0.45"
+            ax.add_collection3d(Line3DCollection([(c[a], c[b]) for a, b in edges],
+                                                 colors=color, linewidths=0.6))
+    poly = np.vstack([robot.support_polygon, robot.support_polygon[:1]])
+    ax.plot(poly[:, 0], poly[:, 1], np.zeros(len(poly)), color="tab:green", linewidth=1.2)
+
+
+def render_png(path: Path | str, robot: RobotModel, q: np.ndarray | None = None,
+               title: str = "", boxes: bool = False) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    poses = robot.link_poses(q)
+    tops = [(poses[k][:3, :3] @ b.corners().T).T + poses[k][:3, 3] for k, b in robot.boxes.items()]
+    pts = np.concatenate(tops)
+    height = float(pts[:, 2].max())
+    half = 0.5 * max(float(np.ptp(pts[:, 0])), float(np.ptp(pts[:, 1])), 0.6 * height)
     fig = plt.figure(figsize=(8, 5))
     for k, (elev, azim) in enumerate(((12, -60), (8, 0))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        draw_robot(ax, cfg)
-        ax.set_xlim(-0.3, 0.3)
-        ax.set_ylim(-0.3, 0.3)
-        ax.set_zlim(0.0, 0.9)
-        ax.set_box_aspect((0.6, 0.6, 0.9))
+        draw_robot(ax, robot, q, boxes=boxes)
+        ax.set_xlim(-half, half)
+        ax.set_ylim(-half, half)
+        ax.set_zlim(0.0, height * 1.05)
+        ax.set_box_aspect((2 * half, 2 * half, height * 1.05))
         ax.view_init(elev=elev, azim=azim)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_zlabel("z (m)")
-    fig.suptitle(title or "27-DoF humanoid, standing pose (0.84 m, "
-                 f"{robot.TOTAL_MASS:.2f} kg)")
+    fig.suptitle(title or f"{robot.name}, standing pose ({height:.2f} m, {robot.total_mass:.2f} kg)"
+                 + (": collision boxes" if boxes else ""))
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -66,10 +94,12 @@ def render_png(path: Path | str, cfg: dict[str, float] | None = None, title: str
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Render the robot to a PNG (software).")
+    parser = argparse.ArgumentParser(description="Render a robot to a PNG (software).")
     parser.add_argument("--out", type=Path, default=Path("docs/robot_standing.png"))
+    parser.add_argument("--boxes", action="store_true", help="draw the collision boxes too")
+    add_robot_argument(parser)
     args = parser.parse_args(argv)
-    print(f"wrote {render_png(args.out)}")
+    print(f"wrote {render_png(args.out, load_robot(args.robot), boxes=args.boxes)}")
     return 0
 
 

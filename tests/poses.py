@@ -5,16 +5,19 @@ from __future__ import annotations
 
 import numpy as np
 
-import robot
+from robot import load_robot
+
+_ROBOT = load_robot("humanoid27")
 
 #: A reachable goal pair in front of the chest (left, right), world frame, m.
 GOALS = np.array([[0.10, 0.15, 0.50], [0.10, -0.15, 0.50]])
 
 
 def pose(**angles: float) -> np.ndarray:
-    """The standing upper-body configuration (13,) with the named joints set (rad)."""
-    q = robot.UPPER_BODY_STANDING.copy()
-    names = list(robot.UPPER_BODY_JOINTS)
+    """The standing configuration (13,) of humanoid27's controlled joints with the named
+    joints set (rad)."""
+    q = _ROBOT.q_standing.copy()
+    names = list(_ROBOT.controlled)
     for name, value in angles.items():
         q[names.index(name)] = value
     return q

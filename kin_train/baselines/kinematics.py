@@ -1,15 +1,15 @@
 """First-order kinematics for the Jacobian solvers, batched over N configurations.
 
-`Linearizer` turns the kinematic model into what a constrained IK step needs at `q (N, 13)`:
+`Linearizer` turns the kinematic model into what a constrained IK step needs at `q (N, n)`:
 
-- the augmented hand Jacobian `J (N, 6, 13)` (left hand rows 0-2, right 3-5) and the CoM
+- the augmented hand Jacobian `J (N, 6, n)` (left hand rows 0-2, right 3-5) and the CoM
   Jacobian, both analytic from the fast FK poses: for revolute joint i with world axis a_i
   through p_i, a point x downstream of it moves as a_i x (x - p_i); the CoM column is
   (m_i / M) a_i x (c_i - p_i) with m_i, c_i the mass and CoM of the subtree below joint i;
-- the gradient of the ZMP stability margin `(N, 13)`: the polygon-distance gradient in the
+- the gradient of the ZMP stability margin `(N, n)`: the polygon-distance gradient in the
   ground plane (autograd on `polygon_margin` alone) times the CoM Jacobian's x-y rows;
 - for the `k` checked link-box pairs closest to contact in each row, their signed SAT depth
-  and its gradient `(N, k, 13)` (autograd through FK and the SAT of those pairs only, one
+  and its gradient `(N, k, n)` (autograd through FK and the SAT of those pairs only, one
   backward pass for all rows and pairs at once).
 
 Everything stays on the model's device and dtype; there is no Python loop over rows.
@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import torch
 
-import robot
 from kin_train.collision import sat_depth_soa
 from kin_train.fk import Pose, Scalar
 from kin_train.model import KinematicModel, polygon_margin
@@ -29,13 +28,13 @@ from kin_train.model import KinematicModel, polygon_margin
 
 @dataclass
 class Linearization:
-    """First-order model of hands and constraints at `q (N, 13)`."""
+    """First-order model of hands and constraints at `q (N, n)`."""
 
-    J_hands: torch.Tensor  # (N, 6, 13) d(left xyz, right xyz)/dq
-    margin_grad: torch.Tensor  # (N, 13) d margin / dq
+    J_hands: torch.Tensor  # (N, 6, n) d(left xyz, right xyz)/dq
+    margin_grad: torch.Tensor  # (N, n) d margin / dq
     pair_index: torch.Tensor  # (N, k) long: the k pairs closest to contact, per row
     pair_depth: torch.Tensor  # (N, k) their signed SAT depth (> 0 overlapping)
-    pair_grad: torch.Tensor  # (N, k, 13) d depth / dq
+    pair_grad: torch.Tensor  # (N, k, n) d depth / dq
 
 
 def _full(x: Scalar, like: torch.Tensor) -> torch.Tensor:
@@ -64,23 +63,20 @@ class Linearizer:
                     stack.append(c)
             return out
 
-        joint_steps = sorted((st for st in steps if st.upper_index >= 0),
-                             key=lambda st: st.upper_index)
-        if [st.upper_index for st in joint_steps] != list(range(len(robot.UPPER_BODY_JOINTS))):
-            raise RuntimeError("the FK chain does not move every upper-body joint exactly once")
-        #: per upper joint: (child frame, principal axis index, sign)
-        self.joints = [(st.child, st.axis, st.sign) for st in joint_steps]
+        joint_steps = sorted((st for st in steps if st.index >= 0), key=lambda st: st.index)
+        if [st.index for st in joint_steps] != list(range(model.n_joints)):
+            raise RuntimeError("the FK chain does not move every controlled joint exactly once")
         subtree = [below(st.child) for st in joint_steps]
         tensor = dict(dtype=model.dtype, device=model.device)
         self.hand_mask = torch.tensor(
-            [[1.0 if h in sub else 0.0 for sub in subtree] for h in robot.HAND_FRAMES], **tensor
-        )  # (2, 13)
+            [[1.0 if h.link in sub else 0.0 for sub in subtree] for h in model.robot.hands],
+            **tensor)  # (2, n)
         self.mass_links = list(model.masses)
         masses = torch.tensor([model.masses[n][0] for n in self.mass_links], **tensor)
         # D[i, l] = mass of link l when it lies below joint i, else 0.
         self.mass_below = torch.stack([
             masses * torch.tensor([1.0 if n in sub else 0.0 for n in self.mass_links], **tensor)
-            for sub in subtree])  # (13, L)
+            for sub in subtree])  # (n, L)
         self.total_mass = float(model.total_mass)
         # Collision boxes, as in CollisionBoxes.sat_depth.
         boxes = model.boxes
@@ -89,24 +85,26 @@ class Linearizer:
         self.pair_a = torch.tensor([index[a] for a, _ in model.pairs], device=model.device)
         self.pair_b = torch.tensor([index[b] for _, b in model.pairs], device=model.device)
         self.box_half = torch.tensor([boxes.boxes[n].half for n in self.box_names], **tensor)
+        if not self.box_names:  # no box at all: an empty (0, 3) table
+            self.box_half = torch.zeros(0, 3, **tensor)
 
     # --- hands and CoM ------------------------------------------------------------------
     def joint_frames(self, poses: dict[str, Pose], like: torch.Tensor):
-        """World axes `a (N, 13, 3)` and origins `p (N, 13, 3)` of the upper-body joints."""
+        """World axes `a (N, n, 3)` and origins `p (N, n, 3)` of the controlled joints."""
         axes, origins = [], []
-        for child, axis, sign in self.joints:
-            pose = poses[child]
-            axes.append(_stack3([x * sign for x in pose.column(axis)], like))
-            origins.append(_stack3(pose.p, like))
+        for axis, origin in self.model.fast_fk.joint_axes(poses):
+            axes.append(_stack3(axis, like))
+            origins.append(_stack3(origin, like))
         return torch.stack(axes, dim=1), torch.stack(origins, dim=1)
 
     def hands_and_jacobians(self, q: torch.Tensor):
-        """Hands `(N, 2, 3)`, hand Jacobian `(N, 6, 13)`, CoM `(N, 3)`, CoM Jacobian
-        `(N, 3, 13)` at `q (N, 13)` (no autograd)."""
+        """Hands `(N, 2, 3)`, hand Jacobian `(N, 6, n)`, CoM `(N, 3)`, CoM Jacobian
+        `(N, 3, n)` at `q (N, n)` (no autograd)."""
         with torch.no_grad():
             poses = self.model.fast_fk(q)
             a, p = self.joint_frames(poses, q)
-            hands = torch.stack([_stack3(poses[f].p, q) for f in robot.HAND_FRAMES], dim=1)
+            hands = torch.stack([_stack3(self.model.fast_fk.point(poses, h), q)
+                                 for h in self.model.robot.hands], dim=1)
             lever = hands[:, :, None, :] - p[:, None, :, :]  # (N, 2, 13, 3)
             Jh = torch.linalg.cross(a[:, None].expand_as(lever), lever, dim=-1)
             Jh = Jh * self.hand_mask[None, :, :, None]
@@ -116,14 +114,14 @@ class Linearizer:
             moment = torch.einsum("il,nlk->nik", self.mass_below, centres)  # (N, 13, 3)
             m_below = self.mass_below.sum(-1)  # (13,)
             Jc = torch.linalg.cross(a, moment - m_below[None, :, None] * p, dim=-1)
-            J_com = (Jc / self.total_mass).transpose(1, 2)  # (N, 3, 13)
+            J_com = (Jc / self.total_mass).transpose(1, 2)  # (N, 3, n)
             com = (centres * self.mass_below.new_tensor(
                 [self.model.masses[n][0] for n in self.mass_links])[None, :, None]).sum(1) \
                 / self.total_mass
         return hands, J_hands, com, J_com
 
     def margin_gradient(self, com: torch.Tensor, J_com: torch.Tensor) -> torch.Tensor:
-        """d margin / dq `(N, 13)` from the CoM and its Jacobian."""
+        """d margin / dq `(N, n)` from the CoM and its Jacobian."""
         with torch.enable_grad():
             zmp = com[:, :2].detach().requires_grad_(True)
             (g,) = torch.autograd.grad(polygon_margin(zmp, self.model.polygon).sum(), zmp)
@@ -135,9 +133,7 @@ class Linearizer:
         poses = self.model.fast_fk(q)
         comps: list[list[torch.Tensor]] = [[] for _ in range(12)]
         for name in self.box_names:
-            pose = poses[name]
-            values = pose.apply(self.model.boxes.boxes[name].centre) + \
-                [x for row in pose.R for x in row]
+            values = self.model.boxes.box_values(poses, name)
             for k, x in enumerate(values):
                 comps[k].append(_full(x, q))
         box = [torch.stack(c, dim=-1) for c in comps]  # 12 x (N, K)
@@ -150,7 +146,7 @@ class Linearizer:
         return sat_depth_soa(a[:3], Ra, ha, b[:3], Rb, hb)
 
     def pair_gradients(self, q: torch.Tensor, pair_index: torch.Tensor):
-        """Depth `(N, k)` and gradient `(N, k, 13)` of the pairs `pair_index (N, k)`: one FK
+        """Depth `(N, k)` and gradient `(N, k, n)` of the pairs `pair_index (N, k)`: one FK
         of N * k rows, one backward pass."""
         n, k = pair_index.shape
         if n == 0 or k == 0:

@@ -1,13 +1,14 @@
 """Baseline (c): mink, MuJoCo differential IK solved as a QP (daqp), one pair at a time.
 
-The MuJoCo model is built from the same URDF (robot.URDF_PATH). A `world` link with a fixed
-joint to the pelvis at robot.BASE_POSITION_STANDING is added and static bodies are not fused,
-so MuJoCo's world frame is the project's world frame and body 1 (the pelvis) roots the whole
-robot: mink's ComTask, which uses the subtree CoM of body 1, then regulates the whole-body CoM.
-Legs and head are locked at robot.STANDING_POSE (their joints are removed, the standing angle
-folded into the body orientation), so the model has exactly the 13 upper-body joints. Sites
-`l_hand_site` / `r_hand_site` sit at the hand frames' offsets on the forearms, and each link
-box is named `<link>_box` so that the kinematic model's checked pairs map onto MuJoCo geoms.
+The MuJoCo model is built from the robot's URDF. A `world` link with a fixed joint to the base
+at `RobotModel.T_world_base` is added and static bodies are not fused, so MuJoCo's world frame
+is the project's world frame and body 1 (the base) roots the whole robot: mink's ComTask, which
+uses the subtree CoM of body 1, then regulates the whole-body CoM. The held joints are locked
+at the standing pose (their joints are removed, the standing angle folded into the body
+orientation), so the model has exactly the robot's controlled joints. Sites `l_hand_site` /
+`r_hand_site` sit at the hand points, and the URDF's geometry is replaced by the kinematic
+model's link boxes, each named `<link>_box`, so that mink avoids the same boxes that the
+evaluation judges and the checked pairs map onto MuJoCo geoms.
 
 Per iteration mink solves min sum_i |J_i v - gain_i e_i|^2_{W_i} + damping |v|^2 subject to
 its limits, with
@@ -32,9 +33,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-import robot
 from kin_train.baselines.common import SolveResult
 from kin_train.model import KinematicModel
+from robot import RobotModel
 
 
 @dataclass
@@ -65,21 +66,6 @@ class MinkConfig:
     """qpsolvers backend."""
 
 
-LOCKED_JOINTS: tuple[str, ...] = robot.LEG_JOINTS + robot.HEAD_JOINTS
-
-
-def _urdf_for_mujoco() -> str:
-    text = robot.URDF_PATH.read_text()
-    x, y, z = robot.BASE_POSITION_STANDING
-    prefix = ('<mujoco><compiler fusestatic="false" discardvisual="true"/></mujoco>'
-              '<link name="world"/>'
-              '<joint name="world_to_pelvis" type="fixed"><parent link="world"/>'
-              f'<child link="{robot.BASE_LINK}"/><origin xyz="{x!r} {y!r} {z!r}" rpy="0 0 0"/>'
-              '</joint>')
-    start = text.index("<link ")
-    return text[:start] + prefix + text[start:]
-
-
 def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     w1, x1, y1, z1 = a
     w2, x2, y2, z2 = b
@@ -87,36 +73,52 @@ def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2, w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
 
 
-def build_mujoco_model():
-    """The 13-joint MuJoCo model (see the module docstring); returns `mujoco.MjModel`."""
+def build_mujoco_model(robot: RobotModel):
+    """The MuJoCo model of the controlled joints (see the module docstring); returns
+    `mujoco.MjModel`."""
     import mujoco
 
-    spec = mujoco.MjSpec.from_string(_urdf_for_mujoco())
+    xyz, rpy = robot.base_origin_xml()
+    text = robot.source.clean_text(
+        geometry=False, weld=(robot.base_link, xyz, rpy),
+        mujoco='<compiler fusestatic="false" discardvisual="true" angle="radian"/>')
+    spec = mujoco.MjSpec.from_string(text)
     for body in spec.bodies:
-        for k, geom in enumerate(body.geoms):
-            geom.name = f"{body.name}_box" if k == 0 else f"{body.name}_box{k}"
         for joint in list(body.joints):
-            if joint.name not in LOCKED_JOINTS:
+            if joint.name in robot.controlled:
                 continue
             if np.linalg.norm(joint.pos) > 1e-12:
                 raise NotImplementedError(f"joint {joint.name} is not at its body origin")
-            angle = robot.STANDING_POSE[joint.name]
+            angle = robot.standing[joint.name]
             axis = np.asarray(joint.axis, dtype=np.float64)
             axis = axis / np.linalg.norm(axis)
-            rot = np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
-            body.quat = _quat_mul(np.asarray(body.quat, dtype=np.float64), rot)
+            if joint.type == mujoco.mjtJoint.mjJNT_SLIDE:
+                body.pos = np.asarray(body.pos) + angle * (
+                    _rotate(np.asarray(body.quat, dtype=np.float64), axis))
+            else:
+                rot = np.concatenate([[math.cos(angle / 2)], math.sin(angle / 2) * axis])
+                body.quat = _quat_mul(np.asarray(body.quat, dtype=np.float64), rot)
             spec.delete(joint)
-    urdf = robot.load_urdf()
-    for side, frame in zip("lr", robot.HAND_FRAMES, strict=True):
-        joint = next(j for j in urdf.joint_map.values() if j.child == frame)
-        if not np.allclose(joint.origin[:3, :3], np.eye(3)):
-            raise NotImplementedError(f"hand frame {frame} is rotated in its parent")
-        spec.body(joint.parent).add_site(name=f"{side}_hand_site", pos=joint.origin[:3, 3])
+    for name, box in robot.boxes.items():  # the kinematic model's boxes, not the meshes
+        quat = np.zeros(4)
+        mujoco.mju_mat2Quat(quat, np.asarray(box.rotation, dtype=np.float64).reshape(9))
+        spec.body(name).add_geom(name=f"{name}_box", type=mujoco.mjtGeom.mjGEOM_BOX,
+                                 size=list(box.half), pos=list(box.centre), quat=quat.tolist(),
+                                 mass=0.0, density=0.0)
+    for side, hand in zip("lr", robot.hands, strict=True):
+        spec.body(hand.link).add_site(name=f"{side}_hand_site", pos=list(hand.offset))
     model = spec.compile()
     names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(model.njnt)]
-    if sorted(names) != sorted(robot.UPPER_BODY_JOINTS) or model.nq != 13:
-        raise RuntimeError(f"MuJoCo model has joints {names}, expected the 13 upper-body joints")
+    if sorted(names) != sorted(robot.controlled) or model.nq != robot.n:
+        raise RuntimeError(f"MuJoCo model has joints {names}, expected the {robot.n} "
+                           "controlled joints")
     return model
+
+
+def _rotate(quat: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """`v (3,)` rotated by the unit quaternion `quat (4,)` (w, x, y, z)."""
+    w, u = quat[0], quat[1:]
+    return v + 2 * np.cross(u, np.cross(u, v) + w * v)
 
 
 class MinkIK:
@@ -128,11 +130,12 @@ class MinkIK:
 
         self.mink, self.mujoco = mink, mujoco
         self.cfg = cfg = config or MinkConfig()
-        self.mj = build_mujoco_model()
+        robot = model.robot
+        self.mj = build_mujoco_model(robot)
         mj = self.mj
-        # qpos index of each upper-body joint, in robot.UPPER_BODY_JOINTS order.
+        # qpos index of each controlled joint, in the robot's order.
         self.qpos_index = np.array([mj.jnt_qposadr[mujoco.mj_name2id(
-            mj, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in robot.UPPER_BODY_JOINTS])
+            mj, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in robot.controlled])
         self.configuration = mink.Configuration(mj)
         self.hand_tasks = [mink.FrameTask(f"{s}_hand_site", "site", position_cost=1.0,
                                           orientation_cost=0.0) for s in "lr"]
@@ -142,7 +145,7 @@ class MinkIK:
         self.com_task.set_target(self.com_target)
         self.posture_task = mink.PostureTask(mj, cost=cfg.posture_cost)
         standing = np.zeros(mj.nq)
-        standing[self.qpos_index] = robot.UPPER_BODY_STANDING
+        standing[self.qpos_index] = robot.q_standing
         self.posture_task.set_target(standing)
         self.geom_pairs = [([f"{a}_box"], [f"{b}_box"]) for a, b in model.pairs]
         self.collision_limit = mink.CollisionAvoidanceLimit(
@@ -150,7 +153,7 @@ class MinkIK:
             collision_detection_distance=cfg.detection_distance)
         self.limits = [
             mink.ConfigurationLimit(mj),
-            mink.VelocityLimit(mj, {n: cfg.max_step for n in robot.UPPER_BODY_JOINTS}),
+            mink.VelocityLimit(mj, {n: cfg.max_step for n in robot.controlled}),
             self.collision_limit,
         ]
         self.tasks = [*self.hand_tasks, self.com_task, self.posture_task]
@@ -171,7 +174,7 @@ class MinkIK:
         return np.stack([self.configuration.data.site_xpos[i] for i in self._site_ids])
 
     def solve_one(self, q_start: np.ndarray, goals: np.ndarray) -> tuple[np.ndarray, int]:
-        """Iterate from `q_start (13,)` to `goals (2, 3)`; returns the path `(T+1, 13)` and
+        """Iterate from `q_start (n,)` to `goals (2, 3)`; returns the path `(T+1, n)` and
         the number of iterations."""
         mink, cfg = self.mink, self.cfg
         conf = self.configuration
@@ -216,7 +219,7 @@ class MinkIK:
         elapsed = time.perf_counter() - t_all
         T1 = max(len(p) for p in paths)
         q_path = np.stack([np.concatenate([p, np.repeat(p[-1:], T1 - len(p), axis=0)])
-                           for p in paths], axis=1)  # (T+1, N, 13)
+                           for p in paths], axis=1)  # (T+1, N, n)
         info = {"solver": "mink", **asdict(self.cfg), "collision_pairs": self.n_collision_pairs,
                 "com_target": self.com_target[:2].tolist()}
         return SolveResult(torch.from_numpy(q_path), torch.from_numpy(iters), elapsed,

@@ -6,10 +6,15 @@ import pytest
 
 
 @pytest.fixture(scope="session")
-def scene_model():
-    from dyn_test.scene import build_model
+def scene(robot27):
+    from dyn_test.scene import Scene
 
-    return build_model()
+    return Scene.build(robot27)
+
+
+@pytest.fixture(scope="session")
+def scene_model(scene):
+    return scene.model
 
 
 @pytest.fixture(scope="session")
@@ -18,8 +23,8 @@ def kin_pairs(model64):
 
 
 @pytest.fixture(scope="session")
-def dyn_env(kin_pairs):
+def dyn_env(robot27, kin_pairs):
     """(env, task) with the default DynConfig; tests set their own episodes."""
     from dyn_test.env import make_environment
 
-    return make_environment(seed=0, pairs=kin_pairs)
+    return make_environment(robot27, seed=0, pairs=kin_pairs)

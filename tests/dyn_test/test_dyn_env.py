@@ -12,31 +12,34 @@ from dyn_test.env import DynConfig, make_environment
 from dyn_test.episode import run_episode
 from dyn_test.scripted import JointTargetPolicy, ZeroPolicy
 from kin_train.env import EnvConfig, ReachEnv
-from kin_train.observation import OBS_DIM
+from kin_train.observation import obs_dim
 from tests.poses import GOALS, pose
 
-J = list(robot.UPPER_BODY_JOINTS)
+R27 = robot.load_robot("humanoid27")
+
+J = list(R27.controlled)
 
 
 def test_zero_velocity_keeps_the_robot_standing_for_5_s(dyn_env):
     env, task = dyn_env
-    steps = int(round(5.0 / robot.CONTROL_DT))
-    r = run_episode(env, task, ZeroPolicy(), robot.UPPER_BODY_STANDING, GOALS, steps=steps)
+    steps = int(round(5.0 / R27.control_dt))
+    r = run_episode(env, task, ZeroPolicy(), R27.q_standing, GOALS, steps=steps)
     assert r.steps == steps and not r.fell and not r.diverged
     assert not r.unstable.any() and not r.collided.any()
     assert r.cop_margin.min() > 0.05  # the CoP stays near the middle of the feet
     assert np.all(r.base_height > 0.43) and r.base_tilt.max() < 0.01
     assert r.slip.max() < 1e-3
     assert np.abs(r.hands - r.hands[0]).max() < 1e-3  # the pose is held
-    legs = [env.physics.model.ptr.joint(n).qposadr[0] for n in robot.LEG_JOINTS + robot.HEAD_JOINTS]
-    held = np.array([robot.STANDING_POSE[n] for n in robot.LEG_JOINTS + robot.HEAD_JOINTS])
+    held_joints = R27.joint_groups["held"]
+    legs = [env.physics.model.ptr.joint(n).qposadr[0] for n in held_joints]
+    held = np.array([R27.standing[n] for n in held_joints])
     assert np.abs(r.qpos[:, legs] - held).max() < 0.01
 
 
 def test_forearm_driven_into_the_torso_is_a_self_collision(dyn_env):
     env, task = dyn_env
     target = pose(l_shoulder_y=-0.3, l_shoulder_x=-0.3, l_elbow_y=-2.2)
-    r = run_episode(env, task, JointTargetPolicy(target, speed=0.3), robot.UPPER_BODY_STANDING,
+    r = run_episode(env, task, JointTargetPolicy(R27, target, speed=0.3), R27.q_standing,
                     GOALS, steps=40)
     assert not r.collided[0]  # the start is free
     assert r.collided.any() and not r.fell
@@ -50,7 +53,7 @@ def test_forearm_driven_into_the_torso_is_a_self_collision(dyn_env):
 def test_torso_leaning_far_forward_is_a_fall_or_instability(dyn_env):
     env, task = dyn_env
     target = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
-    r = run_episode(env, task, JointTargetPolicy(target, speed=1.0), robot.UPPER_BODY_STANDING,
+    r = run_episode(env, task, JointTargetPolicy(R27, target, speed=1.0), R27.q_standing,
                     GOALS, steps=60)
     assert not r.unstable[0]
     assert r.fell or r.unstable.any()
@@ -62,8 +65,8 @@ def test_fall_is_detected_and_ends_the_episode(dyn_env):
     """A hard, fast lean past the toes topples the robot: reported as a fall."""
     env, task = dyn_env
     target = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-3.0, r_shoulder_y=-3.0)
-    r = run_episode(env, task, JointTargetPolicy(target, speed=1.0, gain=1.0),
-                    robot.UPPER_BODY_STANDING, GOALS, steps=80)
+    r = run_episode(env, task, JointTargetPolicy(R27, target, speed=1.0, gain=1.0),
+                    R27.q_standing, GOALS, steps=80)
     assert r.fell and r.fall_step is not None and r.steps == r.fall_step < 80
     assert r.failure == "fell"
 
@@ -75,7 +78,7 @@ def test_observation_equals_the_kinematic_envs_at_the_same_state(dyn_env, model6
     q0 = pose(abs_y=0.2, l_shoulder_y=-0.8, r_shoulder_x=-0.6, r_elbow_y=-1.0)
     task.set_episode(q0, GOALS)
     obs = env.reset().observation["observation"]
-    assert obs.shape == (OBS_DIM,)
+    assert obs.shape == (obs_dim(13),)
     kin = ReachEnv(EnvConfig(num_envs=1, pool_size=8), model=model64)
     q_meas = torch.as_tensor(obs[:13])[None]
     ref = kin.set_state(q_meas, torch.as_tensor(GOALS)[None])[0].numpy()
@@ -87,7 +90,7 @@ def test_observation_equals_the_kinematic_envs_at_the_same_state(dyn_env, model6
     # the hands in the observation are MuJoCo's hand sites (to rounding)
     d = env.physics.data.ptr
     m = env.physics.model.ptr
-    hands = d.site_xpos[[m.site(f).id for f in robot.HAND_FRAMES]].reshape(6)
+    hands = d.site_xpos[[m.site(f).id for f in ("hand_left", "hand_right")]].reshape(6)
     np.testing.assert_allclose(obs[13:19], hands, atol=1e-12)
 
 
@@ -114,7 +117,7 @@ def test_cop_equals_momentum_balance(dyn_env):
     env, task = dyn_env
     m = env.physics.model.ptr
     d = env.physics.data.ptr
-    root = m.body(robot.BASE_LINK).id
+    root = m.body(R27.base_link).id
     M = m.body_subtreemass[root]
     g = -m.opt.gravity[2]
 
@@ -135,8 +138,8 @@ def test_cop_equals_momentum_balance(dyn_env):
     original = env.physics.monitor
     recording = Recording(original.model, original.idx, original.sets)
     target = pose(abs_y=0.5, abs_x=0.3, l_shoulder_y=-1.2, r_shoulder_y=-0.6)
-    policy = JointTargetPolicy(target, speed=0.5)
-    task.set_episode(robot.UPPER_BODY_STANDING, GOALS)
+    policy = JointTargetPolicy(R27, target, speed=0.5)
+    task.set_episode(R27.q_standing, GOALS)
     env.physics.monitor = recording
     try:
         ts = env.reset()
@@ -159,10 +162,10 @@ def test_cop_equals_momentum_balance(dyn_env):
 
 def test_same_seed_same_episode_and_seed_matters(kin_pairs):
     cfg = DynConfig(start_noise=0.02)
-    q0, policy = pose(l_shoulder_y=-0.5), JointTargetPolicy(pose(l_shoulder_y=-1.0), speed=0.5)
+    q0, policy = pose(l_shoulder_y=-0.5), JointTargetPolicy(R27, pose(l_shoulder_y=-1.0), speed=0.5)
 
     def run(seed):
-        env, task = make_environment(cfg, seed=seed, pairs=kin_pairs)
+        env, task = make_environment(R27, cfg, seed=seed, pairs=kin_pairs)
         return run_episode(env, task, policy, q0, GOALS, steps=20)
 
     a, b, c = run(3), run(3), run(4)
@@ -179,23 +182,23 @@ def test_diverging_simulation_is_a_failed_episode_not_a_crash(dyn_env):
         d.qvel[:] = 1e12  # a blown-up state, as a diverging simulation produces
         return torch.zeros(1, 13)
 
-    r = run_episode(env, task, exploding, robot.UPPER_BODY_STANDING, GOALS, steps=5)
+    r = run_episode(env, task, exploding, R27.q_standing, GOALS, steps=5)
     assert r.diverged and not r.success and r.failure == "diverged"
     assert r.divergence
 
     r = run_episode(env, task, lambda obs: torch.full((1, 13), float("nan")),
-                    robot.UPPER_BODY_STANDING, GOALS, steps=5)
+                    R27.q_standing, GOALS, steps=5)
     assert r.diverged and not r.success
     # the environment is usable again afterwards
-    r = run_episode(env, task, ZeroPolicy(), robot.UPPER_BODY_STANDING, GOALS, steps=3)
+    r = run_episode(env, task, ZeroPolicy(), R27.q_standing, GOALS, steps=3)
     assert r.completed and not r.fell
 
 
 def test_velocity_controller_integrates_like_the_kinematic_env(dyn_env, model64):
     env, task = dyn_env
-    kin = ReachEnv(EnvConfig(num_envs=1, pool_size=8), model=model64, dtype=torch.float64)
+    kin = ReachEnv(EnvConfig(num_envs=1, pool_size=8), model=model64)
     rng = np.random.default_rng(0)
-    q = robot.UPPER_BODY_STANDING.copy()
+    q = R27.q_standing.copy()
     for _ in range(5):
         a = rng.uniform(-1.5, 1.5, 13)
         ours = task.integrate(q, a)
@@ -212,19 +215,19 @@ def test_jacobian_controller_reaches_a_gentle_goal_under_dynamics(dyn_env, model
     env, task = dyn_env
     q_goal = pose(l_shoulder_y=-0.6, l_elbow_y=-0.6, r_shoulder_y=-0.3, r_shoulder_x=-0.4)
     goals = model64(torch.as_tensor(q_goal)[None]).hands[0].numpy()
-    policy = JacobianPolicy(gain=0.1, max_action=0.1, model=model64)
-    r = run_episode(env, task, policy, robot.UPPER_BODY_STANDING, goals, steps=80)
+    policy = JacobianPolicy(R27, gain=0.1, max_action=0.1, model=model64)
+    r = run_episode(env, task, policy, R27.q_standing, goals, steps=80)
     assert r.success, (r.failure, r.final_error)
     assert r.final_error.max() < 2e-3 and r.dist[0].min() > 0.05
 
 
-def test_commanded_zmp_static_steady_and_onset(scene_model, model64):
+def test_commanded_zmp_static_steady_and_onset(scene, model64):
     """The rigid-stance ZMP of a commanded motion: the quasi-static ZMP when still or moving
     steadily; at a velocity step of the torso pitch it moves against the pitch (reaction),
     in proportion to the step."""
     from dyn_test.analysis import CommandedZMP
 
-    cz = CommandedZMP(scene_model)
+    cz = CommandedZMP(scene)
     q0 = pose(abs_y=0.3, l_shoulder_y=-0.7)
     still = np.repeat(q0[None], 4, axis=0)
     zmp, margin = cz(still)
@@ -234,7 +237,7 @@ def test_commanded_zmp_static_steady_and_onset(scene_model, model64):
 
     def onset(speed):
         traj = np.repeat(q0[None], 6, axis=0)
-        traj[1:, J.index("abs_y")] += speed * robot.CONTROL_DT * np.arange(1, 6)
+        traj[1:, J.index("abs_y")] += speed * R27.control_dt * np.arange(1, 6)
         return traj, cz(traj)[0]
 
     traj, z1 = onset(0.2)
@@ -276,13 +279,13 @@ def test_many_valid_configurations_are_held_stably(dyn_env, model64):
 def test_start_ramp_scales_the_first_periods(kin_pairs):
     """With start_ramp = 4 a constant command moves the servo targets by k/4 of v*dt in
     periods k = 1..4 and by v*dt afterwards (the kinematic contract)."""
-    env, task = make_environment(DynConfig(start_ramp=4), seed=0, pairs=kin_pairs)
+    env, task = make_environment(R27, DynConfig(start_ramp=4), seed=0, pairs=kin_pairs)
     q0 = pose(l_shoulder_y=-0.5)
     task.set_episode(q0, GOALS)
     env.reset()
     action = np.zeros(13)
     action[J.index("l_shoulder_y")] = -0.5
-    step = -0.5 * robot.UPPER_BODY_VELOCITY[J.index("l_shoulder_y")] * robot.CONTROL_DT
+    step = -0.5 * R27.velocity[J.index("l_shoulder_y")] * R27.control_dt
     prev, moves = task.q_target.copy(), []
     for _ in range(6):
         env.step(action)

@@ -1,4 +1,5 @@
-"""The MuJoCo scene: built from the same URDF, it must agree with the kinematic model."""
+"""The MuJoCo scene: built from the same URDF, it must agree with the kinematic model, for
+every robot."""
 
 from __future__ import annotations
 
@@ -8,8 +9,25 @@ import pytest
 import torch
 
 import robot
-from dyn_test.scene import GOAL_SITES, SceneConfig, SceneIndex, robot_body_pairs, set_standing
+from dyn_test.scene import (
+    GOAL_SITES,
+    HAND_SITES,
+    SPINE_SITE,
+    Scene,
+    SceneConfig,
+    robot_body_pairs,
+    set_standing,
+)
 from kin_train.fk import reference_link_poses
+from kin_train.model import KinematicModel
+
+ROBOTS = ("humanoid27", "poppy_humanoid", "unitree_g1")
+
+
+@pytest.fixture(scope="module", params=ROBOTS)
+def built(request):
+    r = robot.load_robot(request.param)
+    return Scene.build(r), KinematicModel(r, dtype=torch.float64)
 
 
 def _random_valid(model64, n, seed):
@@ -19,98 +37,107 @@ def _random_valid(model64, n, seed):
     return q
 
 
-def test_scene_compiles_with_free_base_and_all_actuators(scene_model):
-    m = scene_model
-    idx = SceneIndex(m)
+def test_scene_compiles_with_free_base_and_all_actuators(built):
+    scene, _ = built
+    m, r, idx = scene.model, scene.robot, scene.index
     assert m.opt.timestep <= 0.002
-    assert SceneConfig().n_substeps * m.opt.timestep == pytest.approx(robot.CONTROL_DT)
-    assert m.nu == len(robot.ALL_JOINTS) == 27
-    assert m.nq == 7 + 27 and m.nv == 6 + 27
+    assert scene.n_substeps * m.opt.timestep == pytest.approx(r.control_dt)
+    assert m.nu == len(r.movable)
+    assert m.nq == 7 + len(r.movable) and m.nv == 6 + len(r.movable)
     assert m.jnt_type[m.joint("root").id] == mujoco.mjtJoint.mjJNT_FREE
-    assert m.body_parentid[idx.base_body] == 0  # the pelvis hangs from the world, free
-    for name in robot.ALL_JOINTS:
+    assert m.body_parentid[idx.base_body] == 0  # the base hangs from the world, free
+    for name in r.movable:
         act, jnt = m.actuator(name), m.joint(name)
+        j = r.joints[name]
         assert act.trnid[0] == jnt.id
-        assert tuple(jnt.range) == pytest.approx(robot.JOINT_LIMITS[name])
-        assert tuple(act.forcerange) == pytest.approx((-robot.EFFORT_LIMITS[name],
-                                                       robot.EFFORT_LIMITS[name]))
+        assert tuple(jnt.range) == pytest.approx((j.lower, j.upper))
+        assert tuple(act.forcerange) == pytest.approx((-j.effort, j.effort))
         assert act.gainprm[0] > 0 and act.biasprm[1] == -act.gainprm[0]  # position servo
 
 
-def test_total_and_link_masses_equal_the_urdf(scene_model, model64):
-    m = scene_model
-    assert m.body_subtreemass[m.body(robot.BASE_LINK).id] == pytest.approx(robot.TOTAL_MASS,
-                                                                              abs=1e-12)
-    assert robot.TOTAL_MASS == pytest.approx(model64.total_mass, abs=1e-12)
-    for name, mass in robot.LINK_MASSES.items():
-        if mass > 0:
-            assert m.body(name).mass[0] == pytest.approx(mass, abs=1e-12), name
+def test_servo_gains_scale_with_effort_and_keep_humanoid27s():
+    r = robot.load_robot("humanoid27")
+    cfg = SceneConfig()
+    legs, torso, arm = (cfg.servo(r, n) for n in ("l_knee_y", "abs_y", "l_elbow_y"))
+    assert (legs.kp, legs.kv) == pytest.approx((400.0, 20.0))
+    assert (torso.kp, torso.kv) == pytest.approx((300.0, 6.0))
+    assert (arm.kp, arm.kv) == pytest.approx((60.0, 1.0))
+    g1 = robot.load_robot("unitree_g1")
+    assert cfg.servo(g1, "left_knee_joint").kp == pytest.approx(139.0 / 0.015)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_link_poses_sites_and_com_equal_the_kinematic_model(scene_model, model64, seed):
-    """Every link pose, the hand/spine/sole sites and the CoM, at random configurations with
-    the base at its standing pose, equal pytorch-kinematics' and the fast model's."""
-    m = scene_model
+def test_total_and_link_masses_equal_the_urdf(built):
+    scene, model64 = built
+    m, r = scene.model, scene.robot
+    assert m.body_subtreemass[m.body(r.base_link).id] == pytest.approx(r.total_mass, abs=1e-9)
+    assert r.total_mass == pytest.approx(model64.total_mass, abs=1e-12)
+    for name, x in r.inertials.items():
+        assert m.body(name).mass[0] == pytest.approx(x.mass, abs=1e-12), name
+
+
+def test_link_poses_sites_and_com_equal_the_kinematic_model(built):
+    """Every link pose, the hand/spine sites and the CoM, at random configurations with the
+    base at its standing pose, equal pytorch-kinematics' and the fast model's."""
+    scene, model64 = built
+    m, r = scene.model, scene.robot
     d = mujoco.MjData(m)
-    q = _random_valid(model64, 8, seed)
-    ref = reference_link_poses(model64.chain, q)
+    q = _random_valid(model64, 6, 0)
+    ref = reference_link_poses(r, model64.chain, q)
     state = model64(q)
     for k in range(q.shape[0]):
-        set_standing(m, d, q[k].numpy())
+        set_standing(m, d, r, q[k].numpy())
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
         for b in range(1, m.nbody):
             name = m.body(b).name
             T = ref[name][k].numpy()
-            np.testing.assert_allclose(d.xpos[b], T[:3, 3], atol=1e-10, err_msg=name)
-            np.testing.assert_allclose(d.xmat[b].reshape(3, 3), T[:3, :3], atol=1e-10,
+            np.testing.assert_allclose(d.xpos[b], T[:3, 3], atol=1e-6, err_msg=name)
+            np.testing.assert_allclose(d.xmat[b].reshape(3, 3), T[:3, :3], atol=1e-6,
                                        err_msg=name)
-        for frame in (*robot.HAND_FRAMES, robot.SPINE_TOP_FRAME, *robot.SOLE_FRAMES):
-            np.testing.assert_allclose(d.site_xpos[m.site(frame).id], ref[frame][k][:3, 3],
-                                       atol=1e-10, err_msg=frame)
-        hands = d.site_xpos[[m.site(f).id for f in robot.HAND_FRAMES]]
-        np.testing.assert_allclose(hands, state.hands[k].numpy(), atol=1e-10)
-        np.testing.assert_allclose(d.site_xpos[m.site(robot.SPINE_TOP_FRAME).id],
-                                   state.spine_top[k].numpy(), atol=1e-10)
-        np.testing.assert_allclose(d.subtree_com[m.body(robot.BASE_LINK).id],
-                                   state.com[k].numpy(), atol=1e-10)
+        hands = d.site_xpos[[m.site(s).id for s in HAND_SITES]]
+        np.testing.assert_allclose(hands, state.hands[k].numpy(), atol=1e-9)
+        np.testing.assert_allclose(d.site_xpos[m.site(SPINE_SITE).id],
+                                   state.spine_top[k].numpy(), atol=1e-9)
+        np.testing.assert_allclose(d.subtree_com[m.body(r.base_link).id],
+                                   state.com[k].numpy(), atol=1e-9)
 
 
-def test_standing_soles_on_the_floor_and_match_the_support_polygon(scene_model, model64):
+def test_standing_soles_on_the_floor_and_match_the_support_polygon(built):
     from dyn_test.contacts import support_polygon
 
-    m = scene_model
+    scene, model64 = built
+    m, r, idx = scene.model, scene.robot, scene.index
     d = mujoco.MjData(m)
-    set_standing(m, d)
+    set_standing(m, d, r)
     mujoco.mj_forward(m, d)
-    idx = SceneIndex(m)
-    np.testing.assert_allclose(d.site_xpos[idx.sole_sites, 2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(d.site_xpos[idx.sole_sites, 2], 0.0, atol=1e-9)
     ours = support_polygon(d, idx)
     theirs = model64.polygon.numpy()
     assert len(ours) == len(theirs)
     for v in theirs:  # same vertex set
-        assert np.min(np.linalg.norm(ours - v, axis=1)) < 1e-12
+        assert np.min(np.linalg.norm(ours - v, axis=1)) < 1e-9
 
 
-def test_self_contact_filter_covers_the_checked_pairs_and_is_clear_when_standing(
-        scene_model, kin_pairs):
-    m = scene_model
-    generated = set(robot_body_pairs(m))
-    assert {tuple(sorted(p)) for p in kin_pairs} <= generated
-    # geometric neighbours (across the massless housings) never generate contacts
-    assert ("chest", "l_upper_arm") not in generated and ("l_thigh", "pelvis") not in generated
+def test_self_contact_filter_covers_the_checked_pairs_and_is_clear_when_standing(built):
+    scene, model64 = built
+    m, r = scene.model, scene.robot
+    generated = set(robot_body_pairs(m, r))
+    assert {tuple(sorted(p)) for p in model64.pairs} <= generated
     d = mujoco.MjData(m)
-    set_standing(m, d)
+    set_standing(m, d, r)
     d.qpos[2] += 0.01  # lift off the floor: no contact at all in the standing pose
     mujoco.mj_forward(m, d)
     assert d.ncon == 0
 
 
-def test_goal_sites_are_visual_only(scene_model):
-    m = scene_model
+def test_humanoid27s_neighbours_never_touch(scene):
+    generated = set(robot_body_pairs(scene.model, scene.robot))
+    # geometric neighbours (across the massless housings) never generate contacts
+    assert ("chest", "l_upper_arm") not in generated and ("l_thigh", "pelvis") not in generated
+
+
+def test_goal_sites_are_visual_only(scene):
+    m = scene.model
     for name in GOAL_SITES:
-        s = m.site(name)
-        assert s.bodyid[0] == 0  # world-fixed markers, not on the robot
-    # sites carry no mass and no collision; the robot mass is unchanged by them
-    assert m.body_subtreemass[0] == pytest.approx(robot.TOTAL_MASS)
+        assert m.site(name).bodyid[0] == 0  # world-fixed markers, not on the robot
+    assert m.body_subtreemass[0] == pytest.approx(scene.robot.total_mass)

@@ -10,15 +10,18 @@ import mujoco
 import numpy as np
 import pytest
 
+import robot
 from dyn_test import transfer
 from dyn_test.metrics import summarise, table
 from kin_train.goals import DEFAULT_EVAL_SEED, generate_goal_set, save_goal_file
+
+R27 = robot.load_robot("humanoid27")
 
 
 @pytest.fixture(scope="module")
 def goal_file(tmp_path_factory, model64):
     path = tmp_path_factory.mktemp("goals") / "goals.npz"
-    save_goal_file(path, generate_goal_set(3, 11, model=model64))
+    save_goal_file(path, generate_goal_set(model64, 3, 11))
     return path
 
 
@@ -106,7 +109,7 @@ def test_cli_runs_a_policy_checkpoint(goal_file, tmp_path, capsys):
     torch.manual_seed(0)
     spec = ActorSpec(kind="mlp", hidden=(16,))
     path = tmp_path / "policy.pt"
-    save_policy(path, build_actor(spec), spec, {})
+    save_policy(path, build_actor(spec, R27), spec, {}, R27)
     rc, out, err = _run(["--goals", goal_file, "--out", tmp_path / "p", "--checkpoint", path,
                          "--episodes", 1, "--steps", 5, "--snapshots", 0, "--quiet"], capsys)
     assert rc == 0, err

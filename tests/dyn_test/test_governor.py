@@ -15,12 +15,14 @@ from dyn_test.scripted import JointTargetPolicy
 from kin_train.dynamics import MomentumZMP
 from tests.poses import GOALS, pose
 
+R27 = robot.load_robot("humanoid27")
+
 LEAN = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)  # ZMP past the toes
 
 
 def _path(target: np.ndarray, steps: int, speed: float) -> np.ndarray:
     """Configurations from standing towards `target`, each joint at most `speed` rad/step."""
-    q = [robot.UPPER_BODY_STANDING.copy()]
+    q = [R27.q_standing.copy()]
     for _ in range(steps):
         q.append(q[-1] + np.clip(target - q[-1], -speed, speed))
     return np.array(q)
@@ -28,9 +30,9 @@ def _path(target: np.ndarray, steps: int, speed: float) -> np.ndarray:
 
 def test_a_slow_motion_passes_unchanged_and_margins_match_momentum_zmp(model64):
     path = _path(pose(l_shoulder_y=-0.8, r_shoulder_y=-0.5), 20, 0.004)
-    gov = ZMPGovernor()
+    gov = ZMPGovernor(R27)
     gov.reset(path[0])
-    ref = MomentumZMP(model64, robot.CONTROL_DT)
+    ref = MomentumZMP(model64, R27.control_dt)
     ref.restart(torch.as_tensor(path[:1]))
     for a, b in zip(path, path[1:]):
         q, f, margin = gov(a, b)
@@ -44,7 +46,7 @@ def test_a_slow_motion_passes_unchanged_and_margins_match_momentum_zmp(model64):
 def test_a_fast_lean_takes_the_largest_fraction_that_keeps_the_margin(model64):
     """Each period against a search of the same fractions with a MomentumZMP copy."""
     cfg = GovernorConfig(buffer=0.003)
-    gov = ZMPGovernor(cfg)
+    gov = ZMPGovernor(R27, cfg)
     path = _path(LEAN, 40, 0.06)
     gov.reset(path[0])
     q_cmd = path[0]
@@ -71,7 +73,7 @@ def test_a_fast_lean_takes_the_largest_fraction_that_keeps_the_margin(model64):
 
 def test_a_call_before_reset_is_a_clear_error():
     with pytest.raises(RuntimeError, match="reset"):
-        ZMPGovernor()(robot.UPPER_BODY_STANDING, robot.UPPER_BODY_STANDING)
+        ZMPGovernor(R27)(R27.q_standing, R27.q_standing)
 
 
 @pytest.mark.parametrize("kwargs", [dict(buffer=-0.001), dict(buffer=float("nan")),
@@ -86,12 +88,12 @@ def test_governor_keeps_a_toppling_fast_lean_standing(kin_pairs):
     """A fast torso lean towards a posture that is statically stable (margin ~5 cm) topples
     the robot under MuJoCo at full speed; the same command through the governor does not."""
     target = pose(abs_y=0.3, bust_y=0.3)
-    policy = JointTargetPolicy(target, speed=1.0, gain=1.0)
+    policy = JointTargetPolicy(R27, target, speed=1.0, gain=1.0)
     fell = {}
     for governed in (False, True):
         cfg = DynConfig(zmp_governor=GovernorConfig() if governed else None)
-        env, task = make_environment(cfg, seed=0, pairs=kin_pairs)
-        r = run_episode(env, task, policy, robot.UPPER_BODY_STANDING, GOALS, steps=40)
+        env, task = make_environment(R27, cfg, seed=0, pairs=kin_pairs)
+        r = run_episode(env, task, policy, R27.q_standing, GOALS, steps=40)
         assert not r.diverged
         fell[governed] = r.fell
         if governed:
@@ -104,7 +106,7 @@ def test_compiled_governor_equals_the_eager_one():
     path = _path(LEAN, 12, 0.06)
     results = []
     for compiled in (False, True):
-        gov = ZMPGovernor(compile=compiled)
+        gov = ZMPGovernor(R27, compile=compiled)
         gov.reset(path[0])
         q_cmd, out = path[0], []
         for b in path[1:]:

@@ -37,14 +37,14 @@ def test_at_rest_equals_quasi_static(model64):
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
-def test_matches_mujoco_momentum_balance(model64, scene_model, seed):
+def test_matches_mujoco_momentum_balance(model64, scene, seed):
     """Within about a centimetre of dyn_test's CommandedZMP (MuJoCo's momenta at the exact joint
     velocities; here finite differences over periods of up to about 0.15 rad per joint), where the
     quasi-static ZMP is off by more than ten times as much."""
     from dyn_test.analysis import CommandedZMP
 
     traj = _trajectory(model64, seed, steps=40)
-    ref, _ = CommandedZMP(scene_model)(traj.numpy())
+    ref, _ = CommandedZMP(scene)(traj.numpy())
     ours, _ = _roll(MomentumZMP(model64, 0.05), traj)
     quasi = model64(traj[1:]).zmp.numpy()
     err, err_quasi = np.abs(ours - ref[1:]).max(), np.abs(quasi - ref[1:]).max()

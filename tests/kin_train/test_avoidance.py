@@ -15,15 +15,17 @@ from kin_train.networks import ActorSpec, MLPActor
 from kin_train.rollout import rollout
 from tests.poses import COLLIDE, GOALS, PELVIS_CUT_ACTION, PELVIS_CUT_Q
 
+R27 = robot.load_robot("humanoid27")
+
 
 @pytest.fixture(scope="module")
 def repel() -> CollisionRepulsion:
-    return CollisionRepulsion(clearance=0.01).double()
+    return CollisionRepulsion(R27, clearance=0.01).double()
 
 
 def _line(n: int = 41) -> torch.Tensor:
     """`(n, 13)` configurations from standing to COLLIDE: clear first, then ever deeper."""
-    start = torch.as_tensor(robot.UPPER_BODY_STANDING)[None]
+    start = torch.as_tensor(R27.q_standing)[None]
     t = torch.linspace(0.0, 1.0, n, dtype=torch.float64)[:, None]
     return start + t * (torch.as_tensor(COLLIDE)[None] - start)
 
@@ -87,7 +89,7 @@ def test_bucketed_rows_give_the_same_step(repel):
     q = _line()
     action = torch.full_like(q, -0.2)
     direct = repel.repulsion(q, action)
-    bucketed = CollisionRepulsion(clearance=0.01, bucket=3).double()
+    bucketed = CollisionRepulsion(R27, clearance=0.01, bucket=3).double()
     bucketed.compiled = True
     bucketed._compiled_parts = (bucketed.screen, bucketed.deficit)
     torch.testing.assert_close(bucketed.repulsion(q, action), direct, rtol=0, atol=1e-12)
@@ -108,8 +110,8 @@ def test_repulsion_comes_first_and_the_action_stays_in_bounds(repel):
 def test_a_motion_into_the_torso_no_longer_collides(model64, repel):
     """Judged independently (float64 model over the whole path): the scripted motion
     collides on its own and does not with the repulsion, yet still moves."""
-    policy = JointTargetPolicy(COLLIDE, speed=0.5)
-    start, goals = np.stack([robot.UPPER_BODY_STANDING]), GOALS[None]
+    policy = JointTargetPolicy(R27, COLLIDE, speed=0.5)
+    start, goals = np.stack([R27.q_standing]), GOALS[None]
     runs = {}
     for name, act in (("free", policy), ("repelled", lambda obs: repel(obs[:, :13], policy(obs)))):
         traj = rollout(act, start, goals, steps=60, model=model64, dtype=torch.float64)
@@ -124,11 +126,11 @@ def test_actor_spec_carries_the_clearance_and_rejects_a_negative_one():
     spec = ActorSpec(kind="mlp", hidden=(16,), reach_features=True, dls_gate=True,
                      collision_repel=0.01)
     assert ActorSpec.from_dict(spec.to_dict()) == spec
-    actor = MLPActor(spec)
+    actor = MLPActor(spec, R27)
     assert actor.repel is not None and actor.repel.clearance == 0.01
     obs = torch.zeros(4, 30)
     obs[:, :13] = torch.as_tensor(COLLIDE, dtype=torch.float32)
     torch.testing.assert_close(actor(obs), actor.repel(obs[:, :13], actor._policy_action(obs)))
-    assert MLPActor(ActorSpec(kind="mlp", hidden=(16,))).repel is None
+    assert MLPActor(ActorSpec(kind="mlp", hidden=(16,)), R27).repel is None
     with pytest.raises(ValueError, match="collision_repel"):
-        MLPActor(ActorSpec(kind="mlp", hidden=(16,), collision_repel=-0.01))
+        MLPActor(ActorSpec(kind="mlp", hidden=(16,), collision_repel=-0.01), R27)

@@ -15,6 +15,8 @@ from kin_train.baselines.qp import solve_qp
 from kin_train.metrics import evaluate_path
 from kin_train.sampling import sample_valid, uniform_configurations
 
+R27 = robot.load_robot("humanoid27")
+
 
 @pytest.fixture(scope="module")
 def lin64(model64):
@@ -84,7 +86,7 @@ def test_qp_unfinished_rows_stay_feasible():
 
 
 def test_dls_solves_a_reachable_pair_below_1mm(model64):
-    q_start = torch.tensor(robot.UPPER_BODY_STANDING)[None]
+    q_start = torch.tensor(R27.q_standing)[None]
     offset = torch.tensor([0.1, -0.1, 0.2, 0.1, 0.0, -0.4, 0.3, 0.2, -0.5, -0.3, -0.2, 0.1, -0.6],
                           dtype=torch.float64)
     q_goal = (q_start + offset).clamp(model64.lower, model64.upper)
@@ -126,7 +128,7 @@ def test_constrained_leaves_invalid_starts_alone(model64):
     q = uniform_configurations(model64, 500, torch.Generator().manual_seed(3))
     s = model64(q)
     bad = q[s.collided][:2]
-    goals = model64(torch.tensor(robot.UPPER_BODY_STANDING)[None]).hands.expand(2, 2, 3)
+    goals = model64(torch.tensor(R27.q_standing)[None]).hands.expand(2, 2, 3)
     r = ConstrainedIK(model64, ConstrainedConfig(max_iters=5)).solve(bad, goals)
     assert torch.equal(r.q_final, bad)
     assert r.info["invalid_start"] == 2 and (r.iterations == 0).all()
@@ -155,7 +157,7 @@ def test_mink_solves_an_easy_pair(model64):
     pytest.importorskip("mink")
     from kin_train.baselines.mink_ik import MinkIK
 
-    q_start = torch.tensor(robot.UPPER_BODY_STANDING)[None]
+    q_start = torch.tensor(R27.q_standing)[None]
     q_goal = q_start + torch.tensor([0.0, 0.05, 0.1, 0.0, 0.0, -0.3, 0.2, 0.0, -0.3,
                                      -0.3, -0.2, 0.0, -0.3], dtype=torch.float64)
     goals = model64(q_goal).hands

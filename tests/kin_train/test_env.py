@@ -7,7 +7,9 @@ import torch
 
 import robot
 from kin_train.env import EnvConfig, ReachEnv, reward_terms
-from kin_train.observation import OBS_SLICES, split_observation
+from kin_train.observation import obs_slices, split_observation
+
+R27 = robot.load_robot("humanoid27")
 
 CFG = EnvConfig(alpha=2.0, kappa=7.0, lam=0.5, beta=3.0, tolerance=0.01)
 
@@ -59,7 +61,7 @@ def test_observation_layout(env):
     torch.testing.assert_close(parts["hand_right"], state.hands[:, 1])
     torch.testing.assert_close(parts["spine_top"], state.spine_top)
     assert (parts["collided"] == 0).all() and (parts["unstable"] == 0).all()
-    assert sum(s.stop - s.start for s in OBS_SLICES.values()) == 30
+    assert sum(s.stop - s.start for s in obs_slices(13).values()) == 30
 
 
 def test_step_integrates_and_clips(env):
@@ -69,10 +71,10 @@ def test_step_integrates_and_clips(env):
     action[:, 0] = 0.5
     action[:, 5] = 5.0  # clipped to 1
     env.step(action)
-    vel = torch.tensor(robot.UPPER_BODY_VELOCITY)
+    vel = torch.tensor(R27.velocity)
     expected = q0.clone()
-    expected[:, 0] += 0.5 * vel[0] * env.cfg.dt
-    expected[:, 5] += 1.0 * vel[5] * env.cfg.dt
+    expected[:, 0] += 0.5 * vel[0] * env.dt
+    expected[:, 5] += 1.0 * vel[5] * env.dt
     expected = torch.minimum(torch.maximum(expected, env.model.lower), env.model.upper)
     done = ~torch.isclose(env.t.double(), torch.ones(16, dtype=torch.float64))
     torch.testing.assert_close(env.q[~done], expected[~done])
@@ -91,11 +93,11 @@ def test_termination_vs_truncation(model64):
         assert not term.any()
         assert trunc.all() == (k == 4)
     # Drive the left forearm into the torso: swing the arm across the body.
-    env.set_state(torch.tensor(robot.UPPER_BODY_STANDING).expand(4, -1), env.goals)
+    env.set_state(torch.tensor(R27.q_standing).expand(4, -1), env.goals)
     push = zero.clone()
-    push[:, robot.UPPER_BODY_JOINTS.index("l_shoulder_x")] = -1.0
-    push[:, robot.UPPER_BODY_JOINTS.index("l_elbow_y")] = -1.0
-    push[:, robot.UPPER_BODY_JOINTS.index("l_shoulder_y")] = -1.0
+    push[:, R27.controlled.index("l_shoulder_x")] = -1.0
+    push[:, R27.controlled.index("l_elbow_y")] = -1.0
+    push[:, R27.controlled.index("l_shoulder_y")] = -1.0
     hit = False
     for _ in range(40):
         _, r, term, trunc, info = env.step(push)

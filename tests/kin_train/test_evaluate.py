@@ -20,6 +20,8 @@ from kin_train.networks import ActorSpec, build_actor
 from kin_train.policy import CheckpointError, policy_payload, save_policy
 from kin_train.rollout import InputError
 
+R27 = robot.load_robot("humanoid27")
+
 
 @pytest.fixture(autouse=True)
 def _keep_torch_threads():
@@ -94,7 +96,7 @@ def test_evaluate_path_holds_stopped_rows(model64):
 @pytest.fixture(scope="module")
 def goal_file(tmp_path_factory, model64):
     path = tmp_path_factory.mktemp("goals") / "goals.npz"
-    save_goal_file(path, generate_goal_set(6, 3, model=model64))
+    save_goal_file(path, generate_goal_set(model64, 6, 3))
     return path
 
 
@@ -103,7 +105,7 @@ def tiny_policy(tmp_path_factory):
     path = tmp_path_factory.mktemp("policy") / "policy.pt"
     spec = ActorSpec(kind="mlp", hidden=(32, 32))
     torch.manual_seed(0)
-    save_policy(path, build_actor(spec), spec, {"note": "untrained, for tests"})
+    save_policy(path, build_actor(spec, R27), spec, {"note": "untrained, for tests"}, R27)
     return path
 
 
@@ -121,7 +123,7 @@ def test_policy_cli_writes_results_that_round_trip(tmp_path, goal_file, tiny_pol
     assert summary["metrics"]["success_rate"] == pytest.approx(arrays["success"].mean())
     from kin_train.model import KinematicModel
 
-    s = KinematicModel(dtype=torch.float64)(torch.as_tensor(arrays["q_final"]))
+    s = KinematicModel(R27, dtype=torch.float64)(torch.as_tensor(arrays["q_final"]))
     np.testing.assert_allclose(arrays["hands_final"], s.hands.numpy(), atol=1e-12)
     ev = evaluate.Evaluation("x", summary["metrics"], arrays, {"a": 1})
     evaluate.save_evaluation(tmp_path / "copy", ev)
@@ -136,7 +138,7 @@ def test_paper_actor_policies_evaluate_in_float32(tmp_path, goal_file):
     `paper` preset's) still evaluates, in float32, and the info says so."""
     path = tmp_path / "paper.pt"
     spec = ActorSpec(kind="paper", hidden=(32, 16))
-    save_policy(path, build_actor(spec), spec, {})
+    save_policy(path, build_actor(spec, R27), spec, {}, R27)
     out = tmp_path / "res" / "paper"
     rc = evaluate.main(["--goals", str(goal_file), "--out", str(out), "--checkpoint", str(path),
                         "--steps", "2", "--limit", "3", "--no-compile",
@@ -173,7 +175,7 @@ def test_solver_cli_and_refine_near_goal(tmp_path, goal_file):
 
 @pytest.fixture(scope="module")
 def small_set(model64):
-    return generate_goal_set(3, 1, model=model64)
+    return generate_goal_set(model64, 3, 1)
 
 
 def _bad_goal_file(tmp_path, good, name, **override):
@@ -211,7 +213,7 @@ def test_cli_rejects_bad_goal_files(tmp_path, capsys, small_set, case, expect):
 def test_cli_rejects_bad_checkpoints(tmp_path, goal_file, tiny_policy, capsys, what):
     path = tmp_path / "ckpt.pt"
     spec = ActorSpec(kind="mlp", hidden=(32, 32))
-    payload = policy_payload(build_actor(spec), spec, {})
+    payload = policy_payload(build_actor(spec, R27), spec, {}, R27)
     if what == "robot":
         payload["robot_hash"] = "0" * 64
         torch.save(payload, path)
@@ -240,7 +242,7 @@ def test_cli_exits_nonzero_without_traceback_in_a_process(tmp_path, small_set):
 
 
 def test_evaluate_all_skips_missing_policy(tmp_path, goal_file, monkeypatch, capsys):
-    def no_policy():
+    def no_policy(robot=None):
         raise CheckpointError("no policy: none is shipped")
 
     monkeypatch.setattr(evaluate_all, "default_policy_path", no_policy)

@@ -11,6 +11,8 @@ from kin_train.fallback import ConfigurationPool, segment_steps, segments_valid,
 from kin_train.goals import generate_goal_set
 from kin_train.metrics import evaluate_path
 
+R27 = robot.load_robot("humanoid27")
+
 MIN_MARGIN, EPS = 0.01, 1e-5
 
 
@@ -20,14 +22,14 @@ def pool(model64):
 
 
 def _pairs(model, n=6, seed=11):
-    pairs = generate_goal_set(n=n, seed=seed, model=model)
+    pairs = generate_goal_set(model, n, seed)
     return (torch.as_tensor(pairs["q_start"], dtype=torch.float64),
             torch.as_tensor(pairs["goals"], dtype=torch.float64),
             torch.as_tensor(pairs["q_goal"], dtype=torch.float64))
 
 
 def _step(model):
-    return (model.velocity_limit * robot.CONTROL_DT).double()
+    return (model.velocity_limit * R27.control_dt).double()
 
 
 def test_nearest_is_a_sort_of_the_pool_by_hand_distance(pool):

@@ -11,6 +11,8 @@ from kin_train.collision import sat_depth_soa
 from kin_train.model import polygon_margin
 from kin_train.sampling import sample_valid, uniform_configurations
 
+R27 = robot.load_robot("humanoid27")
+
 
 def _random_q(model, n, seed):
     return uniform_configurations(model, n, torch.Generator().manual_seed(seed))
@@ -27,7 +29,7 @@ def test_fast_path_equals_pytorch_kinematics(model64):
 
 
 def test_standing_pose_values(model64):
-    q = torch.tensor(robot.UPPER_BODY_STANDING).unsqueeze(0)
+    q = torch.tensor(R27.q_standing).unsqueeze(0)
     s = model64(q)
     assert s.spine_top[0, 2].item() == pytest.approx(0.73, abs=1e-12)
     assert s.margin.item() > 0.01 and not s.collided.item()
@@ -75,7 +77,7 @@ def _collision_heavy_configurations(model, n, seed):
     many forearms and upper arms meet the torso, head or each other."""
     g = torch.Generator().manual_seed(seed)
     q = uniform_configurations(model, n, g)
-    names = robot.UPPER_BODY_JOINTS
+    names = R27.controlled
     rows = torch.arange(n) % 2 == 0
     for joint, inward in (("l_shoulder_x", model.lower), ("r_shoulder_x", model.upper)):
         k = names.index(joint)
@@ -115,21 +117,23 @@ def test_out_of_reach_pairs_never_collide(model64):
     """Pairs proved out of reach are dropped from the check; python-fcl confirms they stay
     apart on a large random sample."""
     boxes = model64.boxes
-    assert len(boxes.pairs) + len(boxes.out_of_reach) > 0
+    out_of_reach = [p for p, why in model64.robot.excluded_pairs.items() if why == "out of reach"]
+    assert len(out_of_reach) > 0
     q = _random_q(model64, 300, 5).numpy()
     saved = boxes.pairs
     try:
-        boxes.pairs = boxes.out_of_reach
+        boxes.pairs = out_of_reach
         assert not boxes.fcl_collisions(q).any()
     finally:
         boxes.pairs = saved
 
 
 def test_checked_pairs_rule(model64):
-    boxes = model64.boxes
+    boxes, r = model64.boxes, model64.robot
     for a, b in boxes.pairs:
-        assert a in boxes.moving or b in boxes.moving
-    checked = set(boxes.pairs) | set(boxes.out_of_reach)
+        assert a in r.moving_links or b in r.moving_links
+    checked = set(boxes.pairs) | {p for p, why in r.excluded_pairs.items()
+                                  if why == "out of reach"}
     assert ("chest", "l_upper_arm") not in checked  # adjacent through the shoulder housings
     assert ("l_forearm", "r_forearm") in checked
     assert ("l_thigh", "r_thigh") not in checked  # neither moves

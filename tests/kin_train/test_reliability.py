@@ -293,3 +293,226 @@ def test_ctrl_c_in_training_is_one_line_and_130(tmp_path, monkeypatch, capsys):
     code = train_mod.main([*_TINY_APG, "--max_updates", "2", "--run-dir", str(tmp_path / "r")])
     err = capsys.readouterr().err
     assert code == 130 and err.strip() == "interrupted"
+
+
+# --- evaluation: non-finite paths, goal ranges, files ---------------------------------------
+def _strict_json(path: Path) -> dict:
+    def refuse(token):
+        raise ValueError(f"non-standard JSON token {token}")
+
+    return json.loads(path.read_text(), parse_constant=refuse)
+
+
+def _policy_variant(tmp_path: Path, name: str, change) -> Path:
+    payload = _shipped_payload()
+    change(payload)
+    torch.save(payload, tmp_path / name)
+    return tmp_path / name
+
+
+@pytest.fixture(scope="module")
+def goal_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("goals") / "g.npz"
+    assert _goals_cli(path, 130) == 0
+    return path
+
+
+def test_nan_weights_give_a_violating_failed_path_and_strict_json(tmp_path, goal_file, capsys):
+    """A policy with NaN weights: every path is non-finite, so it violates and fails (it was
+    reported as 0 % violation), and the JSON holds null where a figure is undefined."""
+    from kin_train import evaluate
+
+    def poison(payload):
+        key = next(iter(payload["actor_state"]))
+        payload["actor_state"][key] = torch.full_like(payload["actor_state"][key], float("nan"))
+
+    bad = _policy_variant(tmp_path, "nan.pt", poison)
+    out = tmp_path / "ev"
+    assert evaluate.main(["--goals", str(goal_file), "--limit", "4", "--steps", "3",
+                          "--no-compile", "--checkpoint", str(bad), "--out", str(out)]) == 0
+    summary = _strict_json(out.with_suffix(".json"))
+    m = summary["metrics"]
+    assert m["success_rate"] == 0.0 and m["clean_rate"] == 0.0
+    assert m["violation_path"]["any"] == 1.0 and m["non_finite_path"] == 1.0
+    assert m["error_mm"]["left"]["median"] is None
+    capsys.readouterr()
+
+
+def test_path_states_mark_non_finite_steps_as_violations():
+    from kin_train.metrics import PathStates, compute_metrics
+
+    T1, n = 4, 3
+    dist = torch.full((T1, n, 2), 0.001, dtype=torch.float64)
+    margin = torch.full((T1, n), 0.05, dtype=torch.float64)
+    dist[2, 1] = float("nan")  # pair 1: NaN hands mid-path
+    margin[3, 2] = float("inf")  # pair 2: an infinite margin at the end
+    states = PathStates(dist, margin, torch.zeros(T1, n, dtype=torch.bool),
+                        margin < 0.01, torch.zeros(n, 13, dtype=torch.float64),
+                        torch.zeros(n, 2, 3, dtype=torch.float64))
+    assert states.violation.any(0).tolist() == [False, True, True]
+    assert states.succeeded(0.01).tolist() == [True, False, False]
+    m = compute_metrics(states, 1.0)
+    assert m["violation_path"]["any"] == pytest.approx(2 / 3)
+    assert m["non_finite_path"] == pytest.approx(2 / 3)
+
+
+def test_goals_beyond_reach_are_refused_in_one_line(tmp_path, goal_file, capsys):
+    import numpy as np
+
+    from kin_train import evaluate
+
+    with np.load(goal_file) as f:
+        data = {k: f[k] for k in f.files}
+    data["goals"] = data["goals"].copy()
+    data["goals"][1, 0] = [1e30, 0.0, 0.5]
+    np.savez(tmp_path / "far.npz", **data)
+    code = evaluate.main(["--goals", str(tmp_path / "far.npz"), "--no-compile",
+                          "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1
+    assert "goals row 1 (left hand) is 1e+30 m from the world origin, beyond the robot's " \
+           "reach" in err
+
+
+@pytest.mark.parametrize("content", ["garbage", "object"])
+def test_a_garbage_goal_file_is_one_line_without_pickle_advice(tmp_path, content, capsys):
+    import numpy as np
+
+    from kin_train import evaluate
+
+    path = tmp_path / "g.npz"
+    if content == "garbage":
+        path.write_bytes(os.urandom(2000))
+    else:
+        np.savez(path, q_start=np.array([{"a": 1}], dtype=object), goals=np.zeros((1, 2, 3)))
+    code = evaluate.main(["--goals", str(path), "--no-compile", "--out", str(tmp_path / "ev")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "allow_pickle" not in err and "pickle.load" not in err
+    assert ("not a .npz archive" if content == "garbage" else "object arrays") in err
+
+
+def _no_solver(*a, **k):
+    raise AssertionError("the solver ran before the output was checked")
+
+
+def test_evaluate_out_that_cannot_be_written_ends_before_the_solver(tmp_path, goal_file,
+                                                                    monkeypatch, capsys):
+    from kin_train import evaluate, outputs
+
+    monkeypatch.setattr(evaluate, "run_solver", _no_solver)
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    code = evaluate.main(["--goals", str(goal_file), "--out", str(blocker / "sub" / "ev")])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "--out" in err, err
+
+    def denied(*a, **k):  # a folder without write permission (root ignores mode bits)
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(outputs.tempfile, "mkstemp", denied)
+    (tmp_path / "ro").mkdir()
+    code = evaluate.main(["--goals", str(goal_file), "--out", str(tmp_path / "ro" / "ev")])
+    err = capsys.readouterr().err
+    assert code == 2 and err.strip() == \
+        f"error: --out: cannot write into the folder {tmp_path / 'ro'}: Permission denied"
+
+
+def test_the_evaluation_pair_is_replaced_together(tmp_path, monkeypatch):
+    """The .json write fails (a full disk) after the .npz was written: neither file changes."""
+    import errno
+
+    import numpy as np
+
+    from kin_train import outputs
+    from kin_train.evaluate import Evaluation, save_evaluation
+
+    prefix = tmp_path / "ev"
+    save_evaluation(prefix, Evaluation("policy", {"a": 1.0}, {"x": np.zeros(3)}))
+    old = {s: prefix.with_name("ev" + s).read_bytes() for s in (".npz", ".json")}
+    real = outputs._write_temporary
+
+    def full(path, data):
+        if path.suffix == ".json":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(path, data)
+
+    monkeypatch.setattr(outputs, "_write_temporary", full)
+    with pytest.raises(outputs.OutputError, match=r"ev.json: no space left on the device"):
+        save_evaluation(prefix, Evaluation("policy", {"a": 2.0}, {"x": np.ones(3)}))
+    assert {s: prefix.with_name("ev" + s).read_bytes() for s in (".npz", ".json")} == old
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_strict_json_has_no_nan_tokens(tmp_path):
+    import numpy as np
+
+    from kin_train.policy import atomic_write_json
+
+    atomic_write_json(tmp_path / "s.json", {"a": float("nan"), "b": [np.float64("inf"), 1.5],
+                                             "c": np.array([np.nan, 2.0])})
+    assert _strict_json(tmp_path / "s.json") == {"a": None, "b": [None, 1.5], "c": [None, 2.0]}
+
+
+@pytest.mark.parametrize("solver", ["policy", "policy+shield"])
+def test_a_chunked_evaluation_equals_the_whole_one(goal_file, solver):
+    """130 pairs in chunks of 64 (64, 64, 2) against one batch: every per-pair flag, count
+    and rate the same, positions and errors to float32 rounding (the rollout's kernels see
+    another batch: see join_evaluations), and the chunks are counted."""
+    import numpy as np
+
+    from kin_train.evaluate import load_pairs, run_solver
+
+    q_start, goals = _pairs(goal_file, load_pairs)
+    kw = dict(steps=8, policy_matmul="float32", progress=False)
+    whole = run_solver(solver, q_start, goals, chunk=None, **kw)
+    parts = run_solver(solver, q_start, goals, chunk=50, **kw)  # rounded up to 64
+    assert parts.info["chunks"] == 3 and parts.info["chunk_pairs"] == 64
+    assert whole.arrays.keys() == parts.arrays.keys()
+    for k, a in whole.arrays.items():
+        if a.dtype.kind in "biu":  # flags, steps, iterations: exactly
+            assert np.array_equal(a, parts.arrays[k]), k
+        else:
+            np.testing.assert_allclose(a, parts.arrays[k], rtol=0, atol=1e-5, err_msg=k)
+    timing = ("solve_time_s", "time_per_pair_ms")
+    for k, v in whole.metrics.items():
+        if isinstance(v, dict) and k != "error_mm":
+            assert v == parts.metrics[k], k
+        elif isinstance(v, float) and k not in timing and "margin" not in k:
+            assert v == parts.metrics[k], k
+    for hand in ("left", "right"):
+        for stat, v in whole.metrics["error_mm"][hand].items():
+            assert parts.metrics["error_mm"][hand][stat] == pytest.approx(v, abs=1e-2)
+
+
+def _pairs(goal_file, load_pairs):
+    """load_pairs with or without the robot argument (the API is being extended)."""
+    import inspect
+
+    if "robot" in inspect.signature(load_pairs).parameters:
+        from robot import DEFAULT_ROBOT, load_robot
+
+        return load_pairs(goal_file, None, load_robot(DEFAULT_ROBOT))
+    return load_pairs(goal_file, None)
+
+
+def test_ctrl_c_in_each_tool_is_one_line_and_130(tmp_path, goal_file, monkeypatch, capsys):
+    from kin_train import evaluate, evaluate_all, goals
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "ev"
+    for s in (".npz", ".json"):
+        out.with_name("ev" + s).write_text("old")
+    monkeypatch.setattr(evaluate, "run_solver", interrupt)
+    assert evaluate.main(["--goals", str(goal_file), "--out", str(out)]) == 130
+    monkeypatch.setattr(evaluate_all, "run_solver", interrupt)
+    assert evaluate_all.main(["--goals", str(goal_file), "--solvers", "dls",
+                              "--run-dir", str(tmp_path / "all")]) == 130
+    monkeypatch.setattr(goals, "generate_goal_set", interrupt)
+    assert goals.main(["--n", "3", "--out", str(tmp_path / "g.npz")]) == 130
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 3 and all(line.startswith("interrupted") for line in lines)
+    assert all(out.with_name("ev" + s).read_text() == "old" for s in (".npz", ".json"))
+    assert not (tmp_path / "g.npz").exists()

@@ -7,11 +7,14 @@ import pytest
 import torch
 
 import robot
+from kin_train.model import KinematicModel
 from kin_train.rollout import InputError, rollout
+
+R27 = robot.load_robot("humanoid27")
 
 
 def _pairs(n=3):
-    q = np.tile(robot.UPPER_BODY_STANDING, (n, 1))
+    q = np.tile(R27.q_standing, (n, 1))
     goals = np.zeros((n, 2, 3))
     goals[:, 0] = (0.1, 0.15, 0.5)
     goals[:, 1] = (0.1, -0.15, 0.5)
@@ -54,7 +57,7 @@ def test_checkpoint_path_policy(tmp_path, model64):
     from kin_train.policy import save_policy
 
     spec = ActorSpec(kind="mlp", hidden=(16,), reach_features=True, dls_features=True)
-    save_policy(tmp_path / "p.pt", build_actor(spec), spec, {})
+    save_policy(tmp_path / "p.pt", build_actor(spec, R27), spec, {}, R27)
     q, g = _pairs(2)
     traj = rollout(str(tmp_path / "p.pt"), q, g, steps=3, model=model64, dtype=torch.float64)
     assert traj.q.shape == (4, 2, 13)
@@ -69,15 +72,16 @@ def test_bfloat16_matmuls_change_only_the_mlp_layers(tmp_path):
 
     spec = ActorSpec(kind="mlp", hidden=(64, 64), reach_features=True, dls_features=True)
     torch.manual_seed(1)
-    actor = build_actor(spec)
+    actor = build_actor(spec, R27)
     torch.nn.init.normal_(actor.net[-1].weight, std=0.1)  # actions well away from zero
-    save_policy(tmp_path / "p.pt", actor, spec, {})
+    save_policy(tmp_path / "p.pt", actor, spec, {}, R27)
     policy = load_policy(tmp_path / "p.pt").to("cpu", torch.float32)
     q, g = _pairs(4)
     q = q + np.random.default_rng(0).normal(0, 0.05, q.shape)
     from kin_train.env import EnvConfig, ReachEnv
 
-    env = ReachEnv(EnvConfig(num_envs=4, pool_size=64, auto_reset=False))
+    env = ReachEnv(EnvConfig(num_envs=4, pool_size=64, auto_reset=False),
+                   model=KinematicModel(R27))
     obs = env.set_state(torch.as_tensor(q), torch.as_tensor(g))
     a32 = policy(obs)
     policy.set_matmul_dtype(torch.bfloat16)
@@ -106,6 +110,6 @@ def test_matmul_dtype_needs_the_mlp_actor(tmp_path):
     from kin_train.policy import load_policy, save_policy
 
     spec = ActorSpec(kind="paper")
-    save_policy(tmp_path / "p.pt", build_actor(spec), spec, {})
+    save_policy(tmp_path / "p.pt", build_actor(spec, R27), spec, {}, R27)
     with pytest.raises(ValueError, match="MLP actor"):
         load_policy(tmp_path / "p.pt").set_matmul_dtype(torch.bfloat16)

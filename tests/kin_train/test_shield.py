@@ -15,17 +15,19 @@ from kin_train.rollout import rollout
 from kin_train.shield import SafetyShield, ShieldConfig
 from tests.poses import COLLIDE, GOALS, pose
 
+R27 = robot.load_robot("humanoid27")
+
 #: a deep forward lean (ZMP past the toes)
 LEAN = pose(abs_y=0.9, bust_y=0.7, l_shoulder_y=-1.6, r_shoulder_y=-1.6)
-STILL = robot.UPPER_BODY_STANDING
+STILL = R27.q_standing
 
 
 def _run(model, shield: bool | ShieldConfig, steps: int = 60):
-    q = np.stack([robot.UPPER_BODY_STANDING] * 3)
+    q = np.stack([R27.q_standing] * 3)
     targets = torch.as_tensor(np.stack([COLLIDE, LEAN, STILL]))
 
     def policy(obs):  # each row drives towards its own target
-        acts = [JointTargetPolicy(t, speed=0.5)(obs[i:i + 1]) for i, t in enumerate(targets)]
+        acts = [JointTargetPolicy(R27, t, speed=0.5)(obs[i:i + 1]) for i, t in enumerate(targets)]
         return torch.cat(acts)
 
     return rollout(policy, q, np.stack([GOALS] * 3), steps=steps, model=model,

@@ -13,10 +13,14 @@ from pathlib import Path
 import pytest
 import torch
 
+import robot
 from kin_train.config import from_dict, make_config, to_dict
+from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, CReLU, PaperActor, PaperCritic
 from kin_train.policy import CheckpointError, load_policy
 from tests.poses import COLLIDE
+
+R27 = robot.load_robot("humanoid27")
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -30,8 +34,8 @@ def test_paper_network_parameter_counts():
     actor = 30 * 700 + 700 + 2 * 700 + 1400 * 400 + 400 + 2 * 400 + 800 * 13 + 13
     # critic: 43 -> 700 (BN) -> CReLU 1400 -> 400 -> CReLU 800 -> 1
     critic = 43 * 700 + 700 + 2 * 700 + 1400 * 400 + 400 + 800 * 1 + 1
-    assert _count(PaperActor(ActorSpec())) == actor
-    assert _count(PaperCritic()) == critic
+    assert _count(PaperActor(ActorSpec(), 13)) == actor
+    assert _count(PaperCritic(13)) == critic
 
 
 def test_crelu_doubles_width_and_keeps_information():
@@ -42,7 +46,7 @@ def test_crelu_doubles_width_and_keeps_information():
 
 
 def test_paper_modes():
-    actor = PaperActor(ActorSpec()).eval()
+    actor = PaperActor(ActorSpec(), 13).eval()
     obs = torch.randn(8, 30)
     torch.testing.assert_close(actor(obs), actor(obs))  # eval: no dropout, BN running stats
     actor.train()
@@ -71,7 +75,7 @@ def test_default_preset_is_the_ungated_one_with_nine_changes_and_fits_its_shippe
     step, the precision weight, the collision and momentum-ZMP clearances, the acceleration
     term, 8-step windows and the actor's collision repulsion, and the shipped policy was
     trained with its configuration."""
-    from kin_train.policy import SHIPPED_POLICY
+    from kin_train.policy import shipped_policy
 
     ungated, default = to_dict(make_config("ungated")), to_dict(make_config("default"))
     changed = {k: (ungated["apg"][k], v) for k, v in default["apg"].items() if v != ungated["apg"][k]}
@@ -86,10 +90,10 @@ def test_default_preset_is_the_ungated_one_with_nine_changes_and_fits_its_shippe
     assert {k: v for k, v in default.items() if k not in ("apg", "max_updates")} == \
         {k: v for k, v in ungated.items() if k not in ("apg", "max_updates")}
     default["max_updates"] = 0
-    sidecar = json.loads(SHIPPED_POLICY.with_suffix(".json").read_text())
+    sidecar = json.loads(shipped_policy("humanoid27").with_suffix(".json").read_text())
     # through from_dict: fields added after the policy was shipped take their defaults
     assert to_dict(from_dict(sidecar["config"])) == default
-    spec = load_policy(SHIPPED_POLICY).spec
+    spec = load_policy(shipped_policy("humanoid27")).spec
     assert spec.dls_gate and spec.dls_limits and spec.dls_gate_gain == 0.5
     assert spec.collision_repel == 0.01
 
@@ -253,10 +257,10 @@ def test_apg_dynamic_hinge_grows_with_the_momentum_dip():
     (d0, q0, q1), (d3, q0b, q1b) = runs[0.0], runs[3.0]
     torch.testing.assert_close(q0, q0b, rtol=0, atol=0)  # the same start and step
     torch.testing.assert_close(q1, q1b, rtol=0, atol=0)
-    zmp = MomentumZMP(KinematicModel(dtype=torch.float32), make_config().env.dt)
+    zmp = MomentumZMP(KinematicModel(R27, dtype=torch.float32), R27.control_dt)
     zmp.restart(q0)
     _, margin_dyn = zmp.step(q1)
-    dip = torch.relu(KinematicModel(dtype=torch.float32)(q1).margin - margin_dyn)
+    dip = torch.relu(KinematicModel(R27, dtype=torch.float32)(q1).margin - margin_dyn)
     assert float(dip.max()) > 1e-3  # the open gate's step moves the ZMP by millimetres
     assert d0 == pytest.approx(float((0.01 + 0.5 - margin_dyn).mean()), rel=1e-4)
     assert d3 - d0 == pytest.approx(3.0 * float(dip.mean()), rel=1e-3)
@@ -277,7 +281,7 @@ def test_apg_dynamic_outer_fraction_sets_the_momentum_hinge_apart():
         q0 = tr.env.q.detach().clone()
         out[f] = (tr.iterate()[1], q0, tr.env.q.detach().clone())
     (s_none, q0, q1), (s_one, _, _) = out[None], out[1.0]
-    zmp = MomentumZMP(KinematicModel(dtype=torch.float32), make_config().env.dt)
+    zmp = MomentumZMP(KinematicModel(R27, dtype=torch.float32), R27.control_dt)
     zmp.restart(q0)
     x = zmp.step(q1)[1] - 0.01
     assert s_one["dynamic"] == pytest.approx(float(torch.relu(0.5 - x).mean()), rel=1e-4)
@@ -567,7 +571,7 @@ def test_validator_on_a_standing_still_policy():
     and the median error is the start-to-goal distance of the worse hand."""
     from kin_train.validation import Validator
 
-    v = Validator(8, 11)
+    v = Validator(R27, 8, 11)
 
     class Still(torch.nn.Module):
         def forward(self, obs):
@@ -577,7 +581,7 @@ def test_validator_on_a_standing_still_policy():
     assert r.success_1cm == 0.0 and r.any_violation == 0.0
     from kin_train.model import KinematicModel
 
-    hands = KinematicModel()(v.q_start).hands
+    hands = KinematicModel(R27)(v.q_start).hands
     worst = (hands - v.goals).norm(dim=-1).max(-1).values
     assert r.median_error_mm == pytest.approx(float(worst.median()) * 1e3, rel=1e-4)
 
@@ -602,12 +606,12 @@ def test_apg_teacher_heads_for_checked_goal_configurations(tmp_path):
     t.assign(tr.env)
     rows = t.active.nonzero().squeeze(1)
     assert rows.numel() >= 8  # most of 16 fresh pairs are far from their goals
-    m64 = KinematicModel(dtype=torch.float64)
+    m64 = KinematicModel(R27, dtype=torch.float64)
     q_star, q = t.q_star[rows].double(), tr.env.q[rows].double()
     s = m64(q_star)
     assert ((s.hands - tr.env.goals[rows].double()).norm(dim=-1) < 1e-3 + 1e-5).all()
     assert s.valid(0.01).all()
-    step = (m64.velocity_limit * cfg.env.dt)
+    step = (m64.velocity_limit * R27.control_dt)
     assert segments_valid(m64, q, q_star, segment_steps(q, q_star, step), 0.01, 0.0).all()
     target = t.target(tr.env.q)[rows].double()
     assert target.abs().amax(-1).sub(1.0).abs().max() < 1e-5  # full speed ...
@@ -648,8 +652,9 @@ def test_apg_dls_teacher_takes_the_gated_step_where_it_finishes(tmp_path):
     t, env, gain = tr.teacher, tr.env, cfg.apg.dls_gate_gain
     t.assign(env)
     # the reference: the env's own steps from the same states
-    ref = ReachEnv(EnvConfig(num_envs=16, pool_size=64, auto_reset=False))
-    hint = DLSFeatures(limits=True)
+    ref = ReachEnv(EnvConfig(num_envs=16, pool_size=64, auto_reset=False),
+                   model=KinematicModel(R27))
+    hint = DLSFeatures(R27, limits=True)
     obs = ref.set_state(env.q.detach().clone(), env.goals.clone())
     start = (ref.state.hands - env.goals).norm(dim=-1).amax(-1) > cfg.env.tolerance
     ok = torch.ones(16, dtype=torch.bool)
@@ -685,14 +690,13 @@ def test_dls_hint_leaves_out_joints_pushed_past_a_limit():
     away from the limits the hint is the plain one."""
     import numpy as np
 
-    import robot
-    from kin_train.fk import FastFK, build_chain
+    from kin_train.fk import FastFK
     from kin_train.networks import DLSFeatures
 
-    plain, limited = DLSFeatures(), DLSFeatures(limits=True)
-    lo, hi = robot.UPPER_BODY_LOWER, robot.UPPER_BODY_UPPER
+    plain, limited = DLSFeatures(R27), DLSFeatures(R27, limits=True)
+    lo, hi = R27.lower, R27.upper
     q = torch.as_tensor((lo + hi) / 2, dtype=torch.float32)[None].clone()
-    fk = FastFK(build_chain())
+    fk = FastFK(R27)
     obs = torch.zeros(1, 30)
     obs[:, :13] = q
     obs[:, 19:25] = torch.tensor([[0.03, -0.02, 0.04, -0.03, 0.01, 0.02]])  # err = goal - hand
@@ -707,11 +711,11 @@ def test_dls_hint_leaves_out_joints_pushed_past_a_limit():
     assert hint[j] == 0
 
     poses = fk(obs[:, :13])
-    J = torch.cat([fk.point_jacobian(poses, f) for f in robot.HAND_FRAMES], dim=1)[0].double().numpy()
+    J = torch.cat([fk.point_jacobian(poses, f) for f in R27.hands], dim=1)[0].double().numpy()
     J[:, j] = 0.0
     err = obs[0, 19:25].double().numpy()
     dq = J.T @ np.linalg.solve(J @ J.T + plain.damping**2 * np.eye(6), err)
-    expect = np.clip(dq / (robot.UPPER_BODY_VELOCITY * robot.CONTROL_DT), -3, 3)
+    expect = np.clip(dq / (R27.velocity * R27.control_dt), -3, 3)
     np.testing.assert_allclose(hint.numpy(), expect, atol=2e-3)
     assert not torch.allclose(hint.float(), plain(obs)[0])
 
@@ -745,7 +749,7 @@ def test_apg_hint_teacher_adds_its_formula(gate_gain):
     obs = hinted.env.obs
     with torch.no_grad():
         action = hinted.actor(obs)
-        target = ((gate_gain or 1.0) * DLSFeatures(limits=True)(obs)).clamp(-1, 1)
+        target = ((gate_gain or 1.0) * DLSFeatures(R27, limits=True)(obs)).clamp(-1, 1)
     from kin_train.observation import split_observation
 
     o = split_observation(obs)
@@ -767,13 +771,13 @@ def test_gated_actor_mixes_its_action_with_the_dls_step(gain):
     from kin_train.networks import ActorSpec, DLSFeatures, MLPActor
 
     torch.manual_seed(0)
-    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=gain))
+    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=gain), R27)
     obs = torch.randn(8, 30) * 0.1
     obs[:, 19:25] += 0.3  # goals away from the hands: steps beyond the clip for some joints
     last = actor.net[-1]
     assert last.out_features == 14
     assert float(torch.sigmoid(last.bias[-1])) < 0.02
-    hint = (gain * DLSFeatures()(obs)).clamp(-1, 1)
+    hint = (gain * DLSFeatures(R27)(obs)).clamp(-1, 1)
     assert (hint.abs() == 1).any() and ((hint.abs() > 0.05) & (hint.abs() < 1)).any()
     x = torch.cat([actor.normalizer(obs), actor.dls(obs)], dim=-1)
     for bias in (-60.0, 60.0, 0.0):  # shut, open, half
@@ -787,12 +791,12 @@ def test_gated_actor_mixes_its_action_with_the_dls_step(gain):
                                    atol=1e-6, rtol=1e-6)
         torch.testing.assert_close(actor.gate_value(obs), g.squeeze(-1))
     with pytest.raises(ValueError, match="alternatives"):
-        MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_residual=True))
+        MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_residual=True), R27)
     with pytest.raises(ValueError, match="no gate"):
-        MLPActor(ActorSpec(kind="mlp", hidden=(32,))).gate_value(obs)
+        MLPActor(ActorSpec(kind="mlp", hidden=(32,)), R27).gate_value(obs)
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="dls_gate_gain"):
-            MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=bad))
+            MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=bad), R27)
 
 
 def test_gate_clip_caps_the_gated_step():
@@ -802,17 +806,17 @@ def test_gate_clip_caps_the_gated_step():
 
     torch.manual_seed(0)
     actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=0.5,
-                               dls_gate_clip=0.3))
+                               dls_gate_clip=0.3), R27)
     obs = torch.randn(8, 30) * 0.1
     obs[:, 19:25] += 0.3
     with torch.no_grad():
         actor.net[-1].bias[-1] = 60.0  # open
-    expect = (0.5 * DLSFeatures()(obs)).clamp(-0.3, 0.3)
+    expect = (0.5 * DLSFeatures(R27)(obs)).clamp(-0.3, 0.3)
     assert (expect.abs() == 0.3).any() and (expect.abs() < 0.29).any()
     torch.testing.assert_close(actor(obs), expect, atol=1e-6, rtol=0)
     for bad in (0.0, 1.2):
         with pytest.raises(ValueError, match="dls_gate_clip"):
-            MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_clip=bad))
+            MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_clip=bad), R27)
 
 
 def test_null_space_gate_leaves_the_hands_to_the_dls_step():
@@ -824,9 +828,9 @@ def test_null_space_gate_leaves_the_hands_to_the_dls_step():
     from kin_train.networks import ActorSpec, MLPActor
 
     torch.manual_seed(0)
-    model = KinematicModel(dtype=torch.float64)
+    model = KinematicModel(R27, dtype=torch.float64)
     actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=0.5,
-                               dls_limits=True, dls_gate_null=True)).double()
+                               dls_limits=True, dls_gate_null=True), R27).double()
     q = model.lower + (model.upper - model.lower) * torch.rand(8, 13, dtype=torch.float64)
     s = model(q)
     goals = s.hands + 0.05 * torch.randn(8, 2, 3, dtype=torch.float64)
@@ -860,7 +864,7 @@ def test_null_space_gate_leaves_the_hands_to_the_dls_step():
         null = actor.dls.null_space(*actor.dls.solve(obs)[1:], u)
         torch.testing.assert_close(actor(obs), g * step + (1 - g) * u + g * null)
     with pytest.raises(ValueError, match="needs dls_gate"):
-        MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate_null=True))
+        MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate_null=True), R27)
 
 
 def test_gated_actor_trains_and_round_trips_as_a_policy():
@@ -899,12 +903,12 @@ def test_ship_copies_the_policy_and_records_its_run_and_evaluations(tmp_path):
     """ship: NAME.pt is the run's policy.pt byte for byte, NAME.json holds the run's config,
     seed, command and the evaluation files; a missing evaluation file fails before anything
     is written."""
-    from kin_train.policy import SHIPPED_POLICY
+    from kin_train.policy import shipped_policy
     from kin_train.ship import ship
 
     run = tmp_path / "run"
     run.mkdir()
-    (run / "policy.pt").write_bytes(SHIPPED_POLICY.read_bytes())
+    (run / "policy.pt").write_bytes(shipped_policy("humanoid27").read_bytes())
     config = to_dict(make_config("default"))
     (run / "config.json").write_text(json.dumps(config))
     (run / "summary.json").write_text(json.dumps({"command": "train --preset default",
@@ -916,7 +920,7 @@ def test_ship_copies_the_policy_and_records_its_run_and_evaluations(tmp_path):
         ship(run, [tmp_path / "missing.json"], dest=dest)
     assert not dest.exists() and not dest.with_suffix(".json").exists()
     ship(run, [ev], dest=dest, invocation="make train")
-    assert dest.read_bytes() == SHIPPED_POLICY.read_bytes()
+    assert dest.read_bytes() == shipped_policy("humanoid27").read_bytes()
     side = json.loads(dest.with_suffix(".json").read_text())
     assert side["config"] == config and side["seed"] == config["seed"]
     assert side["command"] == "train --preset default" and side["invocation"] == "make train"

@@ -1,0 +1,239 @@
+"""Any humanoid from its URDF and config: the three robots against independent references, and
+what real descriptions bring (package:// paths, file-name case, floating bases, missing facts)."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+import robot
+from kin_train import fk
+from kin_train.model import KinematicModel
+from robot import RobotDescriptionError
+
+ROBOTS = ("humanoid27", "poppy_humanoid", "unitree_g1")
+DESCRIPTIONS = Path(os.environ.get("ROBOT_DESCRIPTIONS", "/nonexistent"))
+
+
+@pytest.fixture(scope="module", params=ROBOTS)
+def any_robot(request):
+    return robot.load_robot(request.param)
+
+
+def _random_q(r, n: int, seed: int) -> torch.Tensor:
+    return torch.as_tensor(np.random.default_rng(seed).uniform(r.lower, r.upper, (n, r.n)))
+
+
+def _stack(xs, n):
+    return torch.stack([x if isinstance(x, torch.Tensor) else torch.full((n,), x, dtype=torch.float64)
+                        for x in xs], -1)
+
+
+def test_the_three_robots_load_with_their_facts():
+    r27, poppy, g1 = (robot.load_robot(n) for n in ROBOTS)
+    assert (r27.n, poppy.n, g1.n) == (13, 13, 17)
+    assert len(poppy.movable) == 25 and len(g1.movable) == 29
+    assert len(g1.joint_groups["shared"]) == 3 and len(g1.joint_groups["left"]) == 7
+    assert 2.5 < poppy.total_mass < 2.7 and 35.0 < g1.total_mass < 35.2
+    # Poppy's pelvis frame has x to the robot's left and -y forward: the world frame is found
+    # from the soles, not assumed
+    np.testing.assert_allclose(poppy.T_world_base[:3, :3], [[0, -1, 0], [1, 0, 0], [0, 0, 1]])
+    for r in (r27, poppy, g1):
+        assert r.standing_margin() > 0.02
+        assert r.support_polygon.shape[1] == 2 and len(r.pairs) > 50
+        # the sole centres are mirror images about the x-z plane, midway at the origin
+        np.testing.assert_allclose(r.sole_centres.mean(0), 0.0, atol=1e-9)
+
+
+def test_fast_fk_equals_pytorch_kinematics(any_robot):
+    """Every link, float64 to 1e-9 m, float32 to 1e-5 m, on random configurations."""
+    r = any_robot
+    q = _random_q(r, 40, 1)
+    ref = fk.reference_link_poses(r, fk.build_chain(r), q)
+    for dtype, tol in ((torch.float64, 1e-9), (torch.float32, 1e-5)):
+        poses = fk.FastFK(r)(q.to(dtype))
+        worst = max(float((_stack(p.p, 40).double() - ref[k][:, :3, 3]).abs().max())
+                    for k, p in poses.items())
+        R = max(float((torch.stack([_stack(row, 40) for row in p.R], 1).double()
+                       - ref[k][:, :3, :3]).abs().max()) for k, p in poses.items())
+        assert worst < tol and R < 10 * tol, (dtype, worst, R)
+
+
+def test_fast_fk_equals_mujoco(any_robot):
+    """MuJoCo's own URDF import, base welded at T_world_base: body positions and the hand
+    points to 1e-6 m (pytorch-kinematics is not involved)."""
+    r = any_robot
+    xyz, rpy = r.base_origin_xml()
+    text = r.source.clean_text(geometry=False, weld=(r.base_link, xyz, rpy),
+                               mujoco='<compiler fusestatic="false"/>')
+    model = mujoco.MjModel.from_xml_string(text)
+    data = mujoco.MjData(model)
+    q = _random_q(r, 20, 2)
+    poses = fk.FastFK(r)(q)
+    km = KinematicModel(r, dtype=torch.float64)
+    hands = km(q).hands
+    worst = 0.0
+    for k in range(20):
+        pose = r.full_pose(q[k].numpy())
+        for name, angle in pose.items():
+            data.qpos[model.jnt_qposadr[model.joint(name).id]] = angle
+        mujoco.mj_kinematics(model, data)
+        for b in range(1, model.nbody):
+            name = model.body(b).name
+            if name == "world":
+                continue
+            p = np.array([float(x if not isinstance(x, torch.Tensor) else x[k])
+                          for x in poses[name].p])
+            worst = max(worst, np.abs(p - data.xpos[b]).max())
+        for side, hand in enumerate(r.hands):
+            b = model.body(hand.link).id
+            p = data.xmat[b].reshape(3, 3) @ np.asarray(hand.offset) + data.xpos[b]
+            worst = max(worst, np.abs(p - hands[k, side].numpy()).max())
+    assert worst < 1e-6
+
+
+def test_torch_boxes_agree_with_python_fcl(any_robot):
+    """The batched SAT against python-fcl on the fitted boxes (oriented ones included), at
+    random configurations: the same verdict for every pair. (benchmarks/check_boxes.py runs
+    10,000 configurations per robot.)"""
+    r = any_robot
+    model = KinematicModel(r, dtype=torch.float64)
+    q = _random_q(r, 150, 4)
+    ours = (model(q).pair_depth > 0).numpy()
+    ref = model.boxes.fcl_collisions(q.numpy())
+    assert ours.any(), "no configuration collided: the test would not see a disagreement"
+    assert (ours == ref).all()
+
+
+def test_boxes_contain_the_collision_geometry(any_robot):
+    r = any_robot
+    for link, box in r.boxes.items():
+        from robot.boxes import _points
+
+        pts = np.concatenate([_points(k, T, d) for k, T, d in r.collision[link]])
+        local = (pts - box.centre) @ np.asarray(box.rotation)
+        assert (np.abs(local) <= np.asarray(box.half) + 1e-9).all(), link
+
+
+def test_hash_covers_urdf_and_config_not_locations(tmp_path):
+    """A user's own copy of the same robot elsewhere is the same robot; an edited config or
+    URDF is not."""
+    base = robot.load_robot("poppy_humanoid")
+    copy_root = tmp_path / "descriptions"
+    shutil.copytree(DESCRIPTIONS / "poppy_humanoid", copy_root / "poppy_humanoid")
+    cfg = (robot.CONFIG_DIR / "poppy_humanoid.toml").read_text().replace(
+        "$ROBOT_DESCRIPTIONS", str(copy_root))
+    (tmp_path / "poppy.toml").write_text(cfg)
+    assert robot.load_robot(tmp_path / "poppy.toml").hash == base.hash
+    (tmp_path / "edited.toml").write_text(cfg.replace("0.19", "0.20"))
+    assert robot.load_robot(tmp_path / "edited.toml").hash != base.hash
+
+
+def _poppy_variant(tmp_path, edit=lambda text: text, config_edit=lambda text: text) -> Path:
+    """A copy of Poppy's description (URDF edited by `edit`) and a config for it."""
+    root = tmp_path / "poppy"
+    shutil.copytree(DESCRIPTIONS / "poppy_humanoid", root)
+    urdf = root / "robots" / "Poppy_Humanoid.URDF"
+    urdf.write_text(edit(urdf.read_text()))
+    cfg = (robot.CONFIG_DIR / "poppy_humanoid.toml").read_text()
+    cfg = cfg.replace("$ROBOT_DESCRIPTIONS/poppy_humanoid", str(root))
+    path = tmp_path / "variant.toml"
+    path.write_text(config_edit(cfg))
+    return path
+
+
+def test_package_paths_resolve_with_case_differences(tmp_path):
+    """Poppy's URDF says `package://meshes/l_hip_respondable.STL`; the disk has `.stl`."""
+    r = robot.load_robot("poppy_humanoid")
+    found = r.source.resolve("package://meshes/l_hip_respondable.STL")
+    assert found.name == "l_hip_respondable.stl" and found.is_file()
+    # without package_root the URDF's ancestors are searched
+    path = _poppy_variant(tmp_path, config_edit=lambda t: "\n".join(
+        line for line in t.splitlines() if not line.startswith("package_root")))
+    assert len(robot.load_robot(path).boxes) == len(r.boxes)
+    with pytest.raises(RobotDescriptionError, match="not found"):
+        r.source.resolve("package://meshes/no_such_mesh.STL")
+
+
+def test_a_floating_base_joint_is_removed(tmp_path):
+    """G1 ships its floating base commented out; the same URDF with it in place is the same
+    robot kinematically."""
+    root = tmp_path / "g1"
+    shutil.copytree(DESCRIPTIONS / "unitree_g1", root)
+    urdf = root / "g1_29dof.urdf"
+    text = urdf.read_text()
+    text = text.replace("<!-- <link name=\"world\"></link>", "<link name=\"world\"></link>")
+    text = text.replace("<child link=\"pelvis\"/>\n  </joint> -->",
+                        "<child link=\"pelvis\"/>\n  </joint>")
+    assert '<joint name="floating_base_joint" type="floating">' in text and "-->" in text
+    urdf.write_text(text)
+    cfg = (robot.CONFIG_DIR / "unitree_g1.toml").read_text().replace(
+        "$ROBOT_DESCRIPTIONS/unitree_g1", str(root))
+    (tmp_path / "g1.toml").write_text(cfg)
+    floating = robot.load_robot(tmp_path / "g1.toml")
+    plain = robot.load_robot("unitree_g1")
+    assert floating.base_link == "pelvis"
+    np.testing.assert_allclose(floating.T_world_base, plain.T_world_base)
+    assert floating.pairs == plain.pairs
+
+
+@pytest.mark.parametrize("edit, config_edit, message", [
+    (lambda t: t, lambda t: t.replace('"abs_y", "abs_x"', '"abs_y", "no_such_joint"'),
+     "no_such_joint.*are not joints"),
+    (lambda t: t, lambda t: t.replace('link = "l_forearm"', 'link = "l_hand"'),
+     "hands.left.link 'l_hand' is not a link"),
+    (lambda t: t, lambda t: t.replace('right = "r_foot"', 'right = "r_shin"'),
+     "feet's lowest points differ|r_shin"),
+    (lambda t: t.replace('<mass value="0.0486512481725727"></mass>', ''), lambda t: t,
+     "l_forearm.*no mass"),
+    (lambda t: t.replace('velocity="7.0"></limit>\n\t</joint>\n\t<joint name="l_elbow_y"',
+                         'velocity="0"></limit>\n\t</joint>\n\t<joint name="l_elbow_y"'),
+     lambda t: t.replace("l_arm_z = 3.0\n", ""), "l_arm_z.*no velocity limit.*velocity_limits"),
+    (lambda t: t, lambda t: "unknown_key = 1\n" + t, "unknown keys.*unknown_key"),
+    (lambda t: t, lambda t: t.replace("[standing_pose]", "[standing_pose]\nl_elbow_y = 3.0"),
+     "l_elbow_y = 3.0 is outside its limits"),
+])
+def test_bad_descriptions_name_the_file_the_element_and_the_fix(tmp_path, edit, config_edit,
+                                                                message):
+    path = _poppy_variant(tmp_path, edit, config_edit)
+    with pytest.raises(RobotDescriptionError, match=message):
+        robot.load_robot(path)
+
+
+def test_missing_files_and_variables_are_clear_errors(tmp_path, monkeypatch):
+    with pytest.raises(RobotDescriptionError, match="unknown robot 'nao'"):
+        robot.load_robot("nao")
+    monkeypatch.delenv("ROBOT_DESCRIPTIONS")
+    with pytest.raises(RobotDescriptionError, match=r"\$ROBOT_DESCRIPTIONS is not set"):
+        robot.load_config(robot.CONFIG_DIR / "unitree_g1.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("name = \n")
+    with pytest.raises(RobotDescriptionError, match="not valid TOML"):
+        robot.load_config(bad)
+
+
+def test_explicit_soles_replace_the_footprint(tmp_path):
+    """G1's feet touch the ground at four 5 mm spheres; an explicit rectangle of the same
+    corners gives the same support polygon."""
+    g1 = robot.load_robot("unitree_g1")
+    cfg = (robot.CONFIG_DIR / "unitree_g1.toml").read_text().replace(
+        'right = "right_ankle_roll_link"',
+        'right = "right_ankle_roll_link"\n'
+        'left_sole = { centre = [0.035, 0.0, -0.035], half_extents = [0.085, 0.0275] }\n'
+        'right_sole = { centre = [0.035, 0.0, -0.035], half_extents = [0.085, 0.0275] }')
+    (tmp_path / "g1.toml").write_text(cfg)
+    explicit = robot.load_robot(tmp_path / "g1.toml")
+    from robot.model import polygon_area
+
+    # the footprint is a trapezoid (the toe spheres are 5 mm further apart), the rectangle
+    # spans the same length and the mean width: same area, origins within a few millimetres
+    assert polygon_area(explicit.support_polygon) == pytest.approx(
+        polygon_area(g1.support_polygon), rel=0.03)
+    np.testing.assert_allclose(explicit.T_world_base[:3, 3], g1.T_world_base[:3, 3], atol=5e-3)
+    assert len(explicit.support_polygon) == 4
