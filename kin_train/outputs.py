@@ -132,6 +132,10 @@ def prepare_output(folder: Path | str, what: str = "output", names: Iterable[str
     folder = Path(folder)
     try:
         folder.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError) as exc:
+        blocker = next((p for p in (folder, *folder.parents) if p.exists()), folder)
+        raise OutputError(f"{what}: cannot create the folder {folder}: {blocker} is a file",
+                          exc.errno) from exc
     except OSError as exc:
         raise output_error(folder, exc, f"{what}: cannot create the folder") from exc
     if not folder.is_dir():

@@ -67,13 +67,17 @@ def safe_torch_load(path: Path | str, what: str = "checkpoint") -> dict:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
         found = re.search(r"GLOBAL (\S+)", str(exc))
-        needs = f"`{found[1]}`" if found else "something besides tensors and plain data"
-        raise CheckpointError(f"{what} {path} refused: loading it would call {needs}, and "
-                              "only tensors and plain data are loaded (policy files and "
+        if found is None:  # random bytes, or a pickle of opcodes torch does not accept
+            op = re.search(r"Unsupported (operand|class) \S+", str(exc))
+            why = op[0] if op else "rejected by the weights-only loader"
+            raise CheckpointError(f"{what} {path} is corrupt or not a torch file of tensors and "
+                                  f"plain data ({why}); nothing in it was run") from exc
+        raise CheckpointError(f"{what} {path} refused: loading it would call `{found[1]}`, "
+                              "and only tensors and plain data are loaded (policy files and "
                               "checkpoints need nothing else; do not use files from an "
                               "untrusted source)") from exc
     except Exception as exc:
-        first = (str(exc).strip().splitlines() or [""])[0][:160]
+        first = (str(exc).strip().splitlines() or [""])[0].split(". ")[0][:160]
         raise CheckpointError(f"{what} {path} is truncated or corrupt ({type(exc).__name__}: "
                               f"{first})") from exc
     if not isinstance(obj, dict):
