@@ -516,3 +516,13 @@ def test_ctrl_c_in_each_tool_is_one_line_and_130(tmp_path, goal_file, monkeypatc
     assert len(lines) == 3 and all(line.startswith("interrupted") for line in lines)
     assert all(out.with_name("ev" + s).read_text() == "old" for s in (".npz", ".json"))
     assert not (tmp_path / "g.npz").exists()
+
+
+@pytest.mark.parametrize("content", ["random", "truncated"])
+def test_random_or_truncated_files_are_corrupt_not_code(tmp_path, content):
+    data = default_policy_path().read_bytes()
+    path = tmp_path / "p.pt"
+    path.write_bytes(os.urandom(5000) if content == "random" else data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt") as info:
+        load_policy(path)
+    assert "would call" not in str(info.value) and len(str(info.value)) < 300
