@@ -59,7 +59,7 @@ from dyn_test.contacts import (
 )
 from dyn_test.governor import GovernorConfig, ZMPGovernor
 from dyn_test.scene import Scene, SceneConfig, SceneIndex, set_standing
-from kin_train.api import EnvConfig, build_observation, reward_terms
+from kin_train.api import EnvConfig, build_observation, resolve_kappa, reward_terms
 from robot import RobotModel
 
 
@@ -412,7 +412,8 @@ class ReachTask(base.Task):
         rec = self.record
         dist = torch.as_tensor(np.linalg.norm(rec.hands - self.goals, axis=-1))[None]
         violation = torch.tensor([rec.collided or self.unstable(rec)])
-        terms = reward_terms(dist, violation, EnvConfig(tolerance=self.cfg.tolerance))
+        env_cfg = EnvConfig(tolerance=self.cfg.tolerance)
+        terms = reward_terms(dist, violation, env_cfg, resolve_kappa(env_cfg, self.robot))
         return float(sum(terms.values())[0])
 
     def get_termination(self, physics) -> float | None:

@@ -8,7 +8,7 @@ through this module (a test enforces it), so the training code behind it can cha
 from __future__ import annotations
 
 from kin_train.dynamics import MomentumZMP
-from kin_train.env import EnvConfig, reward_terms
+from kin_train.env import EnvConfig, resolve_kappa, reward_terms
 from kin_train.goals import generate_goal_set, load_goal_file, save_goal_file
 from kin_train.model import KinematicModel, KinematicState, polygon_margin
 from kin_train.observation import build_observation, obs_dim, obs_slices, split_observation
@@ -29,5 +29,5 @@ __all__ = [
     "MomentumZMP", "OutputError", "Policy", "Trajectory", "atomic_write_bytes", "atomic_write_json",
     "build_observation", "default_policy_path", "generate_goal_set", "json_bytes",
     "load_goal_file", "load_policy", "obs_dim", "obs_slices", "polygon_margin", "prepare_prefix",
-    "replace_together", "reward_terms", "rollout", "save_goal_file", "split_observation",
+    "replace_together", "resolve_kappa", "reward_terms", "rollout", "save_goal_file", "split_observation",
 ]

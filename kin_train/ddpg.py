@@ -109,7 +109,7 @@ class DDPGTrainer:
         """One minibatch update of the critic(s) and, every `policy_delay`, of the actor."""
         d, cfg = self.cfg.ddpg, self.cfg
         obs, action, reward, next_obs, terminal = self.buffer.sample(
-            d.batch_size, self.generator, d.her_ratio, d.her_horizon, cfg.env)
+            d.batch_size, self.generator, d.her_ratio, d.her_horizon, cfg.env, self.env.kappa)
         with torch.no_grad():
             next_a = self._actor_target(next_obs)
             if d.target_noise > 0:

@@ -16,6 +16,11 @@ import torch
 from kin_train.model import KinematicModel, KinematicState
 from kin_train.observation import build_observation, obs_dim
 from kin_train.sampling import sample_valid
+from robot import RobotModel
+
+#: The discount at which a violation must never pay (`derived_kappa`): DDPG's 0.99, the
+#: DDPG-family trainers' default (`DDPGConfig.gamma`) and most libraries'.
+DISCOUNT = 0.99
 
 
 @dataclass
@@ -28,8 +33,10 @@ class EnvConfig:
     """Steps per episode before time-out (paper: 150)."""
     alpha: float = 10.0
     """Eq. 8: per-hand reward -alpha * dist_i (dist in m) when stable and collision-free."""
-    kappa: float = 10.0
-    """Eq. 8: per-hand reward -kappa when unstable or in self-collision."""
+    kappa: float | None = None
+    """Eq. 8: per-hand reward -kappa when unstable or in self-collision. None (default):
+    derived from alpha, the robot's arm reach and the episode length so that violating never
+    pays (`derived_kappa`, 406 for humanoid27); a number overrides it."""
     lam: float = 1.0
     """Eq. 9: bonus +lambda for hand i within tolerance of its goal."""
     beta: float = 10.0
@@ -60,8 +67,9 @@ class EnvConfig:
         checks = {
             "num_envs": self.num_envs >= 1, "episode_length": self.episode_length >= 1,
             "tolerance": self.tolerance > 0, "pool_size": self.pool_size >= 1,
-            "alpha": self.alpha >= 0, "kappa": self.kappa >= 0, "pool_refresh_steps":
-            self.pool_refresh_steps >= 1, "retry_failed": 0.0 <= self.retry_failed <= 1.0,
+            "alpha": self.alpha >= 0, "kappa": self.kappa is None or self.kappa >= 0,
+            "pool_refresh_steps": self.pool_refresh_steps >= 1,
+            "retry_failed": 0.0 <= self.retry_failed <= 1.0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -69,18 +77,50 @@ class EnvConfig:
             raise ValueError(f"EnvConfig: invalid {details}")
 
 
+def derived_kappa(cfg: EnvConfig, robot: RobotModel) -> float:
+    """The violation penalty kappa of Eq. 8 that makes ending an episode by a violation never
+    pay: kappa = alpha d (1 - gamma^T) / (1 - gamma), "a large negative reward" (paper §3.2.2).
+
+    Derivation. A violation at the first step ends the episode (terminate_on_violation) with
+    the return G_die = -2 kappa (both hands). Standing still for the whole episode of
+    T = episode_length steps with both hands at distance d from their goals returns, discounted
+    with gamma = DISCOUNT, G_still = sum_{t<T} gamma^t (-2 alpha d) = -2 alpha d (1 - gamma^T)
+    / (1 - gamma). G_die <= G_still for every distance up to d iff kappa >= alpha d
+    (1 - gamma^T) / (1 - gamma). d is the hands' largest plausible distance from their goals,
+    the robot's arm reach bound `robot.arm_reach` (m; 0.52 for humanoid27, where sampled pairs
+    start at a median 0.35 m per hand). With alpha = 10, T = 150 and gamma = 0.99, kappa =
+    77.9 alpha d: 406 for humanoid27, 400 for poppy_humanoid, 802 for unitree_g1.
+    The bound is on discounted returns: undiscounted, standing still for 150 steps at the
+    median distance (-1038 for humanoid27) costs more than violating at once (-812); a policy
+    that moves towards the goals does better than both."""
+    T = cfg.episode_length
+    return float(cfg.alpha * robot.arm_reach * (1.0 - DISCOUNT**T) / (1.0 - DISCOUNT))
+
+
+def resolve_kappa(cfg: EnvConfig, robot: RobotModel) -> float:
+    """`cfg.kappa` when it is a number, else `derived_kappa(cfg, robot)`."""
+    return float(cfg.kappa) if cfg.kappa is not None else derived_kappa(cfg, robot)
+
+
 def reward_terms(
-    dist: torch.Tensor, violation: torch.Tensor, cfg: EnvConfig
+    dist: torch.Tensor, violation: torch.Tensor, cfg: EnvConfig, kappa: float | None = None
 ) -> dict[str, torch.Tensor]:
     """Named reward terms `(N,)` of Eq. 8-9 for per-hand distances `dist (N, 2)` (m) and the
-    per-env violation flag (unstable or colliding). Their sum is the reward."""
+    per-env violation flag (unstable or colliding). Their sum is the reward. `kappa` is the
+    resolved violation penalty (`ReachEnv.kappa`, `resolve_kappa`); None takes `cfg.kappa`,
+    which must then be a number."""
+    if kappa is None:
+        if cfg.kappa is None:
+            raise ValueError("reward_terms: EnvConfig.kappa is None (derived from the robot): "
+                             "pass kappa=resolve_kappa(cfg, robot) or the env's `env.kappa`")
+        kappa = cfg.kappa
     reached = dist < cfg.tolerance
     both = reached.all(dim=-1)
     v = violation[:, None]
     zero = torch.zeros_like(dist)
     per_hand = {
         "reach": torch.where(v, zero, -cfg.alpha * dist),
-        "violation": torch.where(v, zero - cfg.kappa, zero),
+        "violation": torch.where(v, zero - kappa, zero),
         "hand_bonus": cfg.lam * reached.to(dist.dtype),
     }
     terms = {k: torch.where(both, 0.0, x.sum(-1)) for k, x in per_hand.items()}
@@ -91,7 +131,8 @@ def reward_terms(
 class ReachEnv:
     """N reach environments of `model`'s robot, on its device and in its dtype.
 
-    State: q (N, n), goals (N, 2, 3), step counter t (N,). See `reset` and `step`.
+    State: q (N, n), goals (N, 2, 3), step counter t (N,). See `reset` and `step`. `kappa` is
+    the violation penalty in use (`resolve_kappa` of the config and the model's robot).
     """
 
     def __init__(
@@ -105,6 +146,7 @@ class ReachEnv:
             raise TypeError("ReachEnv needs model=KinematicModel(robot, device, dtype)")
         self.cfg = config or EnvConfig()
         self.model = model
+        self.kappa = resolve_kappa(self.cfg, model.robot)
         self.dt = model.robot.control_dt
         # torch.compile the whole pure transition (model, reward, observation) when asked,
         # or when the given model was built compiled.
@@ -217,7 +259,7 @@ class ReachEnv:
         goals = self.goals[rows]
         dist = (state.hands - goals).norm(dim=-1)
         unstable = state.margin < cfg.min_margin
-        new_reward = sum(reward_terms(dist, state.collided | unstable, cfg).values())
+        new_reward = sum(reward_terms(dist, state.collided | unstable, cfg, self.kappa).values())
         self.q = self.q.index_copy(0, rows, q)
         self.state = self.state.index_copy(rows, state)
         obs = build_observation(q, state.hands, goals, state.collided, unstable, state.spine_top)
@@ -240,7 +282,7 @@ class ReachEnv:
         dist = (state.hands - goals).norm(dim=-1)
         collided = state.collided
         unstable = state.margin < cfg.min_margin
-        terms = reward_terms(dist, collided | unstable, cfg)
+        terms = reward_terms(dist, collided | unstable, cfg, self.kappa)
         reward = sum(terms.values())
         obs = build_observation(q, state.hands, goals, collided, unstable, state.spine_top)
         return q, state, dist, collided, unstable, terms, reward, obs

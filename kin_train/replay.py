@@ -46,10 +46,12 @@ class ReplayBuffer:
         self.size = min(self.size + n, self.capacity)
 
     def sample(self, batch: int, generator: torch.Generator, her_ratio: float = 0.0,
-               her_horizon: int = 20, env_cfg: EnvConfig | None = None):
+               her_horizon: int = 20, env_cfg: EnvConfig | None = None,
+               kappa: float | None = None):
         """A minibatch (obs, action, reward, next_obs, terminal); a fraction `her_ratio` of it
         has its goals replaced by the hands reached up to `her_horizon` steps later in the same
-        episode (reward recomputed with the env's Eq. 8-9)."""
+        episode (reward recomputed with the env's Eq. 8-9 and its resolved `kappa`, the env's
+        `env.kappa`)."""
         dev = self.obs.device
         idx = torch.randint(self.size, (batch,), generator=generator, device=dev)
         obs, action = self.obs[idx].clone(), self.action[idx]
@@ -70,7 +72,7 @@ class ReplayBuffer:
             dist = (hands - next_obs[:, G].reshape(-1, 2, 3)).norm(dim=-1)
             violation = (next_obs[:, self._flags[0]] > 0.5).squeeze(-1) | \
                 (next_obs[:, self._flags[1]] > 0.5).squeeze(-1)
-            new_reward = sum(reward_terms(dist, violation, env_cfg or EnvConfig()).values())
+            new_reward = sum(reward_terms(dist, violation, env_cfg or EnvConfig(), kappa).values())
             reward = torch.where(relabel, new_reward, reward)
         return obs, action, reward, next_obs, terminal
 

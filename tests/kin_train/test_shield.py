@@ -133,7 +133,7 @@ def test_replace_rows_matches_a_fresh_state(model64):
     torch.testing.assert_close(env.q[rows], q_new)
     torch.testing.assert_close(env.state.margin[rows], s.margin)
     dist = (s.hands - goals[rows]).norm(dim=-1)
-    expected_r = sum(reward_terms(dist, s.collided | unstable, cfg).values())
+    expected_r = sum(reward_terms(dist, s.collided | unstable, cfg, env.kappa).values())
     torch.testing.assert_close(new[rows], expected_r)
     torch.testing.assert_close(new[[1, 3]], reward[[1, 3]])
     torch.testing.assert_close(env.episode_return, new)

@@ -92,7 +92,11 @@ def test_default_preset_is_the_ungated_one_with_nine_changes_and_fits_its_shippe
     default["max_updates"] = 0
     sidecar = json.loads(shipped_policy("humanoid27").with_suffix(".json").read_text())
     # through from_dict: fields added after the policy was shipped take their defaults
-    assert to_dict(from_dict(sidecar["config"])) == default
+    shipped = to_dict(from_dict(sidecar["config"]))
+    # kappa (Eq. 8) only scales the env's logged return under APG: 10 then, derived since
+    assert (shipped["env"]["kappa"], default["env"]["kappa"]) == (10.0, None)
+    shipped["env"]["kappa"] = None
+    assert shipped == default
     spec = load_policy(shipped_policy("humanoid27")).spec
     assert spec.dls_gate and spec.dls_limits and spec.dls_gate_gain == 0.5
     assert spec.collision_repel == 0.01
@@ -147,7 +151,7 @@ def test_her_relabels_with_future_hands():
         buf.add(obs, torch.zeros(2, 13), torch.zeros(2), nxt, torch.zeros(2, dtype=torch.bool),
                 torch.tensor([0, 1]))
     o, _, r, n, _ = buf.sample(256, torch.Generator().manual_seed(0), her_ratio=1.0,
-                               her_horizon=3)
+                               her_horizon=3, kappa=400.0)
     # relabelled goals are hands from the same env 0..2 steps later
     goal_step = n[:, 19]
     hand_step = n[:, 13]
