@@ -108,14 +108,16 @@ def reward_terms(
     """Named reward terms `(N,)` of Eq. 8-9 for per-hand distances `dist (N, 2)` (m) and the
     per-env violation flag (unstable or colliding). Their sum is the reward. `kappa` is the
     resolved violation penalty (`ReachEnv.kappa`, `resolve_kappa`); None takes `cfg.kappa`,
-    which must then be a number."""
+    which must then be a number. Both hands within tolerance give 2 beta only in a stable,
+    collision-free step (the evaluation's success), so that a violating step never earns the
+    success reward, hindsight-relabelled or not: there it is -2 kappa + 2 lambda."""
     if kappa is None:
         if cfg.kappa is None:
             raise ValueError("reward_terms: EnvConfig.kappa is None (derived from the robot): "
                              "pass kappa=resolve_kappa(cfg, robot) or the env's `env.kappa`")
         kappa = cfg.kappa
     reached = dist < cfg.tolerance
-    both = reached.all(dim=-1)
+    both = reached.all(dim=-1) & ~violation
     v = violation[:, None]
     zero = torch.zeros_like(dist)
     per_hand = {

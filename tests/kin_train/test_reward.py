@@ -52,7 +52,7 @@ def _model(robot):
 
 def test_reward_terms_with_the_derived_kappa_equal_eq_8_9(robot27):
     """Hand-computed: r_i = -alpha d_i when valid, -kappa when not, +lambda for a hand within
-    tolerance, r_i = beta for both when both are; r = r_1 + r_2."""
+    tolerance, r_i = beta for both when both are in a valid step; r = r_1 + r_2."""
     cfg = EnvConfig()
     k = resolve_kappa(cfg, robot27)
     r, t = _terms(cfg, k, 0.2, 0.3, False)
@@ -66,6 +66,9 @@ def test_reward_terms_with_the_derived_kappa_equal_eq_8_9(robot27):
     assert r == pytest.approx(-10.0 * 0.005 + 1.0 - 10.0 * 0.3)
     r, t = _terms(cfg, k, 0.005, 0.009, False)
     assert r == pytest.approx(20.0) and t["success"] == pytest.approx(20.0)
+    # both hands at their goals in a violating step: no success reward (dying never pays)
+    r, t = _terms(cfg, k, 0.005, 0.009, True)
+    assert r == pytest.approx(-2 * k + 2 * 1.0) and t["success"] == 0
     with pytest.raises(ValueError, match="resolve_kappa"):
         reward_terms(torch.zeros(1, 2), torch.tensor([True]), cfg)  # kappa left unresolved
 
