@@ -421,7 +421,9 @@ def join_evaluations(parts: list[Evaluation], chunk: int | None = None) -> Evalu
     there up to the last bits of the float32 rollout, whose kernels depend on the batch (its
     size, where a row sits in it, and which rows the collision repulsion gathers): on 130
     pairs of the shipped policy in chunks of 64, every flag, step count and rate was the
-    same and positions agreed within 2e-6 rad (tests/kin_train/test_reliability.py)."""
+    same and positions agreed within 2e-6 rad (tests/kin_train/test_reliability.py); on
+    10,000 and 20,000 pairs no success or violation flag differed, but a few paths parted
+    (up to 0.18 rad) and error percentiles moved (docs/benchmarks_reliability.md)."""
     first = parts[0]
     steps = max(p.arrays["violation"].shape[0] for p in parts)
     arrays = {}
