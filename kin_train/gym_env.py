@@ -364,6 +364,10 @@ class _Common:
         lead = achieved.shape[:-1]
         count = int(np.prod(lead))  # 1 for a single goal
         infos = [info] if isinstance(info, dict) else list(np.asarray(info, dtype=object).flat)
+        if not all("collided" in i and "unstable" in i for i in infos):
+            raise ValueError("compute_reward needs the step's info (its 'collided' and "
+                             "'unstable' flags); with SB3's HerReplayBuffer pass "
+                             "replay_buffer_kwargs=dict(copy_info_dict=True)")
         violation = np.array([bool(i["collided"]) or bool(i["unstable"]) for i in infos])
         if violation.size == 1:
             violation = np.repeat(violation, count)
@@ -449,7 +453,8 @@ class HumanoidMultiIKGoalEnv(HumanoidMultiIKEnv):
     `desired_goal` (both goals: 6), and `compute_reward(achieved_goal, desired_goal, info)`
     (vectorised over leading dimensions; the violation is the step's, from info). The step's
     reward is `compute_reward` of the observation it returns, so hindsight relabelling
-    recomputes it exactly."""
+    recomputes it exactly. The violation is not a function of the goals: compute_reward reads
+    it from info (SB3's HerReplayBuffer: `copy_info_dict=True`)."""
 
     GOAL_DICT = True
 
