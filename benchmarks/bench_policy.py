@@ -32,6 +32,7 @@ from kin_train.networks import compiled_actor
 from kin_train.policy import default_policy_path, load_policy
 from kin_train.rollout import rollout
 from kin_train.shield import ShieldConfig
+from robot import load_robot
 
 
 def bench(checkpoint: Path, q_start, goals, matmul: torch.dtype | None, repeats: int,
@@ -40,7 +41,7 @@ def bench(checkpoint: Path, q_start, goals, matmul: torch.dtype | None, repeats:
     if matmul is not None:
         policy.set_matmul_dtype(matmul)
     policy.actor = compiled_actor(policy.actor)
-    model = KinematicModel(dtype=torch.float32, compile=True)
+    model = KinematicModel(policy.robot, dtype=torch.float32, compile=True)
     t0 = time.perf_counter()
     rollout(policy, q_start, goals, steps=2, model=model, shield=shield)  # compilation
     compile_s = time.perf_counter() - t0
@@ -63,7 +64,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(1)
     checkpoint = args.checkpoint or default_policy_path()
-    q_start, goals = load_pairs(default_eval_set(), args.pairs)
+    robot = load_robot("humanoid27")
+    q_start, goals = load_pairs(default_eval_set(robot), args.pairs, robot)
     variants = (("float32", None, False), ("bfloat16", torch.bfloat16, False),
                 ("bfloat16 + shield", torch.bfloat16, True),
                 ("bfloat16 + projecting shield", torch.bfloat16, ShieldConfig(project=True)))

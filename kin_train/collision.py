@@ -22,7 +22,7 @@ import fcl
 import numpy as np
 import torch
 
-from kin_train.fk import Pose, Scalar, mat_const
+from kin_train.fk import Pose, Scalar, as_const, mat_const
 from robot import RobotModel
 from robot.boxes import LinkBox
 
@@ -44,7 +44,7 @@ class CollisionBoxes:
         # Column of each checked pair (in `pairs` order) among the blocks' outputs.
         self._column = [pos[(a, b)] if (a, b) in pos else pos[(b, a)] for a, b in self.pairs]
         # Box rotations R_link_box as constants (None: axis-aligned, folded away).
-        self._rotation = {name: None if box.axis_aligned else np.asarray(box.rotation)
+        self._rotation = {name: None if box.axis_aligned else as_const(np.asarray(box.rotation))
                           for name, box in self.boxes.items()}
 
     def box_values(self, link_poses: dict[str, Pose], name: str) -> list[Scalar]:

@@ -1,19 +1,19 @@
 """Training configuration: typed dataclasses with a docstring per field, and presets as data.
 
 Presets:
-- `default`: the analytic policy gradient trainer (`apg`) through short (8-step) differentiable
-  rollouts of the batched kinematic model, with a gated actor that can follow the limit-aware
-  damped-least-squares step (slowing down on arrival), the momentum-ZMP hinge with a 1.25 cm
-  clearance and an acceleration term (so that the policy also keeps its balance under full
-  dynamics), a precision term, a 1.5 cm collision clearance, desynchronised episodes, a
-  weight average and a teacher for stalled episodes (goal configurations joined by checked
-  straight segments), and from deployment on a collision repulsion in the actor (a
-  null-space secondary task, kin_train.avoidance): the setting `make train` runs.
-- `ungated`: the default of 2026-12-13, without the gate, the acceleration term and with
-  1 cm clearances, a weaker precision term and 16-step windows.
+- `default` (the dataclass defaults, with 1024 desynchronised environments): the analytic
+  policy gradient trainer (`apg`) through short (8-step) differentiable rollouts of the batched
+  kinematic model, with a gated actor that can follow the limit-aware damped-least-squares step
+  (slowing down on arrival), the momentum-ZMP hinge with a 1.25 cm clearance and an
+  acceleration term (so that the policy also keeps its balance under full dynamics), a
+  precision term, a 1.5 cm collision clearance, a weight average and a teacher for stalled
+  episodes (goal configurations joined by checked straight segments), and from deployment on a
+  collision repulsion in the actor (a null-space secondary task, kin_train.avoidance): the
+  setting `make train` runs, for every robot.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
   actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
-- `paper`: DDPG exactly as the paper describes it (§3.2, Algorithm 1).
+- `paper`: DDPG with the paper's networks and settings (§3.2, Algorithm 1; docs/training.md
+  says which values the paper gives and which are chosen).
 """
 
 from __future__ import annotations
@@ -87,108 +87,70 @@ class DDPGConfig:
 
 @dataclass
 class APGConfig:
-    """Analytic policy gradient through differentiable rollouts of the kinematic model."""
+    """Analytic policy gradient through differentiable rollouts of the kinematic model.
+
+    The defaults are the `default` preset's: the recipe `make train` runs, for every robot."""
 
     hidden: tuple[int, ...] = (256, 256, 256)
     """Hidden layer widths of the MLP actor."""
     reach_features: bool = True
     """Actor input: add the scaled goal - hand errors and their log norms (ReachFeatures)."""
-    dls_features: bool = False
+    dls_features: bool = True
     """Actor input: add the damped-least-squares joint step towards the goals (DLSFeatures)."""
-    dls_residual: bool = False
-    """Residual actor: action = tanh(network + DLS step) (implies the DLS input)."""
-    dls_limits: bool = False
+    dls_limits: bool = True
     """The DLS input leaves out joints at a limit that its step would push further out."""
-    dls_gate: bool = False
-    """Gated actor: action = (1 - g) tanh(network) + g clip(DLS step), g = sigmoid(one more
+    dls_gate: bool = True
+    """Gated actor: action = (1 - g) tanh(network) + g clip(k DLS step), g = sigmoid(one more
     network output) (implies the DLS input; see networks.MLPActor)."""
-    dls_gate_gain: float = 1.0
+    dls_gate_gain: float = 0.5
     """Gain k in (0, 1] of the gated step clip(k DLS step): 1 lands on the goal in one period
-    (an arm at full speed stops dead); below 1 the arrival slows down geometrically."""
-    dls_gate_null: bool = False
-    """With the gate: the open gate leaves the network the null space of the hands' Jacobian,
-    a = g clip(k h) + ((1 - g) I + g N) tanh(u), so that at g = 1 it can still move the
-    posture away from a collision without moving the hands (see networks.MLPActor)."""
-    dls_gate_clip: float = 1.0
-    """With the gate: the gated step is clip(k h, -c, c) with this c in (0, 1] (1: up to the
-    velocity limits). Far from the goals the step is clipped, so c is the speed at which an
-    open gate starts from rest; the momentum-ZMP hinge charges that start."""
-    collision_repel: float = 0.0
+    (an arm at full speed stops dead, which tips the centre of pressure under dynamics);
+    below 1 the arrival slows down geometrically."""
+    collision_repel: float = 0.01
     """Clearance b (m) of the actor's collision repulsion (0 = off): a secondary task that
     opens every checked box pair to b at the next configuration, in the hands' null space
-    first, put ahead of the policy's action (kin_train.avoidance)."""
-    repel_in_training: bool = False
-    """Roll the training and validation episodes out through the repulsion too. Off: the
-    network is trained (and its best weights chosen) as without it, and the repulsion acts
-    from deployment on (a loaded policy has it). On costs a fifth of the updates (its
-    screen of every row is one more model call per step)."""
+    first, put ahead of the policy's action (kin_train.avoidance). It acts from deployment on:
+    training and validation roll out without it."""
     lr: float = 1e-3
-    """Adam learning rate (cosine-decayed to lr_final over the run)."""
+    """Adam learning rate (cosine-decayed to lr_final over `max_updates`)."""
     lr_final: float = 5e-5
     """Learning rate at the end of the run."""
-    horizon: int = 16
+    horizon: int = 8
     """Steps of truncated backpropagation through the rollout per update."""
     grad_clip: float = 1.0
     """Global gradient-norm clip."""
     reach_eps: float = 1e-3
     """Smoothing of the distance loss sqrt(d^2 + eps^2) (m): keeps a unit pull near goals."""
-    w_log_reach: float = 0.0
+    w_log_reach: float = 0.05
     """Weight of a precision term mean_i log(1 + d_i / log_reach_scale) (0 = off): its pull
     grows towards the goal (w / (d + scale) per m) where the distance term's stays 1."""
     log_reach_scale: float = 0.002
     """Distance scale (m) of the precision term."""
-    w_stability: float = 20.0
+    w_stability: float = 100.0
     """Weight of the stability hinge relu(min_margin + stability_buffer - margin) (per m)."""
-    stability_buffer: float = 0.005
+    stability_buffer: float = 0.01
     """Extra ZMP margin (m) the smooth penalty asks for beyond the hard minimum."""
-    w_collision: float = 20.0
+    w_collision: float = 100.0
     """Weight of the collision hinge relu(depth + collision_buffer) summed over pairs (per m)."""
-    collision_buffer: float = 0.005
+    collision_buffer: float = 0.015
     """Clearance (m) the smooth collision penalty asks for between checked boxes."""
-    zmp_outer_fraction: float = 1.0
-    """Share f in (0, 1] of the stability hinge's slope (and the dynamic hinge's, unless
-    `dynamic_outer_fraction` is set) that reaches out to their buffers; the rest acts only
-    within `hinge_inner` of the hard limit (1 = plain hinges). With a slope of 100 per m
-    against the reach term's 1, a goal whose valid postures all lean into the buffer does not
-    pull against the hinge; with f = 0.02 the outer zone's slope is 2."""
-    collision_outer_fraction: float = 1.0
-    """The same for the collision hinge. A control step moves boxes by centimetres, and a
-    gentle clearance lets the first steps of a path cut through a box pair near contact
-    (2.9 % of paths colliding with both fractions at 0.02; 0.7 % violating with this one at 1)."""
-    dynamic_outer_fraction: float | None = None
-    """The same for the dynamic (momentum-ZMP) hinge alone; None = `zmp_outer_fraction`.
-    With 1 and a gentle `zmp_outer_fraction`, the static lean is gentle while the momentum
-    dip stays steep, which is what the real centre of pressure punishes (dyn_test)."""
-    hinge_inner: float = 0.005
-    """Clearance (m) within which the gentle hinges keep their full slope."""
-    w_dynamic: float = 0.0
+    w_dynamic: float = 100.0
     """Weight of the dynamic-ZMP hinge relu(min_margin + dynamic_buffer - margin_dyn) (per m;
     0 = off): the ZMP with its momentum terms along the rollout (kin_train.dynamics)."""
-    dynamic_buffer: float = 0.005
+    dynamic_buffer: float = 0.0125
     """Extra dynamic-ZMP margin (m) beyond the hard minimum."""
-    dynamic_dip_gain: float = 0.0
-    """The dynamic hinge asks for c times the momentum terms' dip of the margin, relu(margin -
-    margin_dyn), on top of its buffer: the clearance grows with how dynamic the motion is
-    (where the servos' lag moves the real centre of pressure beyond the model), and at rest
-    it is the buffer alone, so a goal that needs a lean is not kept out by a motion margin."""
     w_action: float = 1e-3
     """Weight of the squared action (smoothness)."""
-    w_accel: float = 0.0
+    w_accel: float = 0.1
     """Weight of the squared change of the action between control periods, mean_j (a_j -
     a_prev_j)^2, a joint acceleration (0 = off; a_prev = 0 at an episode's start, which is at
     rest): under dynamics the servos' response to a sudden change of commanded velocity moves
     the centre of pressure beyond the momentum ZMP that the dynamic hinge sees."""
-    w_limit: float = 0.0
-    """Weight of the joint-limit hinge sum_j relu(limit_buffer - distance to the nearer limit)
-    (per rad; 0 = off): the env clamps joints at their limits, where the rollout's gradient
-    through that joint vanishes and far misses end with a joint pressed against a limit."""
-    limit_buffer: float = 0.1
-    """Distance to a joint limit (rad) below which the joint-limit hinge acts."""
-    ema_decay: float = 0.0
+    ema_decay: float = 0.99
     """Keep an exponential moving average of the actor's weights, ema <- d ema + (1 - d)
     actor after every update (0 = off). Validation (validate_every) judges both and keeps the
     better; without validation policy.pt is the live actor."""
-    w_teacher: float = 0.0
+    w_teacher: float = 0.1
     """Weight of a teacher term sum_j (a_j - a*_j)^2 on stalled episodes (0 = off): every
     `teacher_every` updates, environments at least `teacher_after` steps into their episode and
     still `teacher_dist` from a goal get a goal configuration joined to their configuration by
@@ -200,20 +162,8 @@ class APGConfig:
     """Episode steps before an environment counts as stalled."""
     teacher_dist: float = 0.02
     """Hand error (m) above which a stalled environment gets a teacher."""
-    teacher_dls_steps: int = 0
-    """With the teacher on: a stalled environment outside the tolerance whose gated DLS step
-    clip(k h, -c, c) (h the limit-aware DLS step, k and c the gate's gain and clip, 1 without
-    a gate) reaches both goals within this many steps, valid at every one (checked without gradient), gets
-    that step as its teacher's a* instead of a segment (0 = off): a gated actor learns to open
-    its gate where the kinematic step finishes."""
     teacher_pool: int = 32768
     """Valid postures in the teacher's pool (kin_train.fallback.ConfigurationPool)."""
-    w_hint: float = 0.0
-    """Weight of a hint teacher sum_j (a_j - clip(k h_j, -1, 1))^2 (0 = off) on environments
-    at least `teacher_after` steps in, not within the env's tolerance of both goals and without
-    a segment teacher, with h the DLS step that leaves out joints pressed against a limit
-    (DLSFeatures(limits=True)) and k the gate's `dls_gate_gain` (1 without the gate): a stalled
-    policy often stops where following h would finish."""
     compile: bool = True
     """torch.compile the kinematic model (faster on CPU after a one-off compile)."""
 
@@ -232,7 +182,8 @@ class TrainConfig:
     device: str = "cpu"
     """Torch device."""
     time_budget_s: float = 1500.0
-    """Wall-clock budget of the training loop in s (0 = no limit)."""
+    """Wall-clock budget of the training loop in s (0 = no limit): a safety stop; the
+    learning-rate schedule follows `max_updates`."""
     budget_after_warmup: bool = False
     """Start the budget's clock after the first update: its one-off torch.compile takes about
     40 s with a warm compile cache and 280-340 s with an empty one (a fresh machine), so that
@@ -241,18 +192,19 @@ class TrainConfig:
     """Hard limit on the training loop's wall-clock in s, warm-up included (0 = no limit)."""
     max_episodes: int = 0
     """Stop after this many finished episodes (0 = no limit)."""
-    max_updates: int = 0
-    """Stop after this many gradient updates (0 = no limit)."""
+    max_updates: int = 3800
+    """Stop after this many gradient updates (0 = no limit); the APG learning-rate schedule's
+    horizon, so that the same seed gives the same run on any machine."""
     checkpoint_every: int = 500
     """Write a full resumable checkpoint every this many updates (and at the end)."""
-    validate_every: int = 0
+    validate_every: int = 50
     """Validate the policy on held-out pairs every this many updates and ship the best one as
     policy.pt (the last one is policy_last.pt); 0 = off, policy.pt is the last policy."""
     validate_pairs: int = 256
     """Number of held-out validation goal pairs."""
     validate_seed: int = 4242
     """Seed of the validation goal set (the default evaluation set uses 2026)."""
-    threads: int = 2
+    threads: int = 1
     """torch intra-op threads. 1 is robust on a shared 2-core machine: with 2, every small op
     waits for the slower thread, and another busy process makes training up to 10x slower."""
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -260,21 +212,17 @@ class TrainConfig:
     apg: APGConfig = field(default_factory=APGConfig)
 
 
+#: Presets are overrides of the dataclass defaults, which are the `default` preset's (the
+#: analytic policy gradient recipe). The ablation's variants live with experiments/ablation.py.
 PRESETS: dict[str, dict[str, Any]] = {
-    "ungated": {
-        "algo": "apg",
-        "time_budget_s": 1500.0,
-        "threads": 1,
-        "validate_every": 50,
+    "default": {
         "env": {"num_envs": 1024, "desync_start": True},
-        "apg": {"dls_features": True, "w_collision": 100.0, "w_stability": 100.0,
-                "collision_buffer": 0.01, "stability_buffer": 0.01,
-                "w_dynamic": 100.0, "dynamic_buffer": 0.01, "ema_decay": 0.99,
-                "w_log_reach": 0.01, "w_teacher": 0.1},
     },
     "td3": {
         "algo": "ddpg",
         "time_budget_s": 1500.0,
+        "max_updates": 0,
+        "validate_every": 0,
         "checkpoint_every": 5000,
         "env": {"num_envs": 128},
         "ddpg": {
@@ -289,36 +237,14 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "algo": "ddpg",
         "time_budget_s": 0.0,
+        "max_updates": 0,
+        "validate_every": 0,
         "max_episodes": 10_000,
         "checkpoint_every": 5000,
         "env": {"num_envs": 1},
         "ddpg": {},
     },
 }
-
-
-def _merged(base: dict[str, Any], overrides: dict[str, Any]) -> dict[str, Any]:
-    """A copy of the preset `base` with the nested `overrides` applied."""
-    out = copy.deepcopy(base)
-    for key, value in overrides.items():
-        out[key] = _merged(out.get(key, {}), value) if isinstance(value, dict) else value
-    return out
-
-
-# The default: the previous one plus the gated actor following the limit-aware DLS step at half
-# gain (an arm that stops dead on arrival tips the centre of pressure under dynamics), a 5x
-# stronger precision term, a 1.5 cm collision and a 1.25 cm momentum-ZMP clearance, the
-# acceleration term, 8-step windows (twice the updates of 16-step ones in the same time) and
-# the actor's collision repulsion at 1 cm, which acts from deployment on (training through it
-# costs a fifth of the updates and gave 1.5-2 points less). The repulsion removes the
-# collisions that a 1.5 cm training clearance lets through, where a 2 cm one kept the policy
-# away from goals near the body (README, eighth session, for the seeds' figures).
-PRESETS["default"] = _merged(PRESETS["ungated"], {
-    "max_updates": 3800,  # the lr schedule's counted horizon (the shipped run made 3,814)
-    "apg": {"dls_gate": True, "dls_limits": True, "dls_gate_gain": 0.5, "w_log_reach": 0.05,
-            "collision_buffer": 0.015, "dynamic_buffer": 0.0125, "w_accel": 0.1,
-            "horizon": 8, "collision_repel": 0.01},
-})
 
 
 def _apply(obj: Any, overrides: dict[str, Any], where: str = "") -> None:

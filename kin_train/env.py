@@ -53,12 +53,6 @@ class EnvConfig:
     """Valid configurations pre-sampled for resets (starts and goals are drawn independently)."""
     pool_refresh_steps: int = 2000
     """Steps between fresh draws of the reset pool, so that training sees new goals."""
-    retry_failed: float = 0.0
-    """Probability that an environment whose episode ended without success starts its next
-    episode from the same start configuration and goals (a curriculum on the pairs the policy
-    fails: far misses get trained on again; 0 = every episode draws a fresh pair). Retries are
-    not capped: a pair is tried 1 / (1 - p) times on average while it fails, so training
-    statistics over episodes lean towards the failed pairs."""
     desync_start: bool = False
     """Start the first episodes at random step counts in [0, episode_length), so that the N
     environments are not all in the same phase of their episodes (steadier batches)."""
@@ -69,7 +63,6 @@ class EnvConfig:
             "tolerance": self.tolerance > 0, "pool_size": self.pool_size >= 1,
             "alpha": self.alpha >= 0, "kappa": self.kappa is None or self.kappa >= 0,
             "pool_refresh_steps": self.pool_refresh_steps >= 1,
-            "retry_failed": 0.0 <= self.retry_failed <= 1.0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -169,7 +162,6 @@ class ReachEnv:
         self.t = torch.zeros(n, dtype=torch.long, device=self.device)
         self.episode_return = torch.zeros(n, **tensor)
         self.obs = torch.zeros(n, self.obs_dim, **tensor)
-        self._q0, self._obs0 = self.q, self.obs  # episode starts (used by retry_failed)
         self.state: KinematicState | None = None
         self.reset()
         if self.cfg.desync_start:
@@ -182,27 +174,18 @@ class ReachEnv:
             self.model, self.cfg.pool_size, self.generator, self.cfg.min_margin)
         self._steps_since_pool = 0
 
-    def _draw(self, mask: torch.Tensor, retry: torch.Tensor | None = None) -> None:
-        """Overwrite the masked environments with a fresh start and goal pair from the pool;
-        where `retry (N,)` is also set, with the episode's own start and goals again."""
+    def _draw(self, mask: torch.Tensor) -> None:
+        """Overwrite the masked environments with a fresh start and goal pair from the pool."""
         n, p = self.num_envs, self.cfg.pool_size
         i_start = torch.randint(p, (n,), generator=self.generator, device=self.device)
         i_goal = torch.randint(p, (n,), generator=self.generator, device=self.device)
-        fresh = mask if retry is None else mask & ~retry
-        m1, m2 = fresh[:, None], fresh[:, None, None]
+        m1, m2 = mask[:, None], mask[:, None, None]
         self.q = torch.where(m1, self._pool_q[i_start], self.q)
         self.goals = torch.where(m2, self._pool_hands[i_goal], self.goals)
         zero = torch.zeros((), dtype=self.dtype, device=self.device)
         fresh_obs = build_observation(self._pool_q[i_start], self._pool_hands[i_start], self.goals,
                                       zero.expand(n), zero.expand(n), self._pool_spine[i_start])
         self.obs = torch.where(m1, fresh_obs, self.obs)
-        if retry is not None:  # the same start, goals and first observation as last episode
-            again = (mask & retry)[:, None]
-            self.q = torch.where(again, self._q0, self.q)
-            self.obs = torch.where(again, self._obs0, self.obs)
-        if self.cfg.retry_failed > 0:  # remember each episode's start (no autograd graph)
-            self._q0 = torch.where(mask[:, None], self.q, self._q0).detach()
-            self._obs0 = torch.where(mask[:, None], self.obs, self._obs0).detach()
         self.t = torch.where(mask, 0, self.t)
         self.episode_return = torch.where(mask, 0.0, self.episode_return)
 
@@ -225,7 +208,6 @@ class ReachEnv:
         unstable = self.state.margin < self.cfg.min_margin
         self.obs = build_observation(self.q, self.state.hands, self.goals, self.state.collided,
                                      unstable, self.state.spine_top)
-        self._q0, self._obs0 = self.q.detach(), self.obs.detach()
         return self.obs
 
     def state_dict(self) -> dict:
@@ -233,14 +215,13 @@ class ReachEnv:
         return {"q": self.q, "goals": self.goals, "t": self.t, "obs": self.obs,
                 "episode_return": self.episode_return,
                 "pool": (self._pool_q, self._pool_hands, self._pool_spine),
-                "steps_since_pool": self._steps_since_pool, "episode_start": (self._q0, self._obs0)}
+                "steps_since_pool": self._steps_since_pool}
 
     def load_state_dict(self, sd: dict) -> None:
         self.q, self.goals, self.t, self.obs = sd["q"], sd["goals"], sd["t"], sd["obs"]
         self.episode_return = sd["episode_return"]
         self._pool_q, self._pool_hands, self._pool_spine = sd["pool"]
         self._steps_since_pool = sd["steps_since_pool"]
-        self._q0, self._obs0 = sd.get("episode_start", (self.q, self.obs))
 
     def detach_(self) -> None:
         """Cut the autograd graph at the current state (truncated backpropagation)."""
@@ -317,10 +298,5 @@ class ReachEnv:
             self._steps_since_pool += 1
             if self._steps_since_pool >= cfg.pool_refresh_steps:
                 self._refill_pool()
-            retry = None
-            if cfg.retry_failed > 0:
-                failed = done & ~(truncated & info["reached"].all(-1))
-                retry = failed & (torch.rand(self.num_envs, generator=self.generator,
-                                             device=self.device) < cfg.retry_failed)
-            self._draw(done, retry)
+            self._draw(done)
         return self.obs, reward, terminated, truncated, info

@@ -89,9 +89,19 @@ class Pose:
         return [add(self.p[i], dot(self.R[i], list(v))) for i in range(3)]
 
 
-def mat_const(R: list[list[Scalar]], M: np.ndarray) -> list[list[Scalar]]:
-    """R @ M for a constant matrix `M (3, 3)` (zeros and ones folded)."""
-    return [[dot(R[i], [float(M[k, j]) for k in range(3)]) for j in range(3)] for i in range(3)]
+Const3 = tuple[tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]]
+
+
+def mat_const(R: list[list[Scalar]], M: Const3) -> list[list[Scalar]]:
+    """R @ M for a constant matrix `M` (nested Python floats, zeros and ones folded). The
+    constants are plain floats so that torch.compile traces no numpy."""
+    return [[dot(R[i], [M[k][j] for k in range(3)]) for j in range(3)] for i in range(3)]
+
+
+def as_const(M: np.ndarray) -> Const3:
+    """A (3, 3) array as nested Python floats, entries within 1e-12 of 0 or +-1 exact."""
+    M = _clean(M)
+    return tuple(tuple(float(M[i, j]) for j in range(3)) for i in range(3))
 
 
 @dataclass(frozen=True)
@@ -99,8 +109,9 @@ class _JointStep:
     parent: str
     child: str
     origin_p: tuple[float, float, float]  # joint origin in the parent frame
-    origin_R: np.ndarray | None  # rotation of the joint origin (None: identity)
+    origin_R: Const3 | None  # rotation of the joint origin (None: identity)
     axis: tuple[float, float, float] | None  # unit axis in the joint frame; None: no motion
+    terms: tuple[Const3, Const3, Const3] | None  # Rot(axis, q) = P + cos q Q + sin q K
     index: int  # index among the controlled joints, or -1 (held or fixed: a constant)
     held_angle: float  # the standing-pose angle of a held joint
     prismatic: bool = False
@@ -123,16 +134,18 @@ def _clean(M: np.ndarray) -> np.ndarray:
     return M
 
 
-def _rotate(R: list[list[Scalar]], axis, c: Scalar, s: Scalar) -> list[list[Scalar]]:
-    """R @ Rot(axis, q) with c = cos q, s = sin q (constant terms folded: a principal axis
-    costs four multiply-adds per column pair, as a hand-written rotation would)."""
-    P, Q, K = (_clean(M) for M in _rotation_terms(axis))
+def _rotate(R: list[list[Scalar]], terms: tuple[Const3, Const3, Const3], c: Scalar,
+            s: Scalar) -> list[list[Scalar]]:
+    """R @ Rot(axis, q) with c = cos q, s = sin q and `terms` = (P, Q, K) of the axis
+    (constant terms folded: a principal axis costs four multiply-adds per column pair, as a
+    hand-written rotation would)."""
+    P, Q, K = terms
     out = [[0.0] * 3 for _ in range(3)]
     for i in range(3):
         for j in range(3):
-            out[i][j] = add(add(dot(R[i], [float(P[k, j]) for k in range(3)]),
-                                mul(c, dot(R[i], [float(Q[k, j]) for k in range(3)]))),
-                            mul(s, dot(R[i], [float(K[k, j]) for k in range(3)])))
+            out[i][j] = add(add(dot(R[i], [P[k][j] for k in range(3)]),
+                                mul(c, dot(R[i], [Q[k][j] for k in range(3)]))),
+                            mul(s, dot(R[i], [K[k][j] for k in range(3)])))
     return out
 
 
@@ -175,11 +188,14 @@ class FastFK:
             for j in children.get(link, []):
                 R0 = _clean(j.origin[:3, :3])
                 moves = j.type != "fixed"
+                axis = tuple(float(x) for x in j.axis) if moves else None
                 self.steps.append(_JointStep(
                     parent=j.parent, child=j.child,
                     origin_p=tuple(float(x) for x in j.origin[:3, 3]),
-                    origin_R=None if np.array_equal(R0, np.eye(3)) else R0,
-                    axis=tuple(float(x) for x in j.axis) if moves else None,
+                    origin_R=None if np.array_equal(R0, np.eye(3)) else as_const(R0),
+                    axis=axis,
+                    terms=tuple(as_const(M) for M in _rotation_terms(axis))
+                    if moves and j.type != "prismatic" else None,
                     index=index.get(j.name, -1),
                     held_angle=float(robot.standing.get(j.name, 0.0)),
                     prismatic=j.type == "prismatic"))
@@ -207,7 +223,7 @@ class FastFK:
                         c, s = cos[st.index], sin[st.index]
                     else:
                         c, s = math.cos(st.held_angle), math.sin(st.held_angle)
-                    R = _rotate(R, st.axis, c, s)
+                    R = _rotate(R, st.terms, c, s)
             poses[st.child] = Pose(R, p)
         return poses
 

@@ -49,28 +49,32 @@ class ActorSpec:
     dropout: tuple[float, ...] = (0.2, 0.2)  # paper actor only
     reach_features: bool = False  # mlp only: add goal - hand errors (see ReachFeatures)
     dls_features: bool = False  # mlp only: add the damped-least-squares hint (DLSFeatures)
-    dls_residual: bool = False  # mlp only: action = tanh(net + DLS hint), a residual policy
     dls_limits: bool = False  # mlp only: the DLS hint leaves out joints it would push past a limit
     dls_gate: bool = False  # mlp only: a learned gate mixes the network's action with the DLS step
     dls_gate_gain: float = 1.0  # mlp only: the gated step is clip(gain * DLS step, -1, 1)
-    dls_gate_null: bool = False  # mlp only: the open gate leaves the network the null space
-    dls_gate_clip: float = 1.0  # mlp only: the gated step's largest |action| (speed / limit)
     collision_repel: float = 0.0  # mlp only: clearance (m) of the null-space repulsion (0 = off)
+
+    #: Settings of earlier actors that no longer exist, at the value this code implements.
+    RETIRED = {"dls_residual": False, "dls_gate_null": False, "dls_gate_clip": 1.0}
 
     def to_dict(self) -> dict:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
 
     @classmethod
     def from_dict(cls, d: dict) -> ActorSpec:
+        """The spec of a stored actor; one made with a retired setting at another value than
+        the one this code implements is refused (ValueError)."""
+        for key, value in cls.RETIRED.items():
+            if key in d and d[key] != value:
+                raise ValueError(f"the actor was made with {key}={d[key]!r}, a setting this "
+                                 "version no longer has (docs/research_log.md names the commit "
+                                 "that had it)")
         return cls(kind=d["kind"], hidden=tuple(d["hidden"]), dropout=tuple(d.get("dropout", ())),
                    reach_features=bool(d.get("reach_features", False)),
                    dls_features=bool(d.get("dls_features", False)),
-                   dls_residual=bool(d.get("dls_residual", False)),
                    dls_limits=bool(d.get("dls_limits", False)),
                    dls_gate=bool(d.get("dls_gate", False)),
                    dls_gate_gain=float(d.get("dls_gate_gain", 1.0)),
-                   dls_gate_null=bool(d.get("dls_gate_null", False)),
-                   dls_gate_clip=float(d.get("dls_gate_clip", 1.0)),
                    collision_repel=float(d.get("collision_repel", 0.0)))
 
 
@@ -168,9 +172,8 @@ class DLSFeatures(nn.Module):
 
     def solve(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The hint `(N, n)` (see the class docstring) with the hands' Jacobian J `(N, 6, n)`
-        (all joints, also those the hint leaves out: a null-space motion of a left-out joint
-        that moves inwards moves the hands) and its A = J J^T + damping^2 I `(N, 6, 6)`, for
-        `null_space`."""
+        (all joints, also those the hint leaves out) and its A = J J^T + damping^2 I
+        `(N, 6, 6)`."""
         q = obs[:, :self.robot.n]
         poses = self.fk(q)
         J = torch.cat([self.fk.point_jacobian(poses, h) for h in self.robot.hands], dim=1)
@@ -185,21 +188,10 @@ class DLSFeatures(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.solve(obs)[0]
 
-    def null_space(self, J: torch.Tensor, A: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """The part of `action (N, n)` that leaves the hands where they are: its joint step
-        dq = action * (velocity limit * dt) less J^T A^-1 J dq (the damped projection on the
-        null space of the hands' Jacobian J, with J and A from `solve`), as an action again."""
-        scale = self.step_scale.to(action.dtype)
-        dq = action * scale
-        back = J.transpose(1, 2) @ torch.linalg.solve(A, (J @ dq.unsqueeze(-1)))
-        return (dq - back.squeeze(-1)) / scale
-
 
 class MLPActor(nn.Module):
     """Plain actor: normaliser (+ reach / DLS features) -> (Linear -> ELU) x len(hidden) ->
-    Linear -> tanh. With `dls_residual` the DLS hint is added before the tanh (residual
-    policy learning): the untrained actor is the damped-least-squares controller and training
-    learns the correction that keeps the path stable and collision-free.
+    Linear -> tanh.
 
     With `dls_gate` the network has one more output z, and the action is the mixture
     (1 - g) tanh(u) + g clip(k hint, -1, 1) with g = sigmoid(z): following the kinematic step is
@@ -209,14 +201,6 @@ class MLPActor(nn.Module):
     k = 1 the gated step lands on the goal in one period, so an arm moving at full speed
     stops dead on arrival; with k < 1 it covers the fraction k of the remaining error per
     period and the speed decays geometrically (gentler decelerations under dynamics).
-
-    With `dls_gate_null` the open gate hands the network the null space of the hands'
-    Jacobian instead of silencing it: a = g clip(k hint) + ((1 - g) I + g N) tanh(u), N the
-    damped null-space projection (`DLSFeatures.null_space`). The DLS step knows nothing of
-    the boxes; at g = 1 the network can still move the elbows and the torso away from a
-    collision without moving the hands off their goals. `dls_gate_clip` c caps the gated step
-    at |a| <= c (c = 1: the velocity limits): far from the goals the step is clipped, and an
-    open gate starts a motion from rest at c times full speed in one period.
 
     With `collision_repel` b > 0 the action ends with a collision-avoiding secondary task: the
     joint step that opens every checked box pair to b at the next configuration, in the hands'
@@ -231,18 +215,9 @@ class MLPActor(nn.Module):
         self.normalizer = ObsNormalizer(obs_dim(n))
         self.features = ReachFeatures() if spec.reach_features else None
         self.dls = DLSFeatures(robot, limits=spec.dls_limits) \
-            if (spec.dls_features or spec.dls_residual or spec.dls_gate) else None
-        self.residual = spec.dls_residual
+            if (spec.dls_features or spec.dls_gate) else None
         self.gate = spec.dls_gate
         self.gate_gain = spec.dls_gate_gain
-        self.gate_null = spec.dls_gate_null
-        self.gate_clip = spec.dls_gate_clip
-        if not 0.0 < self.gate_clip <= 1.0:
-            raise ValueError(f"ActorSpec: dls_gate_clip must be in (0, 1], got {self.gate_clip}")
-        if self.gate_null and not self.gate:
-            raise ValueError("ActorSpec: dls_gate_null needs dls_gate")
-        if self.residual and self.gate:
-            raise ValueError("ActorSpec: dls_residual and dls_gate are alternatives, choose one")
         if not 0.0 < self.gate_gain <= 1.0:
             raise ValueError(f"ActorSpec: dls_gate_gain must be in (0, 1], got {self.gate_gain}")
         if not spec.collision_repel >= 0.0:
@@ -301,16 +276,10 @@ class MLPActor(nn.Module):
     def _policy_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The network's (gated) action `(N, n)`, before the collision repulsion."""
         out, dls = self._head(obs)
-        if self.residual:
-            out = out + dls[0]  # the network learns a correction to the kinematic prior
         if self.gate:
-            hint, J, A = dls
             g = torch.sigmoid(out[:, self.n_joints:])
-            step = (self.gate_gain * hint).clamp(-self.gate_clip, self.gate_clip)
-            u = torch.tanh(out[:, :self.n_joints])
-            if self.gate_null:
-                return g * step + (1.0 - g) * u + g * self.dls.null_space(J, A, u)
-            return (1.0 - g) * u + g * step
+            step = (self.gate_gain * dls[0]).clamp(-1.0, 1.0)
+            return (1.0 - g) * torch.tanh(out[:, :self.n_joints]) + g * step
         return torch.tanh(out)
 
 

@@ -177,33 +177,3 @@ def test_bad_config_is_rejected():
         EnvConfig(num_envs=0)
 
 
-def test_retry_failed_restarts_failed_episodes_from_the_same_pair(model64):
-    """retry_failed = 1: an episode that ends without success is run again from its own start
-    and goals (first observation included); 0 (the default): a fresh pair is drawn."""
-    def episode_starts(p):
-        cfg = EnvConfig(num_envs=4, episode_length=3, pool_size=64, retry_failed=p)
-        env = ReachEnv(cfg, torch.Generator().manual_seed(5), model=model64)
-        q0, g0, obs0 = env.q.clone(), env.goals.clone(), env.obs.clone()
-        zero = torch.zeros(4, 13, dtype=torch.float64)
-        for _ in range(3):
-            *_, truncated, info = env.step(zero)
-        assert truncated.all() and not info["reached"].all(-1).any()  # all four failed
-        return (q0, g0, obs0), (env.q, env.goals, env.obs)
-
-    first, second = episode_starts(1.0)
-    for a, b in zip(first, second):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
-    first, second = episode_starts(0.0)
-    assert not torch.equal(first[0], second[0]) and not torch.equal(first[1], second[1])
-    # a success is never retried: goals at the start hands are reached at once
-    cfg = EnvConfig(num_envs=2, episode_length=2, pool_size=64, retry_failed=1.0)
-    env = ReachEnv(cfg, torch.Generator().manual_seed(5), model=model64)
-    q0 = env.q.clone()
-    env.set_state(q0, model64(q0).hands)
-    zero = torch.zeros(2, 13, dtype=torch.float64)
-    for _ in range(2):
-        *_, truncated, info = env.step(zero)
-    assert truncated.all() and info["reached"].all()
-    assert not torch.equal(env.q, q0)
-    with pytest.raises(ValueError, match="retry_failed"):
-        EnvConfig(retry_failed=1.5)

@@ -70,29 +70,31 @@ def test_paper_preset_values():
     assert d.critic_l2 == 0.01 and d.actor == d.critic == "paper"
 
 
-def test_default_preset_is_the_ungated_one_with_nine_changes_and_fits_its_shipped_policy():
-    """`default` differs from `ungated` in exactly the gate at half gain, the limit-aware DLS
-    step, the precision weight, the collision and momentum-ZMP clearances, the acceleration
-    term, 8-step windows and the actor's collision repulsion, and the shipped policy was
-    trained with its configuration."""
+def test_default_preset_is_the_dataclass_defaults_and_fits_its_shipped_policy():
+    """The `default` preset is the dataclass defaults with 1024 desynchronised environments
+    (so `--help` shows its values), and the shipped policy was trained with its configuration
+    (the retired settings of then at the values this code implements)."""
+    from kin_train.config import TrainConfig
+    from kin_train.networks import ActorSpec
     from kin_train.policy import shipped_policy
 
-    ungated, default = to_dict(make_config("ungated")), to_dict(make_config("default"))
-    changed = {k: (ungated["apg"][k], v) for k, v in default["apg"].items() if v != ungated["apg"][k]}
-    assert changed == {"dls_gate": (False, True), "dls_limits": (False, True),
-                       "dls_gate_gain": (1.0, 0.5), "w_log_reach": (0.01, 0.05),
-                       "collision_buffer": (0.01, 0.015), "dynamic_buffer": (0.01, 0.0125),
-                       "w_accel": (0.0, 0.1), "horizon": (16, 8),
-                       "collision_repel": (0.0, 0.01)}
-    # and in a counted horizon for its learning-rate schedule (the shipped run's followed its
-    # 1500-s budget, over which it made 3,814 updates)
-    assert (ungated["max_updates"], default["max_updates"]) == (0, 3800)
-    assert {k: v for k, v in default.items() if k not in ("apg", "max_updates")} == \
-        {k: v for k, v in ungated.items() if k not in ("apg", "max_updates")}
-    default["max_updates"] = 0
+    default = to_dict(make_config("default"))
+    plain = to_dict(TrainConfig())
+    assert {k: v for k, v in default.items() if k != "env"} == \
+        {k: v for k, v in plain.items() if k != "env"}
+    assert (default["env"]["num_envs"], default["env"]["desync_start"]) == (1024, True)
     sidecar = json.loads(shipped_policy("humanoid27").with_suffix(".json").read_text())
-    # through from_dict: fields added after the policy was shipped take their defaults
-    shipped = to_dict(from_dict(sidecar["config"]))
+    shipped = to_dict(from_dict(sidecar["config"]))  # fields added since take their defaults
+    retired = {"apg": {"dls_residual": False, "dls_gate_null": False, "dls_gate_clip": 1.0,
+                       "zmp_outer_fraction": 1.0, "collision_outer_fraction": 1.0,
+                       "dynamic_outer_fraction": None, "hinge_inner": 0.005,
+                       "dynamic_dip_gain": 0.0, "w_limit": 0.0, "limit_buffer": 0.1,
+                       "repel_in_training": False, "teacher_dls_steps": 0, "w_hint": 0.0},
+               "env": {"retry_failed": 0.0}}
+    for part, values in retired.items():
+        for key, value in values.items():
+            assert sidecar["config"][part].get(key, value) == value, key
+    shipped["max_updates"] = default["max_updates"]  # the shipped run followed its budget
     # kappa (Eq. 8) only scales the env's logged return under APG: 10 then, derived since
     assert (shipped["env"]["kappa"], default["env"]["kappa"]) == (10.0, None)
     shipped["env"]["kappa"] = None
@@ -100,6 +102,8 @@ def test_default_preset_is_the_ungated_one_with_nine_changes_and_fits_its_shippe
     spec = load_policy(shipped_policy("humanoid27")).spec
     assert spec.dls_gate and spec.dls_limits and spec.dls_gate_gain == 0.5
     assert spec.collision_repel == 0.01
+    with pytest.raises(ValueError, match="dls_residual"):
+        ActorSpec.from_dict({**spec.to_dict(), "dls_residual": True})
 
 
 def test_update_changes_actor_and_critic_and_targets_copy_on_schedule():
@@ -204,17 +208,15 @@ def test_apg_update_and_round_trip(tmp_path, w_dynamic):
         torch.testing.assert_close(p, q, rtol=0, atol=0)
 
 
-@pytest.mark.parametrize("in_training", [False, True])
-def test_apg_repulsion_acts_in_training_only_when_asked_and_always_once_loaded(tmp_path,
-                                                                            in_training):
-    """Off (the default preset): the rollouts and the average see the network alone, exactly
-    as without the repulsion; the policy file rebuilds the actor with it on."""
+def test_apg_repulsion_acts_only_once_loaded(tmp_path):
+    """In training the rollouts and the average see the network alone, exactly as without the
+    repulsion; the policy file rebuilds the actor with it on."""
     from kin_train.policy import atomic_torch_save, policy_from_payload
 
-    tr = _one_step_apg(collision_repel=0.01, repel_in_training=in_training)
+    tr = _one_step_apg(collision_repel=0.01)
     plain = _one_step_apg(collision_repel=0.0)
     assert tr.actor.repel is not None and plain.actor.repel is None
-    assert tr.actor.repel_enabled is in_training and tr.ema.repel_enabled is in_training
+    assert not tr.actor.repel_enabled and not tr.ema.repel_enabled
     obs = tr.env.obs.clone()
     obs[:, :13] = torch.as_tensor(COLLIDE, dtype=obs.dtype)  # a forearm in the torso
     with torch.no_grad():
@@ -222,9 +224,8 @@ def test_apg_repulsion_acts_in_training_only_when_asked_and_always_once_loaded(t
         network = tr.actor._policy_action(obs)
     # the same seed builds the same network: without the switch the trainers take one step
     assert torch.equal(network, plain.actor(obs))
-    assert torch.equal(trained, network) is not in_training
-    if not in_training:
-        assert tr.iterate()[1] == plain.iterate()[1]
+    assert torch.equal(trained, network)
+    assert tr.iterate()[1] == plain.iterate()[1]
     atomic_torch_save(tr.policy(), tmp_path / "p.pt")
     loaded = policy_from_payload(torch.load(tmp_path / "p.pt", weights_only=False))
     assert loaded.spec.collision_repel == 0.01 and loaded.actor.repel_enabled
@@ -241,86 +242,6 @@ def _one_step_apg(**apg):
     cfg = make_config("default", {"env": {"num_envs": 8, "pool_size": 256, "desync_start": False},
                                   "apg": {**base, **apg}})
     return APGTrainer(cfg)
-
-
-def test_apg_dynamic_hinge_grows_with_the_momentum_dip():
-    """dynamic_dip_gain c: the dynamic hinge is relu(min_margin + buffer + c relu(margin -
-    margin_dyn) - margin_dyn), with the momentum ZMP (its own module, from rest) and the
-    quasi-static margin recomputed here from the configurations the env reached (a buffer
-    that keeps the hinge active everywhere, the gate open for motions well away from zero)."""
-    from kin_train.dynamics import MomentumZMP
-    from kin_train.model import KinematicModel
-
-    runs = {}
-    for c in (0.0, 3.0):
-        tr = _one_step_apg(w_dynamic=100.0, dynamic_buffer=0.5, dynamic_dip_gain=c)
-        with torch.no_grad():
-            tr.actor.net[-1].bias[-1] = 10.0
-        q0 = tr.env.q.detach().clone()
-        runs[c] = (tr.iterate()[1]["dynamic"], q0, tr.env.q.detach().clone())
-    (d0, q0, q1), (d3, q0b, q1b) = runs[0.0], runs[3.0]
-    torch.testing.assert_close(q0, q0b, rtol=0, atol=0)  # the same start and step
-    torch.testing.assert_close(q1, q1b, rtol=0, atol=0)
-    zmp = MomentumZMP(KinematicModel(R27, dtype=torch.float32), R27.control_dt)
-    zmp.restart(q0)
-    _, margin_dyn = zmp.step(q1)
-    dip = torch.relu(KinematicModel(R27, dtype=torch.float32)(q1).margin - margin_dyn)
-    assert float(dip.max()) > 1e-3  # the open gate's step moves the ZMP by millimetres
-    assert d0 == pytest.approx(float((0.01 + 0.5 - margin_dyn).mean()), rel=1e-4)
-    assert d3 - d0 == pytest.approx(3.0 * float(dip.mean()), rel=1e-3)
-
-
-def test_apg_dynamic_outer_fraction_sets_the_momentum_hinge_apart():
-    """dynamic_outer_fraction: None gives the momentum hinge the ZMP hinges' gentle slope,
-    1 the plain hinge relu(b - x) on its clearance x = margin_dyn - min_margin (recomputed
-    here from the momentum ZMP from rest at the configurations the env reached), while the
-    stability hinge stays gentle; 0 is rejected."""
-    from kin_train.dynamics import MomentumZMP
-    from kin_train.model import KinematicModel
-
-    gentle = dict(w_dynamic=100.0, dynamic_buffer=0.5, zmp_outer_fraction=0.3, hinge_inner=0.03)
-    out = {}
-    for f in (None, 1.0):
-        tr = _one_step_apg(**gentle, dynamic_outer_fraction=f)
-        q0 = tr.env.q.detach().clone()
-        out[f] = (tr.iterate()[1], q0, tr.env.q.detach().clone())
-    (s_none, q0, q1), (s_one, _, _) = out[None], out[1.0]
-    zmp = MomentumZMP(KinematicModel(R27, dtype=torch.float32), R27.control_dt)
-    zmp.restart(q0)
-    x = zmp.step(q1)[1] - 0.01
-    assert s_one["dynamic"] == pytest.approx(float(torch.relu(0.5 - x).mean()), rel=1e-4)
-    soft = 0.3 * torch.relu(0.5 - x) + 0.7 * torch.relu(0.03 - x)
-    assert s_none["dynamic"] == pytest.approx(float(soft.mean()), rel=1e-4)
-    assert s_none["stability"] == pytest.approx(s_one["stability"], rel=1e-6)
-    with pytest.raises(ValueError, match="dynamic_outer_fraction"):
-        _one_step_apg(dynamic_outer_fraction=0.0)
-
-
-@pytest.mark.parametrize("fraction", [1.0, 0.3])
-def test_apg_hinges_keep_their_full_slope_near_the_limit(fraction):
-    """zmp_outer_fraction, collision_outer_fraction f: the stability and collision hinges are
-    f relu(b - x) + (1 - f) relu(min(inner, b) - x) on the clearance x (margin beyond the
-    minimum, minus the box depth), recomputed here from the state the env reached; f = 1 is
-    the plain hinge (here the collision hinge's f is the square of the ZMP hinges'). Buffers
-    that keep the hinges active everywhere and an inner zone that some pairs enter."""
-    tr = _one_step_apg(zmp_outer_fraction=fraction, collision_outer_fraction=fraction ** 2,
-                       hinge_inner=0.03, stability_buffer=0.5, collision_buffer=0.5)
-    stats = tr.iterate()[1]
-    st, f = tr.env.state, fraction
-
-    def expect(x: torch.Tensor, f: float) -> torch.Tensor:
-        return f * torch.relu(0.5 - x) + (1 - f) * torch.relu(0.03 - x)
-
-    x_coll = -st.pair_depth.detach()
-    assert bool((x_coll < 0.03).any())  # some pairs inside the inner zone
-    stab = expect(st.margin.detach() - 0.01, f).mean()
-    coll = expect(x_coll, f**2).sum(-1).mean()
-    assert stats["stability"] == pytest.approx(float(stab), rel=1e-5)
-    assert stats["collision"] == pytest.approx(float(coll), rel=1e-5)
-    with pytest.raises(ValueError, match="zmp_outer_fraction"):
-        _one_step_apg(zmp_outer_fraction=0.0)
-    with pytest.raises(ValueError, match="collision_outer_fraction"):
-        _one_step_apg(collision_outer_fraction=1.5)
 
 
 def test_apg_precision_term_adds_its_formula():
@@ -410,15 +331,14 @@ def test_help_lists_every_config_field():
             assert f"--{prefix}{f.name}" in out, f.name
 
 
-def test_flags_parse_optional_fields_by_their_annotation():
-    """A field that defaults to None (`float | None`) takes a flag typed by its annotation."""
+def test_flags_parse_fields_by_their_annotation():
+    """Tuple fields take several values, the others one typed by the field's annotation."""
     from kin_train.train import CLI_ARGS, build_parser, config_overrides
 
-    args = build_parser().parse_args(["--apg.dynamic_outer_fraction", "1", "--apg.horizon", "4"])
+    args = build_parser().parse_args(["--apg.hidden", "8", "8", "--apg.horizon", "4"])
     over = config_overrides(args, skip=CLI_ARGS)
-    assert over == {"apg": {"dynamic_outer_fraction": 1.0, "horizon": 4}}
-    assert isinstance(over["apg"]["dynamic_outer_fraction"], float)
-    assert make_config("default", over).apg.dynamic_outer_fraction == 1.0
+    assert over == {"apg": {"hidden": (8, 8), "horizon": 4}}
+    assert make_config("default", over).apg.hidden == (8, 8)
 
 
 def test_kill_and_resume(tmp_path):
@@ -635,59 +555,6 @@ def test_apg_teacher_heads_for_checked_goal_configurations(tmp_path):
     assert s1 == [tr2.iterate()[1]["loss"] for _ in range(2)]
 
 
-def test_apg_dls_teacher_takes_the_gated_step_where_it_finishes(tmp_path):
-    """teacher_dls_steps: a stalled environment gets the gated DLS step as its target exactly
-    where following clip(k h) in the env (its own stepping, flags and tolerance) reaches both
-    goals with every step valid; the others keep the segment check; the target is the gated
-    step at the observation given, the term zero where the action is the target; a
-    checkpoint resumes which rows follow the step."""
-    from kin_train.apg import APGTrainer
-    from kin_train.env import EnvConfig, ReachEnv
-    from kin_train.networks import DLSFeatures
-    from kin_train.policy import atomic_torch_save, safe_torch_load
-
-    cfg = make_config("default", {"env": {"num_envs": 16, "pool_size": 512,
-                                          "desync_start": False},
-                                  "apg": {"horizon": 2, "compile": False, "hidden": (16,),
-                                          "w_dynamic": 0.0, "w_teacher": 0.1,
-                                          "teacher_after": 0, "teacher_pool": 4096,
-                                          "teacher_dls_steps": 40}})
-    tr = APGTrainer(cfg)
-    t, env, gain = tr.teacher, tr.env, cfg.apg.dls_gate_gain
-    t.assign(env)
-    # the reference: the env's own steps from the same states
-    ref = ReachEnv(EnvConfig(num_envs=16, pool_size=64, auto_reset=False),
-                   model=KinematicModel(R27))
-    hint = DLSFeatures(R27, limits=True)
-    obs = ref.set_state(env.q.detach().clone(), env.goals.clone())
-    start = (ref.state.hands - env.goals).norm(dim=-1).amax(-1) > cfg.env.tolerance
-    ok = torch.ones(16, dtype=torch.bool)
-    for _ in range(40):
-        with torch.no_grad():
-            obs, _, _, _, info = ref.step((gain * hint(obs)).clamp(-1.0, 1.0))
-        ok &= ~(info["collided"] | info["unstable"])
-    finishes = ok & (info["dist"].amax(-1) < cfg.env.tolerance)
-    assert 2 <= int((finishes & start).sum()) <= 14  # both kinds among 16 fresh pairs
-    assert torch.equal(t.dls, finishes & start) and t.assigned_dls == int(t.dls.sum())
-    assert (t.active | t.dls).sum() > t.dls.sum()  # some rows go on to a segment
-    step = (gain * hint(env.obs)).clamp(-1.0, 1.0)
-    target = t.target(env.q, env.obs)
-    torch.testing.assert_close(target[t.dls], step[t.dls])
-    seg = t.active & ~t.dls
-    direction = (t.q_star - env.q)[seg] / t.step
-    torch.testing.assert_close(target[seg] * direction.abs().amax(-1, keepdim=True), direction,
-                               atol=1e-4, rtol=1e-4)  # segments as before, at full speed
-    assert (t.loss(target, env.q, env.obs) == 0).all()
-    with pytest.raises(ValueError, match="observations"):
-        t.target(env.q)
-    tr.iterate()
-    atomic_torch_save(tr.state_dict(), tmp_path / "ck.pt")
-    tr2 = APGTrainer(cfg)
-    tr2.load_state_dict(safe_torch_load(tmp_path / "ck.pt"))
-    assert torch.equal(tr2.teacher.dls, t.dls) and tr2.teacher.assigned_dls == t.assigned_dls
-    assert tr.iterate()[1]["loss"] == tr2.iterate()[1]["loss"]
-
-
 def test_dls_hint_leaves_out_joints_pushed_past_a_limit():
     """With limits, a joint at its lower limit that the plain DLS step drives further down gets
     no motion, and the others equal an independent damped solve without that joint (numpy);
@@ -724,48 +591,6 @@ def test_dls_hint_leaves_out_joints_pushed_past_a_limit():
     assert not torch.allclose(hint.float(), plain(obs)[0])
 
 
-def test_apg_joint_limit_hinge_adds_its_formula():
-    """w_limit adds w * sum_j relu(buffer - room_j) at the step's configuration (same seed:
-    same envs, same first action), and the term is reported."""
-    plain = _one_step_apg(w_limit=0.0, limit_buffer=0.5)
-    limited = _one_step_apg(w_limit=2.0, limit_buffer=0.5)
-    t0, t1 = plain.iterate()[1], limited.iterate()[1]
-    q = limited.env.q
-    room = torch.minimum(q - limited.model.lower, limited.model.upper - q)
-    expect = float(torch.relu(0.5 - room).sum(-1).mean())
-    assert expect > 0
-    assert t0["limit"] == 0.0
-    assert t1["limit"] == pytest.approx(expect, rel=1e-5)
-    assert t1["loss"] - t0["loss"] == pytest.approx(2.0 * expect, rel=1e-4)
-
-
-@pytest.mark.parametrize("gate_gain", [None, 0.5])
-def test_apg_hint_teacher_adds_its_formula(gate_gain):
-    """w_hint adds w * sum_j (a_j - clip(k h_j, -1, 1))^2 with h the limit-aware DLS step and k
-    the gated actor's gain (1 without a gate), on the environments past teacher_after and
-    outside the tolerance (here all of them), with a the actor's first action (same seed: same
-    envs, same initial actor)."""
-    from kin_train.networks import DLSFeatures
-
-    gate = {"dls_gate": gate_gain is not None, "dls_gate_gain": gate_gain or 1.0}
-    plain = _one_step_apg(w_hint=0.0, teacher_after=0, **gate)
-    hinted = _one_step_apg(w_hint=2.0, teacher_after=0, **gate)
-    obs = hinted.env.obs
-    with torch.no_grad():
-        action = hinted.actor(obs)
-        target = ((gate_gain or 1.0) * DLSFeatures(R27, limits=True)(obs)).clamp(-1, 1)
-    from kin_train.observation import split_observation
-
-    o = split_observation(obs)
-    hands = torch.stack([o["hand_left"], o["hand_right"]], dim=1)
-    assert bool(((hinted.env.goals - hands).norm(dim=-1).amax(-1) > 0.01).all())
-    expect = float(((action - target) ** 2).sum(-1).mean())
-    t0, t1 = plain.iterate()[1], hinted.iterate()[1]
-    assert expect > 0.1 and t0["hint"] == 0.0
-    assert t1["hint"] == pytest.approx(expect, rel=1e-4)
-    assert t1["loss"] - t0["loss"] == pytest.approx(2.0 * expect, rel=1e-3)
-
-
 @pytest.mark.parametrize("gain", [1.0, 0.5])
 def test_gated_actor_mixes_its_action_with_the_dls_step(gain):
     """dls_gate: with the gate shut the action is the plain tanh head, open it is the clipped
@@ -794,81 +619,11 @@ def test_gated_actor_mixes_its_action_with_the_dls_step(gain):
         torch.testing.assert_close(actor(obs), (1 - g) * torch.tanh(out[:, :13]) + g * hint,
                                    atol=1e-6, rtol=1e-6)
         torch.testing.assert_close(actor.gate_value(obs), g.squeeze(-1))
-    with pytest.raises(ValueError, match="alternatives"):
-        MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_residual=True), R27)
     with pytest.raises(ValueError, match="no gate"):
         MLPActor(ActorSpec(kind="mlp", hidden=(32,)), R27).gate_value(obs)
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="dls_gate_gain"):
             MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=bad), R27)
-
-
-def test_gate_clip_caps_the_gated_step():
-    """dls_gate_clip c: the open gate's action is clip(k h, -c, c) with h from DLSFeatures
-    itself (some joints at the cap, some inside it); c outside (0, 1] is refused."""
-    from kin_train.networks import ActorSpec, DLSFeatures, MLPActor
-
-    torch.manual_seed(0)
-    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=0.5,
-                               dls_gate_clip=0.3), R27)
-    obs = torch.randn(8, 30) * 0.1
-    obs[:, 19:25] += 0.3
-    with torch.no_grad():
-        actor.net[-1].bias[-1] = 60.0  # open
-    expect = (0.5 * DLSFeatures(R27)(obs)).clamp(-0.3, 0.3)
-    assert (expect.abs() == 0.3).any() and (expect.abs() < 0.29).any()
-    torch.testing.assert_close(actor(obs), expect, atol=1e-6, rtol=0)
-    for bad in (0.0, 1.2):
-        with pytest.raises(ValueError, match="dls_gate_clip"):
-            MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_clip=bad), R27)
-
-
-def test_null_space_gate_leaves_the_hands_to_the_dls_step():
-    """dls_gate_null: open, the network's part of the action moves the hands by at most the
-    damping's residue of what it would move them alone (FK finite differences of the real
-    model, not the actor's Jacobian), while still moving the joints; shut, the action is the
-    plain network's; the mixture follows its formula. Without a gate it is refused."""
-    from kin_train.model import KinematicModel
-    from kin_train.networks import ActorSpec, MLPActor
-
-    torch.manual_seed(0)
-    model = KinematicModel(R27, dtype=torch.float64)
-    actor = MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate=True, dls_gate_gain=0.5,
-                               dls_limits=True, dls_gate_null=True), R27).double()
-    q = model.lower + (model.upper - model.lower) * torch.rand(8, 13, dtype=torch.float64)
-    s = model(q)
-    goals = s.hands + 0.05 * torch.randn(8, 2, 3, dtype=torch.float64)
-    obs = torch.cat([q, s.hands.reshape(8, 6), goals.reshape(8, 6), torch.zeros(8, 5,
-                                                                       dtype=torch.float64)], -1)
-    last = actor.net[-1]
-    with torch.no_grad():
-        last.weight.mul_(300.0)  # a network action well away from zero
-    x = torch.cat([actor.normalizer(obs), actor.dls(obs)], dim=-1)
-    scale = model.velocity_limit  # actions to rad/s
-
-    def hand_rate(action: torch.Tensor) -> torch.Tensor:  # d hands / d t (N, 6), FD of the FK
-        h = 1e-6
-        return ((model(q + h * action * scale).hands - model(q - h * action * scale).hands)
-                .reshape(8, 6) / (2 * h))
-
-    for bias in (-60.0, 60.0, 0.3):
-        with torch.no_grad():
-            last.bias[-1] = bias
-        out = actor.net(x)
-        g = torch.sigmoid(out[:, 13:])
-        u = torch.tanh(out[:, :13])
-        step = (0.5 * actor.dls(obs)).clamp(-1, 1)
-        network = actor(obs) - g * step  # the network's part
-        if bias == -60.0:
-            torch.testing.assert_close(actor(obs), u, atol=1e-12, rtol=0)
-        if bias == 60.0:
-            moved, alone = hand_rate(network).norm(dim=-1), hand_rate(u).norm(dim=-1)
-            assert (moved < 0.05 * alone).all() and (alone > 0.1).all()
-            assert (network.abs().amax(-1) > 0.05).all()  # joints move
-        null = actor.dls.null_space(*actor.dls.solve(obs)[1:], u)
-        torch.testing.assert_close(actor(obs), g * step + (1 - g) * u + g * null)
-    with pytest.raises(ValueError, match="needs dls_gate"):
-        MLPActor(ActorSpec(kind="mlp", hidden=(32,), dls_gate_null=True), R27)
 
 
 def test_gated_actor_trains_and_round_trips_as_a_policy():

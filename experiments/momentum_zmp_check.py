@@ -1,6 +1,6 @@
 """How well the training model's momentum ZMP matches MuJoCo's, on a policy's kinematic plans.
 
-    python benchmarks/momentum_zmp_check.py [--checkpoint C] [--goals runs/transfer_goals.npz]
+    python experiments/momentum_zmp_check.py [--checkpoint C] [--goals runs/transfer_goals.npz]
 
 Rolls the policy out kinematically on the goal file, then computes the support-polygon margin
 of the ZMP with its momentum terms along every plan twice: with `kin_train.dynamics.MomentumZMP`
@@ -17,12 +17,13 @@ import numpy as np
 import torch
 
 from dyn_test.analysis import CommandedZMP
-from dyn_test.scene import build_model
+from dyn_test.scene import Scene
 from kin_train.dynamics import MomentumZMP
 from kin_train.env import EnvConfig
 from kin_train.model import KinematicModel
 from kin_train.policy import default_policy_path
 from kin_train.rollout import rollout
+from robot import load_robot
 
 
 def main() -> None:
@@ -34,12 +35,12 @@ def main() -> None:
     goals = np.load(args.goals)
     traj = rollout(args.checkpoint or str(default_policy_path()), goals["q_start"], goals["goals"])
     Q = traj.q.double()  # (T+1, N, 13)
-    model = KinematicModel(dtype=torch.float64)
+    model = KinematicModel(load_robot("humanoid27"), dtype=torch.float64)
     mz = MomentumZMP(model, EnvConfig().dt)
     mz.restart(Q[0])
     ours = torch.stack([model(Q[0]).margin] + [mz.step(Q[k])[1] for k in range(1, len(Q))])
     ours = ours.numpy()
-    cz = CommandedZMP(build_model())
+    cz = CommandedZMP(Scene.build(model.robot))
     ref = np.stack([cz(Q[:, i].numpy())[1] for i in range(Q.shape[1])], axis=1)
     worst = np.abs(ours - ref).max(0)
     floor = EnvConfig().min_margin

@@ -1,6 +1,6 @@
 """Where a policy's failures end: at joint limits, near the constraints, or simply stopped.
 
-    python benchmarks/stalls.py [--checkpoint C] [--goals runs/eval_goals.npz] [--steps 60]
+    python experiments/stalls.py [--checkpoint C] [--goals runs/eval_goals.npz] [--steps 60]
 
 Rolls the policy out on the goal file (150 steps, float32, no shield), takes the pairs that end
 with a hand more than 1 cm from its goal, and reports for them: how many end with a joint
@@ -30,6 +30,7 @@ from kin_train.model import KinematicModel
 from kin_train.networks import DLSFeatures
 from kin_train.policy import default_policy_path, load_policy
 from kin_train.rollout import rollout
+from robot import load_robot
 
 
 def main() -> None:
@@ -41,7 +42,7 @@ def main() -> None:
     torch.set_num_threads(1)
     cfg = EnvConfig()
     data = np.load(args.goals)
-    model = KinematicModel(dtype=torch.float32)
+    model = KinematicModel(load_robot("humanoid27"), dtype=torch.float32)
     policy = load_policy(args.checkpoint or str(default_policy_path()))
     traj = rollout(policy, data["q_start"], data["goals"], model=model)
     end_dist = traj.dist[-1].amax(-1)
@@ -57,7 +58,7 @@ def main() -> None:
         model.velocity_limit * cfg.dt).amax(-1)  # |a|_inf of the last step
 
     env = ReachEnv(EnvConfig(num_envs=n, pool_size=64, auto_reset=False))
-    hint = DLSFeatures(limits=True)
+    hint = DLSFeatures(model.robot, limits=True)
     ok = torch.ones(n, dtype=torch.bool)
     obs = env.set_state(q, goals)
     gate = None

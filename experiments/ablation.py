@@ -1,8 +1,9 @@
 """Ablation at equal wall-clock: train each variant for the same budget, evaluate on held-out pairs.
 
-    python benchmarks/ablation.py --budget 300 --pairs 300 --out runs/ablation
+    python experiments/ablation.py --budget 300 --pairs 300 --out runs/ablation
 
-Variants are presets with config overrides (see VARIANTS). Each is trained through the
+Variants are the default preset with config overrides (see VARIANTS); `_U` holds the one that
+was the `ungated` preset, the default until the gated actor replaced it. Each is trained through the
 training CLI with the same seed and thread count, two at a time (one thread each), then its
 policy is rolled out on the same held-out goal file (seed 77) and judged with the evaluation
 metrics: success at 1 cm and 2 cm (both hands, no unstable or colliding step), median final
@@ -30,7 +31,13 @@ import torch
 _NT = ["--apg.w_teacher", "0"]
 _OLD = ["--apg.w_dynamic", "0", "--apg.ema_decay", "0", "--env.desync_start", "false",
         "--apg.w_log_reach", "0", *_NT]
-_U = ["--preset", "ungated"]
+# the ungated recipe: the default preset without the gate, the limit-aware DLS step, the
+# acceleration term and the repulsion, with 1 cm clearances, a weaker precision term and
+# 16-step windows
+_U = ["--preset", "default", "--apg.dls_gate", "false", "--apg.dls_limits", "false",
+      "--apg.dls_gate_gain", "1.0", "--apg.w_log_reach", "0.01", "--apg.collision_buffer", "0.01",
+      "--apg.dynamic_buffer", "0.01", "--apg.w_accel", "0", "--apg.horizon", "16",
+      "--apg.collision_repel", "0"]
 # the gated rows: the default preset as it was before its collision clearance went to 1.5 cm
 # (each row undoes what the rows below it added, so that it reruns its own configuration)
 _D2 = ["--preset", "default", "--apg.collision_buffer", "0.02"]
@@ -120,7 +127,7 @@ def main() -> None:
             p.wait()
     from kin_train.goals import generate_goal_set
 
-    goals = generate_goal_set(args.pairs, 77)
+    goals = generate_goal_set("humanoid27", args.pairs, 77)
     rows = {}
     # the table: every variant trained so far in OUT (--only limits what is trained)
     for n in [n for n in VARIANTS if (dirs[n] / "policy.pt").exists()]:

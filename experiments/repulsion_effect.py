@@ -1,7 +1,7 @@
 """What the actor's collision repulsion changes for given weights: the same policy with the
 repulsion off and at each clearance asked for, on one goal file.
 
-    python benchmarks/repulsion_effect.py [--checkpoint C ...] [--goals runs/eval_goals.npz]
+    python experiments/repulsion_effect.py [--checkpoint C ...] [--goals runs/eval_goals.npz]
         [--clearance 0 0.005 0.01]
 
 For each policy file and clearance b (0 = off) it rebuilds the actor with
@@ -24,6 +24,7 @@ import torch
 from kin_train.evaluate import load_pairs, run_solver
 from kin_train.model import KinematicModel
 from kin_train.policy import atomic_torch_save, default_policy_path, safe_torch_load
+from robot import load_robot
 
 
 def main() -> None:
@@ -35,8 +36,8 @@ def main() -> None:
                         help="repulsion clearances in m (0 = off)")
     args = parser.parse_args()
     torch.set_num_threads(1)
-    q_start, goals = load_pairs(Path(args.goals), None)
-    model64 = KinematicModel(dtype=torch.float64)
+    q_start, goals = load_pairs(Path(args.goals), None, load_robot("humanoid27"))
+    model64 = KinematicModel(load_robot("humanoid27"), dtype=torch.float64)
     print("| policy | repulsion clearance | success 1 cm | paths violating | violating pairs "
           "| rollout s (eager) |")
     print("|---|---|---|---|---|---|")

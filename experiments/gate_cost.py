@@ -1,6 +1,6 @@
 """What the training loss says about opening a gated policy's gate where the policy fails.
 
-    python benchmarks/gate_cost.py [--checkpoint C] [--goals runs/eval_goals.npz]
+    python experiments/gate_cost.py [--checkpoint C] [--goals runs/eval_goals.npz]
                                    [--shifts 0 2 4 8] [--apg.FIELD VALUE ...]
 
 Rolls the policy out on the goal file (150 steps, float32, no shield) and takes the pairs that
@@ -12,7 +12,7 @@ most failures end) with the gate's logit shifted by each `--shift` (0: the polic
 8: the gate held open, the action is the gated DLS step), and prints every weighted term of
 the loss. Where opening the gate lowers the reach term but raises the total, the loss itself
 keeps the gate shut: the failure is what the objective asks for, not a missed optimum.
-`--apg.zmp_outer_fraction 0.02` (any APGConfig field, typed as for `kin_train.train`)
+`--apg.w_collision 50` (any APGConfig field, typed as for `kin_train.train`)
 prices the same motions under another objective.
 """
 
@@ -49,7 +49,8 @@ def main() -> None:
     if not getattr(policy.actor, "gate", False):
         raise SystemExit("gate_cost: the policy has no gate (dls_gate is off)")
     data = np.load(args.goals)
-    traj = rollout(policy, data["q_start"], data["goals"], model=KinematicModel(dtype=torch.float32))
+    traj = rollout(policy, data["q_start"], data["goals"],
+                   model=KinematicModel(policy.robot, dtype=torch.float32))
     fail = (~from_trajectory(traj).succeeded(EnvConfig().tolerance)).nonzero().squeeze(1)
     n = fail.numel()
     if n == 0:
