@@ -72,20 +72,29 @@ def _field_docs(cls) -> dict[str, str]:
     return docs
 
 
-def add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = "") -> None:
+#: The flags `--help` shows; `--help-all` shows every field.
+COMMON_FLAGS = ("robot", "seed", "time_budget_s", "max_updates", "validate_every", "threads",
+                "device", "env.num_envs", "apg.horizon", "apg.lr")
+
+
+def add_config_flags(parser: argparse.ArgumentParser, obj: Any, prefix: str = "",
+                     show: tuple[str, ...] | None = None) -> None:
     """One `--PREFIXFIELD` flag per field of the config dataclass `obj` (nested ones with a
-    dotted prefix), typed like the field, default None (not given), the field's docstring as
-    help. `config_overrides` turns the parsed flags back into make_config's nested dict."""
+    dotted prefix), typed like the field, default None (not given), the field's docstring and
+    its value in `obj` as help; only the flags in `show` are listed (None: all).
+    `config_overrides` turns the parsed flags back into make_config's nested dict."""
     docs = _field_docs(type(obj))
     hints = typing.get_type_hints(type(obj))
     for f in fields(obj):
         value = getattr(obj, f.name)
         name = f"{prefix}{f.name}"
         if is_dataclass(value):
-            add_config_flags(parser, value, f"{name}.")
+            add_config_flags(parser, value, f"{name}.", show)
             continue
         # argparse %-formats help strings: a literal percent sign must be doubled
-        help_text = f"{docs.get(f.name, '')} (default preset value: {value!r})".replace("%", "%%")
+        help_text = f"{docs.get(f.name, '')} (default preset: {value!r})".replace("%", "%%")
+        if show is not None and name not in show:
+            help_text = argparse.SUPPRESS
         if isinstance(value, bool):
             parser.add_argument(f"--{name}", type=lambda s: s.lower() in ("1", "true", "yes"),
                                 default=None, metavar="BOOL", help=help_text)
@@ -116,14 +125,19 @@ def config_overrides(args: argparse.Namespace, skip: tuple[str, ...] = ()) -> di
     return out
 
 
-CLI_ARGS = ("preset", "run_dir", "resume", "quiet")  # build_parser's arguments that are no field
+CLI_ARGS = ("preset", "run_dir", "resume", "quiet", "help_all")  # build_parser's arguments that are no field
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(full_help: bool = False) -> argparse.ArgumentParser:
+    """The CLI; its `--help` lists the common settings, `--help-all` (full_help) every one."""
     parser = argparse.ArgumentParser(
         prog="python -m kin_train.train",
-        description="Train a multi-goal IK policy on the batched kinematic model.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        description="Train a multi-goal IK policy on the batched kinematic model. "
+                    + ("Every setting:" if full_help else
+                       "The common settings (--help-all lists all of them, each with the "
+                       "default preset's value; other presets: kin_train/config.py)."))
+    parser.add_argument("--help-all", action="store_true",
+                        help="list every setting of the training configuration")
     parser.add_argument("--preset", default=None, choices=sorted(PRESETS),
                         help="configuration preset (default: default); flags below override "
                              "its fields; not with --resume, whose run folder holds its own")
@@ -132,7 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--resume", type=Path, default=None,
                         help="continue the run in this folder from its checkpoint")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_flags(parser, TrainConfig())
+    add_config_flags(parser, make_config("default"), show=None if full_help else COMMON_FLAGS)
     return parser
 
 
@@ -375,6 +389,9 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    if args.help_all:
+        build_parser(full_help=True).print_help()
+        return 0
     run_dir = args.resume or args.run_dir
     try:
         if args.resume and args.preset is not None:

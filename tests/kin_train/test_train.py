@@ -317,18 +317,23 @@ def test_cli_end_to_end_writes_checkpoint_csv_and_plots(tmp_path):
     assert _cli(*TINY, "--max_episodes", "12", "--run-dir", str(run)).returncode != 0
 
 
-def test_help_lists_every_config_field():
+def test_help_is_short_and_help_all_lists_every_config_field_with_true_defaults():
     from dataclasses import fields
 
     from kin_train.config import APGConfig, DDPGConfig, EnvConfig, TrainConfig
 
-    out = _cli("--help").stdout
+    short, full = _cli("--help").stdout, _cli("--help-all").stdout
+    assert len(short.splitlines()) < 80 and "--apg.w_teacher" not in short
     for prefix, cls in (("", TrainConfig), ("env.", EnvConfig), ("ddpg.", DDPGConfig),
                         ("apg.", APGConfig)):
         for f in fields(cls):
             if f.name in ("env", "ddpg", "apg"):
                 continue
-            assert f"--{prefix}{f.name}" in out, f.name
+            assert f"--{prefix}{f.name}" in full, f.name
+    # the values shown are the default preset's, not the dataclass defaults it overrides
+    squashed = " ".join(full.split())
+    assert "--env.num_envs ENV.NUM_ENVS Number of environments stepped at once (N). " \
+           "(default preset: 1024)" in squashed
 
 
 def test_flags_parse_fields_by_their_annotation():
