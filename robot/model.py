@@ -493,6 +493,27 @@ class RobotModel:
         return {k: self.T_world_base @ v for k, v in
                 self.link_poses_base(self.full_pose(q)).items()}
 
+    def world_to_base(self, points: np.ndarray) -> np.ndarray:
+        """Points `(..., 3)` from the world frame to the base (URDF root link) frame, the
+        frame a robot's own software usually works in."""
+        T = np.linalg.inv(self.T_world_base)
+        return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
+
+    def base_to_world(self, points: np.ndarray) -> np.ndarray:
+        """Points `(..., 3)` from the base frame to the world frame (goals for the solvers)."""
+        T = self.T_world_base
+        return np.asarray(points, dtype=float) @ T[:3, :3].T + T[:3, 3]
+
+    def all_joints(self, q: np.ndarray) -> np.ndarray:
+        """Configurations `(..., n)` of the controlled joints -> `(..., J)` of every movable
+        joint in `self.movable` order, the held ones at the standing pose (mimic joints
+        following their masters): what a hardware or ROS controller is sent."""
+        q = np.asarray(q, dtype=float)
+        flat = q.reshape(-1, self.n)
+        out = np.array([[pose[name] for name in self.movable]
+                        for pose in (self.full_pose(row) for row in flat)])
+        return out.reshape(*q.shape[:-1], len(self.movable))
+
     def point_world(self, point: Point, poses: dict[str, np.ndarray]) -> np.ndarray:
         T = poses[point.link]
         return T[:3, :3] @ np.asarray(point.offset) + T[:3, 3]

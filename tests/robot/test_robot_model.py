@@ -237,3 +237,28 @@ def test_explicit_soles_replace_the_footprint(tmp_path):
         polygon_area(g1.support_polygon), rel=0.03)
     np.testing.assert_allclose(explicit.T_world_base[:3, 3], g1.T_world_base[:3, 3], atol=5e-3)
     assert len(explicit.support_polygon) == 4
+
+
+def test_frames_and_named_configurations_for_hardware():
+    """Goals move between the world and the base (URDF root) frame exactly; a configuration of
+    the controlled joints expands to every joint by name, held ones at the standing pose."""
+    poppy = robot.load_robot("poppy_humanoid")
+    q = _random_q(poppy, 3, 9).numpy()
+    hands = KinematicModel(poppy, dtype=torch.float64)(torch.as_tensor(q)).hands.numpy()
+    base = poppy.world_to_base(hands)
+    np.testing.assert_allclose(poppy.base_to_world(base), hands, atol=1e-12)
+    # in the base frame the hand is where the URDF's own chain puts it (yourdfpy)
+    import yourdfpy
+
+    urdf = yourdfpy.URDF.load(str(poppy.urdf_path), build_scene_graph=True, load_meshes=False)
+    urdf.update_cfg(dict(zip(poppy.movable, poppy.all_joints(q[0]), strict=True)))
+    T = urdf.get_transform(poppy.hands[0].link, urdf.base_link)
+    np.testing.assert_allclose(T[:3, :3] @ np.asarray(poppy.hands[0].offset) + T[:3, 3],
+                               base[0, 0], atol=1e-9)
+    full = poppy.all_joints(q)
+    assert full.shape == (3, 25)
+    for k, name in enumerate(poppy.movable):
+        if name in poppy.controlled:
+            np.testing.assert_allclose(full[:, k], q[:, poppy.controlled.index(name)])
+        else:
+            assert (full[:, k] == poppy.standing[name]).all()
