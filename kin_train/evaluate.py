@@ -8,20 +8,19 @@ unstable / collided flags of every trajectory, steps_to_reach, iterations, ...) 
 PREFIX.json (the metrics of `kin_train.metrics` plus the solver's settings), both atomically,
 and prints a table. Without --checkpoint the policy is `default_policy_path()`.
 
-Solvers (--solver): see `SOLVERS`. Every solver starts from the file's `q_start` and is judged
-on its whole path (control steps or iterations) by the same float64 kinematic model, except
-`refine-near-goal`, which stands in for a policy's final states when no trained policy exists:
-it starts from each pair's goal configuration perturbed by joint noise (re-drawn until valid).
+Solvers (--solver): the registry of `kin_train.solvers`. Every solver starts from the file's
+`q_start` and is judged on its whole path (control steps or iterations) by the same float64
+kinematic model, except `refine-near-goal`, which stands in for a policy's final states when
+no trained policy exists: it starts from each pair's goal configuration perturbed by joint
+noise (re-drawn until valid).
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import io
 import json
 import sys
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -32,78 +31,26 @@ from kin_train.env import EnvConfig
 from kin_train.goals import GOAL_SEED_OFFSET, load_goal_file
 from kin_train.metrics import compute_metrics, evaluate_path, metrics_from_arrays, per_pair_arrays
 from kin_train.model import KinematicModel
-from kin_train.networks import MLPActor, compiled_actor
 from kin_train.outputs import prepare_prefix, replace_together
-from kin_train.policy import (
-    CheckpointError,
-    default_policy_path,
-    json_bytes,
-    load_policy,
-)
+from kin_train.policy import CheckpointError, json_bytes, load_policy
 from kin_train.rollout import InputError
+from kin_train.solvers import (
+    MATMUL_DTYPES,
+    NEAR_GOAL_SIGMA,
+    POLICY_SOLVERS,
+    PolicySolver,
+    Solver,
+    make_solver,
+    native_bfloat16,
+)
+from kin_train.solvers import SOLVERS as SOLVER_CLASSES
 from robot import DEFAULT_ROBOT, RobotDescriptionError, RobotModel, load_robot
 from robot.cli import add_robot_argument
 
-#: name -> description (the table's legend).
-SOLVERS: dict[str, str] = {
-    "policy": "learned policy, batched kinematic rollout (150 control steps), as trained",
-    "policy+shield": "the same rollout through kin_train.shield: a step that would leave the "
-                     "valid set is shortened (1/2, 1/4, 1/8 of it) or not taken, and a row "
-                     "sent back stays there",
-    "policy+refine": "shielded policy (its collision repulsion off: the shield keeps every "
-                     "step valid) for its first 60 steps, then kin_train.refine on the "
-                     "configurations it reached",
-    "hybrid": "policy+refine with 4 refinement iterations, then for the pairs it leaves over "
-              "1 mm (or invalid) goal configurations from the nearest of 32768 valid postures "
-              "(DLS), reached by a straight joint-space segment at the velocity limits whose "
-              "every step is checked (kin_train.fallback; the pool's one-off sampling is not "
-              "timed)",
-    "dls": "(a) damped least squares on the 6x13 hand Jacobian, clipped to joint limits; "
-           "stability and collision ignored",
-    "constrained": "(b) constrained IK: batched QP with linearised ZMP-margin and box-depth "
-                   "constraints, line search that rejects violating steps",
-    "mink": "(c) mink differential IK (daqp): hand, CoM and posture tasks; joint, velocity and "
-            "collision-avoidance limits; one pair at a time",
-    "refine-near-goal": "kin_train.refine from goal configuration + N(0, sigma^2) joint noise "
-                        "(valid draws): a stand-in for a policy's final states",
-    "refine-start": "kin_train.refine alone from q_start (its short iteration budget)",
-}
-POLICY_SOLVERS = ("policy", "policy+shield", "policy+refine", "hybrid")
-MATMUL_DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16}
+#: name -> description (the table's legend): the solvers of kin_train.solvers.
+SOLVERS: dict[str, str] = {name: cls.description for name, cls in SOLVER_CLASSES.items()}
 #: `--policy-matmul` choices: a dtype, or "auto" (resolve_matmul).
 MATMUL_CHOICES = ("auto", *MATMUL_DTYPES)
-
-
-def native_bfloat16() -> bool:
-    """Whether this CPU multiplies bfloat16 matrices in hardware (AVX-512 BF16 or AMX tiles).
-    Without them oneDNN emulates bfloat16, and the actor's 1000 x 256 x 256 layer takes about
-    45x longer than in float32 (measured on an AVX2-only AMD EPYC: 0.10 s vs 2.2 ms)."""
-    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
-    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in probes)
-
-
-def resolve_matmul(name: str) -> str:
-    """The actor's matmul dtype for `name` (a key of MATMUL_DTYPES, or "auto": bfloat16 where
-    the CPU has native bfloat16 matmuls, float32 elsewhere)."""
-    if name == "auto":
-        return "bfloat16" if native_bfloat16() else "float32"
-    if name not in MATMUL_DTYPES:
-        raise InputError(f"unknown matmul dtype {name!r}; choose from {', '.join(MATMUL_CHOICES)}")
-    return name
-
-
-#: Policy steps before refinement in `policy+refine` and `hybrid` (without --steps): by then
-#: the policy has done most of what it can (the shipped policy, shielded, on the default set:
-#: 91.6 % within 1 mm after refinement from step 100, 91.3 % from 80, 90.7 % from 60, at 0.90
-#: vs 0.74 ms per pair), and what it would still do by step 100 the hybrid's fallback does
-#: for less (100.0 % from step 60 and from step 100, 1.43 vs 1.54 ms per pair).
-REFINE_AFTER_STEPS = 60
-#: Refinement iterations in `hybrid` (policy+refine: kin_train.refine's 12). Rows a short
-#: refinement leaves go to the fallback, which solves them for less: on the default set (and
-#: on 1000 other pairs, seed 31337) 4 iterations and the fallback took 0.48 s (0.54 s) and
-#: solved 99.9 % (99.9 %), 6 took 0.54 s (0.63 s) for 100.0 % (99.9 %), 12 took 0.70 s for
-#: 100.0 % on the default set.
-HYBRID_REFINE_ITERS = 4
 #: Most pairs per chunk of the policy solvers: a larger set runs in equal chunks (multiples
 #: of 64 rows, so that the vectorised float32 kernels see a chunk's rows in the lanes the
 #: unchunked run gives them; see join_evaluations for what stays equal), with a progress bar,
@@ -114,7 +61,6 @@ HYBRID_REFINE_ITERS = 4
 EVAL_CHUNK = 8192
 #: Per-step arrays `(T+1, N)` of an evaluation; the others are per pair `(N, ...)`.
 STEP_ARRAYS = ("violation", "unstable", "collided")
-NEAR_GOAL_SIGMA = 0.03  # rad
 
 
 class EvaluationError(RuntimeError):
@@ -185,74 +131,6 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
     return Evaluation(solver, metrics, arrays, info or {})
 
 
-def _policy_rollout(checkpoint, q_start, goals, steps, robot: RobotModel, compile: bool = True,
-                    matmul: str = "auto", shield: bool = False, repel: bool = True):
-    """Roll the policy out on all pairs at once. With `compile`, the kinematic model and the
-    actor run under torch.compile; a 2-step warm-up on the same batch pays the one-off
-    compilation first, reported separately as `compile_time_s` (not in the per-pair time).
-    `matmul`: dtype of the MLP actor's layers ('bfloat16': Policy.set_matmul_dtype; 'auto':
-    resolve_matmul; other actors, e.g. the paper's, always run in float32, and the info says
-    so). `shield`: through
-    kin_train.shield (the info counts the pairs it touched, the steps it shortened or held,
-    and the pairs it holds at the end). `repel=False` turns an MLP actor's collision
-    repulsion off (kin_train.avoidance): the refining solvers run the shielded policy, whose
-    every step is valid anyway, and the repulsion would double their rollout's time."""
-    from kin_train.rollout import rollout
-
-    key = (str(checkpoint), id(robot), compile, matmul, repel)
-    if _PREPARED is not None and key in _PREPARED:  # a later chunk of the same run
-        policy, model32, path, matmul, repulsion = _PREPARED[key]
-    else:
-        path = Path(checkpoint) if checkpoint is not None else default_policy_path(robot)
-        policy = load_policy(path, robot)
-        matmul = resolve_matmul(matmul)
-        if not isinstance(policy.actor, MLPActor):
-            matmul = "float32"
-        if matmul != "float32":
-            policy.set_matmul_dtype(MATMUL_DTYPES[matmul])
-        repulsion = getattr(policy.actor, "repel", None) is not None
-        if repulsion and not repel:
-            policy.actor.repel_enabled = repulsion = False
-        model32 = KinematicModel(robot, dtype=torch.float32, compile=compile)
-        if compile:
-            policy.actor = compiled_actor(policy.actor)
-        if _PREPARED is not None:
-            _PREPARED[key] = (policy, model32, path, matmul, repulsion)
-    compile_time = 0.0
-    if compile:
-        t0 = time.perf_counter()
-        rollout(policy, q_start, goals, steps=2, model=model32, shield=shield)
-        compile_time = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    traj = rollout(policy, q_start, goals, steps=steps, model=model32, shield=shield)
-    elapsed = time.perf_counter() - t0
-    q_path = traj.q.detach().cpu().double()
-    info = {"checkpoint": str(path), "steps": int(q_path.shape[0] - 1), "compiled": compile,
-            "compile_time_s": round(compile_time, 2), "policy_matmul": matmul,
-            "shield": shield, "repulsion": repulsion}
-    if shield:
-        info |= {"shielded_steps": int(traj.shielded.sum()),
-                 "shielded_pairs": int(traj.shielded.any(0).sum()),
-                 "held_pairs": int(traj.held.sum())}
-    return q_path, elapsed, info
-
-
-#: While a chunked run is on: the prepared policies and models (`_policy_rollout`) and the
-#: fallback's pool, kept from one chunk to the next.
-_PREPARED: dict | None = None
-
-
-@contextlib.contextmanager
-def _prepared_once():
-    global _PREPARED
-    outer = _PREPARED
-    _PREPARED = {} if outer is None else outer
-    try:
-        yield _PREPARED
-    finally:
-        _PREPARED = outer
-
-
 def chunk_rows(chunk: int | None) -> int | None:
     """`chunk` rounded up to a multiple of 64 (None: no chunking)."""
     if chunk is None:
@@ -262,8 +140,22 @@ def chunk_rows(chunk: int | None) -> int | None:
     return -(-chunk // 64) * 64
 
 
+def solver_settings(name: str, checkpoint=None, steps=None, compile_policy: bool = False,
+                    policy_matmul: str = "auto", goal_configs=None, sigma: float = NEAR_GOAL_SIGMA,
+                    seed: int = 0) -> dict:
+    """The settings of the evaluation's options that solver `name` takes."""
+    if name in POLICY_SOLVERS:
+        return {"checkpoint": checkpoint, "steps": steps, "compile": compile_policy,
+                "matmul": policy_matmul}
+    if name == "refine-near-goal":
+        if goal_configs is None:
+            raise EvaluationError("refine-near-goal needs the goal configurations of the file")
+        return {"goal_configs": goal_configs, "sigma": sigma, "seed": seed}
+    return {}
+
+
 def run_solver(
-    solver: str,
+    solver: str | Solver,
     q_start: np.ndarray | torch.Tensor,
     goals: np.ndarray | torch.Tensor,
     checkpoint: Path | str | None = None,
@@ -277,112 +169,52 @@ def run_solver(
     chunk: int | None = EVAL_CHUNK,
     progress: bool = True,
 ) -> Evaluation:
-    """Run `solver` (a key of SOLVERS) on all pairs and judge it with the float64 `model64`
+    """Run `solver` (a name in SOLVERS with the options below, or a built
+    `kin_train.solvers.Solver`) on all pairs and judge it with the float64 `model64`
     (default: one of the checkpoint's robot, else of the default robot).
 
     The policy solvers run sets of more than `chunk` pairs (rounded up to a multiple of 64;
-    None: all at once) in equal chunks of at most that many, with a progress bar on stderr
-    unless not `progress` (`join_evaluations`).
+    None: all at once) in equal chunks of at most that many, one solver object for all, with a
+    progress bar on stderr unless not `progress` (`join_evaluations`).
 
     Raises CheckpointError for a bad or missing policy, InputError for bad inputs and
     EvaluationError when the solver cannot run on this file."""
-    from kin_train.refine import perturbed_valid, refine
-
-    if solver not in SOLVERS:
-        raise InputError(f"unknown solver {solver!r}; choose from {', '.join(SOLVERS)}")
-    if model64 is None:
-        robot = load_policy(checkpoint).robot if checkpoint is not None else \
-            load_robot(DEFAULT_ROBOT)
-        model64 = KinematicModel(robot, dtype=torch.float64)
+    if isinstance(solver, Solver):
+        model64 = solver.model64
+    else:
+        if solver not in SOLVERS:
+            raise InputError(f"unknown solver {solver!r}; choose from {', '.join(SOLVERS)}")
+        if model64 is None:
+            robot = load_policy(checkpoint).robot if checkpoint is not None else \
+                load_robot(DEFAULT_ROBOT)
+            model64 = KinematicModel(robot, dtype=torch.float64)
+        settings = solver_settings(solver, checkpoint, steps, compile_policy, policy_matmul,
+                                   goal_configs, sigma, seed)
+        try:
+            solver = make_solver(solver, model64, **settings)
+        except ValueError as exc:
+            raise InputError(str(exc)) from exc
+        except RuntimeError as exc:
+            raise EvaluationError(str(exc)) from exc
     q0 = torch.as_tensor(np.asarray(q_start), dtype=torch.float64)
     g = torch.as_tensor(np.asarray(goals), dtype=torch.float64)
     n = q0.shape[0]
 
     rows = chunk_rows(chunk)
-    if solver in POLICY_SOLVERS and rows is not None and n > rows:
+    if isinstance(solver, PolicySolver) and rows is not None and n > rows:
         from tqdm import tqdm
 
         count = -(-n // rows)
         rows = chunk_rows(-(-n // count))  # equal chunks: no small last one
         parts = []
-        with _prepared_once(), tqdm(total=n, desc=solver, unit="pairs", file=sys.stderr,
-                                    disable=not progress, dynamic_ncols=True) as bar:
+        with tqdm(total=n, desc=solver.name, unit="pairs", file=sys.stderr,
+                  disable=not progress, dynamic_ncols=True) as bar:
             for lo in range(0, n, rows):
-                parts.append(run_solver(solver, q0[lo:lo + rows], g[lo:lo + rows],
-                                        checkpoint=checkpoint, steps=steps, model64=model64,
-                                        compile_policy=compile_policy,
-                                        policy_matmul=policy_matmul, chunk=None))
+                parts.append(run_solver(solver, q0[lo:lo + rows], g[lo:lo + rows], chunk=None))
                 bar.update(min(rows, n - lo))
         return join_evaluations(parts, rows)
-
-    if solver in POLICY_SOLVERS:
-        refined = solver in ("policy+refine", "hybrid")
-        if steps is None and refined:
-            steps = REFINE_AFTER_STEPS
-        q_path, elapsed, info = _policy_rollout(checkpoint, q0, g, steps, model64.robot,
-                                                compile_policy,
-                                                policy_matmul, shield=solver != "policy",
-                                                repel=not refined)
-        iterations = torch.full((n,), q_path.shape[0] - 1, dtype=torch.long)
-        if refined:
-            _, rinfo = refine(q_path[-1], g, model64, record_path=True,
-                              max_iters=HYBRID_REFINE_ITERS if solver == "hybrid" else None)
-            q_path = torch.cat([q_path, rinfo["path"][1:]])
-            iterations = iterations + rinfo["iterations"]
-            info |= {"policy_time_s": elapsed, "refine_time_s": rinfo["time_s"],
-                     "refine": rinfo["config"],
-                     "refine_invalid_start": int(rinfo["invalid_start"].sum())}
-            elapsed += rinfo["time_s"]
-        if solver == "hybrid":
-            from kin_train.fallback import with_fallback
-
-            # the pool is built only if a row needs it; its one-off sampling, like the
-            # compile, is reported (pool_setup_s) and not in time_s
-            pool = None
-            if _PREPARED is not None:  # a chunked run: one pool for every chunk
-                from kin_train.fallback import ConfigurationPool
-
-                if ("pool", id(model64)) not in _PREPARED:
-                    _PREPARED[("pool", id(model64))] = ConfigurationPool(
-                        model64, min_margin=EnvConfig().min_margin)
-                pool = _PREPARED[("pool", id(model64))]
-            q_path, iterations, finfo = with_fallback(q_path, iterations, q0, g, model64, pool)
-            info["fallback"] = finfo
-            elapsed += finfo["time_s"]
-        return _judge(solver, model64, q_path, g, iterations, elapsed, info=info)
-
-    if solver == "dls":
-        from kin_train.baselines.dls import solve_dls
-
-        r = solve_dls(q0, g, model64)
-    elif solver == "constrained":
-        from kin_train.baselines.constrained import solve_constrained
-
-        r = solve_constrained(q0, g, model64)
-    elif solver == "mink":
-        try:
-            from kin_train.baselines.mink_ik import solve_mink
-        except ImportError as exc:  # pragma: no cover - mink is a project dependency
-            raise EvaluationError(f"the mink baseline needs mujoco and mink ({exc})") from exc
-        r = solve_mink(q0, g, model64)
-    elif solver == "refine-start":
-        _, rinfo = refine(q0, g, model64, record_path=True)
-        return _judge(solver, model64, rinfo["path"], g, rinfo["iterations"], rinfo["time_s"],
-                      info={"refine": rinfo["config"]})
-    else:  # refine-near-goal
-        if goal_configs is None:
-            raise EvaluationError("refine-near-goal needs the goal configurations of the file")
-        qg = torch.as_tensor(np.asarray(goal_configs), dtype=torch.float64)
-        gen = torch.Generator().manual_seed(seed)
-        start = perturbed_valid(qg, sigma, model64, gen, EnvConfig().min_margin)
-        start_err = (model64(start).hands - g).norm(dim=-1).amax(-1)
-        _, rinfo = refine(start, g, model64, record_path=True)
-        return _judge(solver, model64, rinfo["path"], g, rinfo["iterations"], rinfo["time_s"],
-                      info={"refine": rinfo["config"], "sigma_rad": sigma, "seed": seed,
-                            "start_error_mm_median": float(start_err.median()) * 1e3,
-                            "start_error_mm_p95": float(start_err.quantile(0.95)) * 1e3,
-                            "start_within_1cm": float((start_err < 0.01).double().mean())})
-    return _judge(solver, model64, r.q_path, g, r.iterations, r.solve_time_s,
+    r = solver.solve(q0, g)
+    return _judge(solver.name, model64, r.q_path, g, r.iterations, r.solve_time_s,
                   r.time_per_pair_s, info=r.info)
 
 

@@ -31,7 +31,6 @@ from kin_train.evaluate import (
     load_pairs,
     machine_info,
     positive_int,
-    resolve_matmul,
     run_solver,
     save_evaluation,
 )
@@ -41,6 +40,7 @@ from kin_train.outputs import prepare_output
 from kin_train.plots import plot_success_vs_tolerance
 from kin_train.policy import CheckpointError, atomic_write_bytes, atomic_write_json, default_policy_path
 from kin_train.rollout import InputError
+from kin_train.solvers import resolve_matmul
 from robot import RobotDescriptionError, load_robot
 from robot.cli import add_robot_argument
 

@@ -279,6 +279,8 @@ def test_evaluate_all_rejects_unknown_solver(capsys):
 
 
 def test_auto_matmul_follows_the_cpu(monkeypatch):
+    from kin_train import solvers
+
     """`--policy-matmul auto` is bfloat16 only where the CPU multiplies bfloat16 natively
     (emulated bfloat16 made the policy rollout 7x slower on an AVX2-only CPU); explicit
     choices pass through and unknown ones are refused."""
@@ -287,8 +289,44 @@ def test_auto_matmul_follows_the_cpu(monkeypatch):
         monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda v=bf16: v,
                             raising=False)
         monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda v=amx: v, raising=False)
-        assert evaluate.resolve_matmul("auto") == expected
-        assert evaluate.resolve_matmul("bfloat16") == "bfloat16"
-        assert evaluate.resolve_matmul("float32") == "float32"
+        assert solvers.resolve_matmul("auto") == expected
+        assert solvers.resolve_matmul("bfloat16") == "bfloat16"
+        assert solvers.resolve_matmul("float32") == "float32"
     with pytest.raises(InputError, match="float16"):
-        evaluate.resolve_matmul("float16")
+        solvers.resolve_matmul("float16")
+
+
+def test_solver_objects_are_reusable_and_a_user_can_register_one(model64, goal_file):
+    """A solver built once answers batches and single pairs alike (the same path as a fresh
+    one); a registered solver runs through the evaluation like the project's own."""
+    import torch
+
+    from kin_train.baselines.common import SolveResult
+    from kin_train.evaluate import run_solver
+    from kin_train.solvers import SOLVERS, Solver, make_solver, register
+
+    from kin_train.goals import load_goal_file
+
+    q_start, goals = load_goal_file(goal_file, model64.robot)
+    dls = make_solver("dls", model64)
+    batch = dls.solve(q_start, goals)
+    for k in range(2):
+        one = dls.solve(q_start[k:k + 1], goals[k:k + 1])
+        torch.testing.assert_close(one.q_final[0], batch.q_final[k], rtol=0, atol=1e-12)
+
+    @register
+    class StandStill(Solver):
+        name = "stand-still"
+        description = "does nothing"
+
+        def solve(self, q_start, goals):
+            q0, _ = self._inputs(q_start, goals)
+            return SolveResult(q0[None], torch.zeros(q0.shape[0], dtype=torch.long), 0.0,
+                               batched=True)
+
+    try:
+        ev = run_solver(make_solver("stand-still", model64), q_start, goals)
+        assert ev.solver == "stand-still" and ev.arrays["q_final"].shape == q_start.shape
+        np.testing.assert_allclose(ev.arrays["q_final"], q_start)
+    finally:
+        SOLVERS.pop("stand-still")
