@@ -9,7 +9,7 @@ torch.compile (after a warm-up that pays the compilation), one thread — the ev
 `policy` row. The anchor is the float32 rollout; the bfloat16 one (`Policy.set_matmul_dtype`,
 autocast around the MLP only) is reported as its ratio, with both success rates so that the
 speed is not bought with accuracy; the third row is the bfloat16 rollout through
-`kin_train.shield` (the evaluation's `policy+shield` row), the fourth the same with the
+`kin_train.deploy.shield` (the evaluation's `policy+shield` row), the fourth the same with the
 shield's projection onto the linearised constraints (`ShieldConfig(project=True)`).
 """
 
@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from kin_train.deploy.shield import ShieldConfig
 from kin_train.evaluate import load_pairs
 from kin_train.goals import default_eval_set
 from kin_train.metrics import from_trajectory, success_summary
@@ -31,7 +32,6 @@ from kin_train.model import KinematicModel
 from kin_train.networks import compiled_actor
 from kin_train.policy import default_policy_path, load_policy
 from kin_train.rollout import rollout
-from kin_train.shield import ShieldConfig
 from robot import load_robot
 
 

@@ -24,7 +24,7 @@ The teacher (`Teacher`) addresses what the truncated gradient teaches poorly: fa
 the arms would have to go around each other or the torso. An episode still 2 cm from a goal
 after 30 steps gets a goal configuration q*, joined to where it is by a straight joint-space
 segment that is valid at every control step (the evaluation's fallback machinery,
-kin_train.fallback), and a* is the action along that segment until the episode ends.
+kin_train.deploy.fallback), and a* is the action along that segment until the episode ends.
 
 Stability and self-collision stay hard constraints at evaluation: they are judged by the env's
 flags, as in the paper's reward; the hinges ask for a little clearance beyond them.
@@ -38,10 +38,10 @@ import math
 import torch
 
 from kin_train.config import TrainConfig, to_dict
+from kin_train.deploy.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.dynamics import MomentumZMP
 from kin_train.env import ReachEnv
 from kin_train.episodes import EpisodeTracker
-from kin_train.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, build_actor, compiled_actor
 from kin_train.observation import split_observation
@@ -110,6 +110,7 @@ class APGTrainer:
         a, env = self.cfg.apg, self.env
         for group in self.opt.param_groups:
             group["lr"] = self._lr()
+        self._window_leaves()
         obs = env.obs
         total = torch.zeros((), device=env.device)
         terms = {"reach": 0.0, "stability": 0.0, "collision": 0.0, "dynamic": 0.0, "action": 0.0,
@@ -173,6 +174,21 @@ class APGTrainer:
                          "lr": self._lr(), **terms}
 
     # --- checkpoints ----------------------------------------------------------------------
+    def _window_leaves(self) -> None:
+        """Start the window's state as leaves that require grad, like the states after its
+        first step: the compiled step, actor and momentum ZMP then see one kind of input and
+        compile one graph each, not a second one for the window's first step (their gradients
+        are computed and dropped; the parameters' are the same)."""
+        env = self.env
+        env.q = env.q.detach().requires_grad_(True)
+        env.obs = env.obs.detach().requires_grad_(True)
+        if self.zmp is not None:
+            z = self.zmp
+            z.p1, z.R1, z.c1, z.L1, z.Pz1 = (x.detach().requires_grad_(True)
+                                             for x in (z.p1, z.R1, z.c1, z.L1, z.Pz1))
+        if self.prev_action is not None:
+            self.prev_action = self.prev_action.detach().requires_grad_(True)
+
     def state_dict(self) -> dict:
         return {
             "actor": self.actor.state_dict(), "opt": self.opt.state_dict(),
@@ -228,7 +244,7 @@ class Teacher:
     `assign` gives every environment at least `teacher_after` steps into its episode, more than
     `teacher_dist` from a goal and without a teacher, a goal configuration q* joined to its
     configuration by a valid straight joint-space segment (the evaluation's fallback,
-    `kin_train.fallback.connect`, on an eager float32 model and its own pool). `loss` is
+    `kin_train.deploy.fallback.connect`, on an eager float32 model and its own pool). `loss` is
     sum_j (a_j - a*_j)^2 per environment `(N,)`, zero where there is no teacher, with a* the
     step towards q* along the segment at the velocity limits: d = (q* - q) / (v dt), scaled
     down as a whole to |d|_inf <= 1, so that the motion stays on the checked segment."""

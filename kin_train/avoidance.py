@@ -51,7 +51,7 @@ class CollisionRepulsion(nn.Module):
     Few rows are near a collision (about 1 % of the steps of an evaluation), so the deficit is
     screened for all rows without gradient and its gradient taken for the rows with s > 0
     only. With `compile_parts()` both run under torch.compile, the rows after the screen padded
-    to multiples of `bucket` so that one graph serves every step (as kin_train.shield does)."""
+    to multiples of `bucket` so that one graph serves every step (as kin_train.deploy.shield does)."""
 
     def __init__(self, robot: RobotModel, clearance: float, damping: float = 0.002,
                  bucket: int = 64, iterations: int = 2):

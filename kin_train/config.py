@@ -154,7 +154,7 @@ class APGConfig:
     """Weight of a teacher term sum_j (a_j - a*_j)^2 on stalled episodes (0 = off): every
     `teacher_every` updates, environments at least `teacher_after` steps into their episode and
     still `teacher_dist` from a goal get a goal configuration joined to their configuration by
-    a valid straight segment (kin_train.fallback.connect), and until the episode ends a* is the
+    a valid straight segment (kin_train.deploy.fallback.connect), and until the episode ends a* is the
     action along that segment at the velocity limits."""
     teacher_every: int = 8
     """Updates between teacher assignments."""
@@ -163,7 +163,7 @@ class APGConfig:
     teacher_dist: float = 0.02
     """Hand error (m) above which a stalled environment gets a teacher."""
     teacher_pool: int = 32768
-    """Valid postures in the teacher's pool (kin_train.fallback.ConfigurationPool)."""
+    """Valid postures in the teacher's pool (kin_train.deploy.fallback.ConfigurationPool)."""
     compile: bool = True
     """torch.compile the kinematic model (faster on CPU after a one-off compile)."""
 

@@ -19,10 +19,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kin_train.deploy.shield import SafetyShield, ShieldConfig
 from kin_train.env import EnvConfig, ReachEnv
 from kin_train.model import KinematicModel
 from kin_train.policy import Policy, load_policy
-from kin_train.shield import SafetyShield, ShieldConfig
 from robot import DEFAULT_ROBOT, RobotModel, load_robot
 
 PolicyLike = Callable[[torch.Tensor], torch.Tensor] | str | Path
@@ -43,7 +43,7 @@ class Trajectory:
     shielded: torch.Tensor  # (T, N) bool: the safety shield shortened or held that step (all
     #                          False without a shield)
     held: torch.Tensor  # (N,) bool: rows the shield holds at the end (sent back to where they
-    #                     were, then given zero actions; see kin_train.shield)
+    #                     were, then given zero actions; see kin_train.deploy.shield)
 
     @property
     def violation(self) -> torch.Tensor:
@@ -126,9 +126,9 @@ def rollout(
     """Roll N start configurations `q_start (N, n)` towards `goals (N, 2, 3)` for `steps`
     (default: the episode length, 150) with `policy`, all at once. Episodes are not cut short
     by violations: they are recorded so that the whole trajectory can be judged. With
-    `shield`, a `kin_train.shield.SafetyShield` shortens every step that would leave the
+    `shield`, a `kin_train.deploy.shield.SafetyShield` shortens every step that would leave the
     valid set (so a valid start gives a valid path); `Trajectory.shielded` marks those. The
-    shield's hold assumes a deterministic, memoryless policy (see kin_train.shield)."""
+    shield's hold assumes a deterministic, memoryless policy (see kin_train.deploy.shield)."""
     act = as_policy(policy)
     if model is None:
         robot = act.robot if isinstance(act, Policy) else load_robot(DEFAULT_ROBOT)

@@ -25,7 +25,7 @@ from typing import ClassVar
 import numpy as np
 import torch
 
-from kin_train.baselines.common import SolveResult
+from kin_train.ik.common import SolveResult
 from kin_train.model import KinematicModel
 from kin_train.policy import CheckpointError, Policy, default_policy_path, load_policy
 from robot import RobotModel, load_robot
@@ -33,7 +33,7 @@ from robot import RobotModel, load_robot
 #: Policy steps before refinement in `policy+refine` and `hybrid`: by then the policy has done
 #: most of what it can (docs/evaluation.md), and the fallback solves the rest for less.
 REFINE_AFTER_STEPS = 60
-#: Refinement iterations in `hybrid` (policy+refine: kin_train.refine's 12): rows a short
+#: Refinement iterations in `hybrid` (policy+refine: kin_train.deploy.refine's 12): rows a short
 #: refinement leaves go to the fallback, which solves them for less.
 HYBRID_REFINE_ITERS = 4
 NEAR_GOAL_SIGMA = 0.03  # rad
@@ -165,7 +165,7 @@ class PolicySolver(Solver):
 @register
 class ShieldedPolicySolver(PolicySolver):
     name = "policy+shield"
-    description = ("the same rollout through kin_train.shield: a step that would leave the "
+    description = ("the same rollout through kin_train.deploy.shield: a step that would leave the "
                    "valid set is shortened (1/2, 1/4, 1/8 of it) or not taken, and a row sent "
                    "back stays there")
     shield = True
@@ -175,7 +175,7 @@ class ShieldedPolicySolver(PolicySolver):
 class RefinedPolicySolver(PolicySolver):
     name = "policy+refine"
     description = ("shielded policy (its collision repulsion off: the shield keeps every step "
-                   "valid) for its first 60 steps, then kin_train.refine on the configurations "
+                   "valid) for its first 60 steps, then kin_train.deploy.refine on the configurations "
                    "it reached")
     shield = True
     repel = False
@@ -186,7 +186,7 @@ class RefinedPolicySolver(PolicySolver):
                          **settings)
 
     def solve(self, q_start, goals) -> SolveResult:
-        from kin_train.refine import refine
+        from kin_train.deploy.refine import refine
 
         q0, g = self._inputs(q_start, goals)
         q_path, elapsed, info = self.rollout(q0, g, self.steps)
@@ -208,7 +208,7 @@ class HybridSolver(RefinedPolicySolver):
     description = ("policy+refine with 4 refinement iterations, then for the pairs it leaves "
                    "over 1 mm (or invalid) goal configurations from the nearest of 32768 valid "
                    "postures (DLS), reached by a straight joint-space segment at the velocity "
-                   "limits whose every step is checked (kin_train.fallback; the pool is sampled "
+                   "limits whose every step is checked (kin_train.deploy.fallback; the pool is sampled "
                    "once per solver, on first use, and reported apart)")
     refine_iters = HYBRID_REFINE_ITERS
 
@@ -217,7 +217,7 @@ class HybridSolver(RefinedPolicySolver):
         self.pool = None
 
     def solve(self, q_start, goals) -> SolveResult:
-        from kin_train.fallback import ConfigurationPool, with_fallback
+        from kin_train.deploy.fallback import ConfigurationPool, with_fallback
 
         result = super().solve(q_start, goals)
         q0, g = self._inputs(q_start, goals)
@@ -240,7 +240,7 @@ class DLSSolver(Solver):
                    "limits; stability and collision ignored")
 
     def solve(self, q_start, goals) -> SolveResult:
-        from kin_train.baselines.dls import solve_dls
+        from kin_train.ik.dls import solve_dls
 
         return solve_dls(*self._inputs(q_start, goals), self.model64)
 
@@ -252,7 +252,7 @@ class ConstrainedSolver(Solver):
                    "constraints, line search that rejects violating steps")
 
     def solve(self, q_start, goals) -> SolveResult:
-        from kin_train.baselines.constrained import solve_constrained
+        from kin_train.ik.constrained import solve_constrained
 
         return solve_constrained(*self._inputs(q_start, goals), self.model64)
 
@@ -267,7 +267,7 @@ class MinkSolver(Solver):
     def __init__(self, model64: KinematicModel):
         super().__init__(model64)
         try:
-            from kin_train.baselines.mink_ik import MinkIK
+            from kin_train.ik.mink_ik import MinkIK
         except ImportError as exc:  # pragma: no cover - mink is a project dependency
             raise RuntimeError(f"the mink baseline needs mujoco and mink ({exc})") from exc
         self.ik = MinkIK(model64)
@@ -279,10 +279,10 @@ class MinkSolver(Solver):
 @register
 class RefineStartSolver(Solver):
     name = "refine-start"
-    description = "kin_train.refine alone from q_start (its short iteration budget)"
+    description = "kin_train.deploy.refine alone from q_start (its short iteration budget)"
 
     def solve(self, q_start, goals) -> SolveResult:
-        from kin_train.refine import refine
+        from kin_train.deploy.refine import refine
 
         q0, g = self._inputs(q_start, goals)
         _, info = refine(q0, g, self.model64, record_path=True)
@@ -293,7 +293,7 @@ class RefineStartSolver(Solver):
 @register
 class RefineNearGoalSolver(Solver):
     name = "refine-near-goal"
-    description = ("kin_train.refine from goal configuration + N(0, sigma^2) joint noise "
+    description = ("kin_train.deploy.refine from goal configuration + N(0, sigma^2) joint noise "
                    "(valid draws): a stand-in for a policy's final states")
 
     def __init__(self, model64: KinematicModel, goal_configs: np.ndarray | None = None,
@@ -305,8 +305,8 @@ class RefineNearGoalSolver(Solver):
         self.sigma, self.seed = sigma, seed
 
     def solve(self, q_start, goals) -> SolveResult:
+        from kin_train.deploy.refine import perturbed_valid, refine
         from kin_train.env import EnvConfig
-        from kin_train.refine import perturbed_valid, refine
 
         q0, g = self._inputs(q_start, goals)
         qg = self.goal_configs[:q0.shape[0]]

@@ -301,11 +301,10 @@ def test_solver_objects_are_reusable_and_a_user_can_register_one(model64, goal_f
     one); a registered solver runs through the evaluation like the project's own."""
     import torch
 
-    from kin_train.baselines.common import SolveResult
     from kin_train.evaluate import run_solver
-    from kin_train.solvers import SOLVERS, Solver, make_solver, register
-
     from kin_train.goals import load_goal_file
+    from kin_train.ik.common import SolveResult
+    from kin_train.solvers import SOLVERS, Solver, make_solver, register
 
     q_start, goals = load_goal_file(goal_file, model64.robot)
     dls = make_solver("dls", model64)

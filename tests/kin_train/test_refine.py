@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import torch
 
+from kin_train.deploy.refine import perturbed_valid, refine
 from kin_train.metrics import evaluate_path
-from kin_train.refine import perturbed_valid, refine
 from kin_train.sampling import sample_valid, uniform_configurations
 
 

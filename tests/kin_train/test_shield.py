@@ -8,11 +8,11 @@ import torch
 
 import robot
 from dyn_test.scripted import JointTargetPolicy
+from kin_train.deploy.shield import SafetyShield, ShieldConfig
 from kin_train.env import EnvConfig, ReachEnv, reward_terms
 from kin_train.metrics import evaluate_path
 from kin_train.observation import build_observation
 from kin_train.rollout import rollout
-from kin_train.shield import SafetyShield, ShieldConfig
 from tests.poses import COLLIDE, GOALS, pose
 
 R27 = robot.load_robot("humanoid27")
@@ -77,7 +77,7 @@ def test_project_finds_the_closest_feasible_step(model64):
     """ConstrainedIK.project against its definition on a case with a known answer: far from
     every constraint the projection of a small step is the step itself; pushed past a joint
     limit it is clipped there."""
-    from kin_train.baselines.constrained import ConstrainedIK
+    from kin_train.ik.constrained import ConstrainedIK
 
     ik = ConstrainedIK(model64)
     q = torch.as_tensor(STILL)[None]

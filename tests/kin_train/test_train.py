@@ -508,7 +508,6 @@ def test_validator_on_a_standing_still_policy():
 
     r = v(Still(), updates=0)
     assert r.success_1cm == 0.0 and r.any_violation == 0.0
-    from kin_train.model import KinematicModel
 
     hands = KinematicModel(R27)(v.q_start).hands
     worst = (hands - v.goals).norm(dim=-1).max(-1).values
@@ -521,8 +520,7 @@ def test_apg_teacher_heads_for_checked_goal_configurations(tmp_path):
     action moves along it at the velocity limits; the term is zero elsewhere; a checkpoint
     resumes it."""
     from kin_train.apg import APGTrainer
-    from kin_train.fallback import segment_steps, segments_valid
-    from kin_train.model import KinematicModel
+    from kin_train.deploy.fallback import segment_steps, segments_valid
     from kin_train.policy import atomic_torch_save, safe_torch_load
 
     cfg = make_config("default", {"env": {"num_envs": 16, "pool_size": 512,

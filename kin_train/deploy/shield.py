@@ -40,7 +40,7 @@ class ShieldConfig:
     min_margin: float = 0.01
     """Smallest ZMP stability margin (m) of a valid configuration (EnvConfig.min_margin)."""
     eps: float = 1e-5
-    """Extra buffer (m) on the margin and on box depths (as kin_train.refine's line search)."""
+    """Extra buffer (m) on the margin and on box depths (as kin_train.deploy.refine's line search)."""
     fractions: tuple[float, ...] = (0.5, 0.25, 0.125, 0.0)
     """Step fractions tried, largest first; the last must be 0 (stay)."""
     project: bool = False
@@ -76,7 +76,7 @@ class SafetyShield:
         self.step_bound = step_bound
         self._ik = None
         if self.cfg.project:
-            from kin_train.baselines.constrained import ConstrainedConfig, ConstrainedIK
+            from kin_train.ik.constrained import ConstrainedConfig, ConstrainedIK
 
             self._ik = ConstrainedIK(model, ConstrainedConfig(min_margin=self.cfg.min_margin,
                                                               eps=self.cfg.eps))

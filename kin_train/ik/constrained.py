@@ -12,7 +12,7 @@ minimum margin, collision-free), solves the QP
 clamped at 0 so that dq = 0 is always feasible; the posture term pulls the joints towards
 mid-range, mostly in the hands' null space, and fades out within `posture_fade` of the goals,
 which keeps rows out of joint-limit corners) with the batched active-set solver in
-`kin_train.baselines.qp`, and scaled down as a whole so that no joint moves more than the
+`kin_train.ik.qp`, and scaled down as a whole so that no joint moves more than the
 trust region. The step is then checked on the full nonlinear model with a backtracking line
 search over step fractions (1, then 1/2, 1/4, 1/8 in one model call): it is accepted only if
 the new configuration is valid (margin >= min_margin + eps, every pair depth <= -eps) and the
@@ -21,7 +21,7 @@ grow it and the row stays put. So every configuration on the path is valid and t
 monotone. A row finishes when both hands are within `tol`, when its error has not improved by
 `stall_tol` over `stall_iters` iterations, or at `max_iters`.
 
-`ConstrainedIK.solve` is also the engine of `kin_train.refine` (few iterations from a
+`ConstrainedIK.solve` is also the engine of `kin_train.deploy.refine` (few iterations from a
 configuration near the goal).
 """
 
@@ -32,10 +32,10 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from kin_train.baselines.common import SolveResult, clip_to_limits, stack_path
-from kin_train.baselines.kinematics import Linearizer
-from kin_train.baselines.qp import solve_qp
 from kin_train.env import EnvConfig
+from kin_train.ik.common import SolveResult, clip_to_limits, stack_path
+from kin_train.ik.kinematics import Linearizer
+from kin_train.ik.qp import solve_qp
 from kin_train.model import KinematicModel, is_valid
 
 
@@ -129,7 +129,7 @@ class ConstrainedIK:
                 depth: torch.Tensor, bound: torch.Tensor | None = None) -> torch.Tensor:
         """The step closest to `dq (N, 13)` (Euclidean, in joint space) that satisfies the
         linearised constraints at valid `q` (see `constraints`), with |dq_j| <= `bound (13,)`
-        if given: a safety filter's projection (kin_train.shield)."""
+        if given: a safety filter's projection (kin_train.deploy.shield)."""
         lin = self.lin.linearize(q, depth, self.cfg.k_pairs, self.cfg.activation)
         lb, ub, C, b = self.constraints(q, margin, depth, lin)
         if bound is not None:

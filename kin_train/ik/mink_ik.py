@@ -33,7 +33,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 import torch
 
-from kin_train.baselines.common import SolveResult
+from kin_train.ik.common import SolveResult
 from kin_train.model import KinematicModel
 from robot import RobotModel
 

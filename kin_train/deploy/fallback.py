@@ -1,7 +1,7 @@
 """A global fallback for the pairs a learned solver leaves unsolved: goal configurations from a
 pool of valid postures, reached by a checked straight joint-space segment.
 
-    from kin_train.fallback import ConfigurationPool, with_fallback
+    from kin_train.deploy.fallback import ConfigurationPool, with_fallback
     pool = ConfigurationPool(model)                       # once per robot (about 2 s)
     q_path, iterations, info = with_fallback(q_path, iterations, q_start, goals, model, pool)
 
@@ -12,7 +12,7 @@ only part of those: they follow the same greedy descent. This fallback does not 
 
 1. **Goal configurations.** For every unsolved row, the `k` postures of a pool of valid
    configurations whose hands are nearest the goals (6-D distance) are moved onto the goals
-   by damped least squares (`kin_train.baselines.dls`; the IK's own path is not executed, so
+   by damped least squares (`kin_train.ik.dls`; the IK's own path is not executed, so
    only its end is checked). Those that end within `tol` and valid are goal configurations.
 2. **Connection.** The straight joint-space segment from the row's end configuration (if it
    is valid), else from its start, to a goal configuration, discretised so that no joint
@@ -38,8 +38,8 @@ from dataclasses import dataclass
 
 import torch
 
-from kin_train.baselines.dls import DLSConfig, solve_dls
 from kin_train.env import EnvConfig
+from kin_train.ik.dls import DLSConfig, solve_dls
 from kin_train.model import KinematicModel
 from kin_train.sampling import sample_valid
 

@@ -1,10 +1,10 @@
 """Refinement: polish configurations near their goals with a few constrained Jacobian steps.
 
-    from kin_train.refine import refine
+    from kin_train.deploy.refine import refine
     q_refined, info = refine(traj.q[-1], goals, model)       # e.g. a policy's final state
 
 All N rows at once, in torch, with no Python loop over rows: the constrained IK step of
-`kin_train.baselines.constrained` (augmented hand Jacobian, Levenberg-Marquardt damping,
+`kin_train.ik.constrained` (augmented hand Jacobian, Levenberg-Marquardt damping,
 linearised ZMP-margin and box-penetration constraints in a batched QP, trust region) with a
 backtracking line search that accepts a step only if the new configuration is stable with the
 minimum margin, collision-free and closer to the goals. Every configuration on the refined
@@ -18,7 +18,7 @@ from dataclasses import replace
 
 import torch
 
-from kin_train.baselines.constrained import ConstrainedConfig, ConstrainedIK
+from kin_train.ik.constrained import ConstrainedConfig, ConstrainedIK
 from kin_train.model import KinematicModel
 
 #: Refinement settings: near-Gauss-Newton damping, no posture term, short budget, early stall

@@ -8,10 +8,10 @@ import pytest
 import torch
 
 import robot
-from kin_train.baselines.constrained import ConstrainedConfig, ConstrainedIK, solve_constrained
-from kin_train.baselines.dls import solve_dls
-from kin_train.baselines.kinematics import Linearizer
-from kin_train.baselines.qp import solve_qp
+from kin_train.ik.constrained import ConstrainedConfig, ConstrainedIK, solve_constrained
+from kin_train.ik.dls import solve_dls
+from kin_train.ik.kinematics import Linearizer
+from kin_train.ik.qp import solve_qp
 from kin_train.metrics import evaluate_path
 from kin_train.sampling import sample_valid, uniform_configurations
 
@@ -137,7 +137,7 @@ def test_constrained_leaves_invalid_starts_alone(model64):
 def test_mink_model_matches_the_kinematic_model(model64):
     mujoco = pytest.importorskip("mujoco")
     pytest.importorskip("mink")
-    from kin_train.baselines.mink_ik import MinkIK
+    from kin_train.ik.mink_ik import MinkIK
 
     ik = MinkIK(model64)
     assert ik.n_collision_pairs == len(model64.pairs)  # every checked pair maps onto geoms
@@ -155,7 +155,7 @@ def test_mink_model_matches_the_kinematic_model(model64):
 
 def test_mink_solves_an_easy_pair(model64):
     pytest.importorskip("mink")
-    from kin_train.baselines.mink_ik import MinkIK
+    from kin_train.ik.mink_ik import MinkIK
 
     q_start = torch.tensor(R27.q_standing)[None]
     q_goal = q_start + torch.tensor([0.0, 0.05, 0.1, 0.0, 0.0, -0.3, 0.2, 0.0, -0.3,

@@ -15,8 +15,8 @@ from dataclasses import asdict, dataclass
 
 import torch
 
-from kin_train.baselines.common import SolveResult, clip_to_limits, stack_path
-from kin_train.baselines.kinematics import Linearizer
+from kin_train.ik.common import SolveResult, clip_to_limits, stack_path
+from kin_train.ik.kinematics import Linearizer
 from kin_train.model import KinematicModel
 
 
