@@ -3,7 +3,8 @@
     python -m kin_train.evaluate --goals runs/eval_goals.npz --out runs/eval/policy
     python -m kin_train.evaluate --goals runs/eval_goals.npz --out runs/eval/mink --solver mink
 
-Writes PREFIX.npz (q_final, hands_final, success, dist_final, the per-step violation /
+Writes PREFIX.npz (q_final, q_final_all (every joint, in the JSON's `joint_names` order),
+hands_final, success, dist_final, the per-step violation /
 unstable / collided flags of every trajectory, steps_to_reach, iterations, ...) and
 PREFIX.json (the metrics of `kin_train.metrics` plus the solver's settings), both atomically,
 and prints a table. Without --checkpoint the policy is `default_policy_path()`.
@@ -128,7 +129,12 @@ def _judge(solver: str, model64: KinematicModel, q_path: torch.Tensor, goals: to
     arrays["goals"] = goals.double().numpy()
     if time_per_pair_s is not None:
         arrays["time_per_pair_s"] = np.asarray(time_per_pair_s, dtype=np.float64)
-    return Evaluation(solver, metrics, arrays, info or {})
+    # every joint, held ones at the standing pose, in the order of info["joint_names"]: what a
+    # hardware or ROS controller is sent
+    robot = model64.robot
+    arrays["q_final_all"] = robot.all_joints(arrays["q_final"])
+    return Evaluation(solver, metrics, arrays,
+                      (info or {}) | {"joint_names": list(robot.movable)})
 
 
 def chunk_rows(chunk: int | None) -> int | None:
