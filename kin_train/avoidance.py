@@ -39,7 +39,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from kin_train.fk import Pose
+from kin_train.fk import Scalar
 from kin_train.model import static_chunks
 from robot import RobotModel
 
@@ -70,6 +70,17 @@ class CollisionRepulsion(nn.Module):
         self.robot = robot
         self.fk = FastFK(robot)
         self.boxes = CollisionBoxes(robot)
+        order = list(self.boxes.order)
+        self._order = order
+
+        def boxes(poses) -> list[Scalar]:
+            return [x for name in order for x in self.boxes.box_values(poses, name)]
+
+        # the boxes' world values, and with them the hands' Jacobian, as generated programs
+        self._box_program = self.fk.program(boxes, "repulsion_boxes")
+        self._jacobian_program = self.fk.program(lambda poses: boxes(poses) + [
+            x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
+            for x in row], "repulsion_boxes_jacobian")
         tensor = dict(dtype=torch.float32)
         self.register_buffer("step_scale", torch.as_tensor(robot.velocity * robot.control_dt,
                                                            **tensor), persistent=False)
@@ -93,21 +104,25 @@ class CollisionRepulsion(nn.Module):
                                     torch.compile(self.deficit, dynamic=False))
         return self._compiled_parts
 
-    def _deficit_at(self, poses: dict[str, Pose], q: torch.Tensor) -> torch.Tensor:
-        """s `(N,)`: relu(SAT depth + clearance) summed over the pairs, at link `poses` of q."""
-        depth = self.boxes.sat_depth(poses, q)  # (N, P), > 0 overlapping
+    def _deficit_at(self, values: list[Scalar], q: torch.Tensor) -> torch.Tensor:
+        """s `(N,)`: relu(SAT depth + clearance) summed over the pairs, from the boxes' world
+        values at q (12 per box of `boxes.order`)."""
+        table = {name: values[12 * k:12 * k + 12] for k, name in enumerate(self._order)}
+        depth = self.boxes.sat_depth_values(table, q)  # (N, P), > 0 overlapping
         return torch.relu(depth + self.clearance).sum(1)
 
     def screen(self, q: torch.Tensor) -> torch.Tensor:
         """The clearance deficit s `(N,)` (m, summed over pairs) at `q (N, n)`."""
-        return self._deficit_at(self.fk(q), q)
+        return self._deficit_at(self._box_program(q), q)
 
     def deficit(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The deficit s `(N,)` at `q (N, n)` and the hands' Jacobian `(N, 6, n)` there
         (differentiable in q)."""
-        poses = self.fk(q)
-        J = torch.cat([self.fk.point_jacobian(poses, h) for h in self.robot.hands], dim=1)
-        return self._deficit_at(poses, q), J
+        v = self._jacobian_program(q)
+        k = 12 * len(self._order)
+        J = torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
+                         for x in v[k:]], -1).reshape(-1, 6, self.robot.n)
+        return self._deficit_at(v[:k], q), J
 
     def _solve(self, q: torch.Tensor) -> torch.Tensor:
         """The repulsion as an action `(M, n)` in [-1, 1] at next configurations `q (M, n)`:

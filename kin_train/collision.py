@@ -62,6 +62,12 @@ class CollisionBoxes:
         The pairs are evaluated as `blocks`: one box against a contiguous run of boxes in
         `order` (a (K, N) table per pose component), so every load in the fused loop is a
         contiguous slice along N — no per-element gather, which cost 2/3 of the time."""
+        values = {name: self.box_values(link_poses, name) for name in self.order}
+        return self.sat_depth_values(values, like)
+
+    def sat_depth_values(self, values: dict[str, list[Scalar]], like: torch.Tensor
+                         ) -> torch.Tensor:
+        """`sat_depth` from the boxes' world values (`box_values` of every box in `order`)."""
         n = like.shape[0]
         if not self.pairs:
             return like.new_zeros(n, 0)
@@ -69,7 +75,6 @@ class CollisionBoxes:
         def full(x: Scalar) -> torch.Tensor:
             return x if isinstance(x, torch.Tensor) else like.new_full((n,), x)
 
-        values = {name: self.box_values(link_poses, name) for name in self.order}
         table = [torch.stack([full(values[name][k]) for name in self.order]) for k in range(12)]
         half = like.new_tensor([self.boxes[name].half for name in self.order])  # (K, 3)
         out = []

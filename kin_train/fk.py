@@ -74,6 +74,97 @@ def sabs(x: Scalar) -> Scalar:
     return abs(x) if _is_const(x) else x.abs()
 
 
+# --- code generation: the folded program as straight-line tensor code --------------------------
+class _Sym:
+    """A symbolic (N,) tensor: arithmetic on it records a line of code in its `_Trace`. The
+    scalar algebra above folds constants before it gets here, so a trace holds only the
+    operations that touch tensors."""
+
+    __slots__ = ("trace", "name")
+
+    def __init__(self, trace: _Trace, name: str):
+        self.trace, self.name = trace, name
+
+    def _binary(self, op: str, other, reverse: bool = False) -> _Sym:
+        o = other.name if isinstance(other, _Sym) else repr(float(other))
+        a, b = (o, self.name) if reverse else (self.name, o)
+        return self.trace.emit(f"{a} {op} {b}", (self, other))
+
+    def __mul__(self, other):
+        return self._binary("*", other)
+
+    def __rmul__(self, other):
+        return self._binary("*", other, reverse=True)
+
+    def __add__(self, other):
+        return self._binary("+", other)
+
+    def __radd__(self, other):
+        return self._binary("+", other, reverse=True)
+
+    def __sub__(self, other):
+        return self._binary("-", other)
+
+    def __rsub__(self, other):
+        return self._binary("-", other, reverse=True)
+
+    def __neg__(self):
+        return self.trace.emit(f"-{self.name}", (self,))
+
+    def abs(self) -> _Sym:
+        return self.trace.emit(f"{self.name}.abs()", (self,))
+
+
+class _Trace:
+    """The lines of a generated program, with the names each line reads (for pruning)."""
+
+    def __init__(self):
+        self.lines: list[tuple[str, str, tuple[str, ...]]] = []  # (name, expression, reads)
+
+    def emit(self, expr: str, args: tuple) -> _Sym:
+        name = f"t{len(self.lines)}"
+        reads = tuple(a.name for a in args if isinstance(a, _Sym))
+        self.lines.append((name, expr, reads))
+        return _Sym(self, name)
+
+
+def generate(n_joints: int, body, name: str = "generated"):
+    """Compile `body(cos, sin, q) -> list[Scalar]` (each argument a list of n_joints symbolic
+    (N,) tensors of the controlled joints' cosines, sines and angles) into a function
+    `f(q (N, n)) -> list[Scalar]` that runs only the tensor operations left after constant
+    folding, as straight-line code (no Python-level folding per call; torch.compile traces it
+    quickly). Constant outputs are returned as floats."""
+    trace = _Trace()
+    cos = [_Sym(trace, f"c{i}") for i in range(n_joints)]
+    sin = [_Sym(trace, f"s{i}") for i in range(n_joints)]
+    qs = [_Sym(trace, f"q{i}") for i in range(n_joints)]
+    outputs = body(cos, sin, qs)
+    needed = {o.name for o in outputs if isinstance(o, _Sym)}
+    keep = []
+    for line_name, expr, reads in reversed(trace.lines):  # only what the outputs read
+        if line_name in needed:
+            keep.append(f"    {line_name} = {expr}")
+            needed.update(reads)
+    names = ", ".join(f"{v}{i}" for v in "csq" for i in range(n_joints))
+    src = [f"def {name}(q):",
+           f"    {names}, = (*torch.cos(q).unbind(-1), *torch.sin(q).unbind(-1), "
+           "*q.unbind(-1))",
+           *reversed(keep),
+           "    return (" + "".join(f"{o.name}, " for o in outputs if isinstance(o, _Sym)) + ")"]
+    namespace: dict = {"torch": torch}
+    exec(compile("\n".join(src), f"<{name}>", "exec"), namespace)  # noqa: S102 - our own code
+    fn = namespace[name]
+    slots = [isinstance(o, _Sym) for o in outputs]
+    consts = [None if isinstance(o, _Sym) else float(o) for o in outputs]
+
+    def run(q: torch.Tensor) -> list[Scalar]:
+        values = iter(fn(q))
+        return [next(values) if sym else c for sym, c in zip(slots, consts, strict=True)]
+
+    run.source = "\n".join(src)
+    return run
+
+
 @dataclass
 class Pose:
     """A world-frame pose in structure-of-arrays form: `R[i][j]` and `p[i]` are Scalars."""
@@ -205,10 +296,28 @@ class FastFK:
         self._base = Pose([[float(T[i, k]) for k in range(3)] for i in range(3)],
                           [float(T[i, 3]) for i in range(3)])
         self._by_child = {st.child: st for st in self.steps}
+        self._links = [self.base_name] + [st.child for st in self.steps]
+
+        def flat(c, s, q) -> list[Scalar]:
+            P = self.poses(c, s, q)
+            return [x for k in self._links for x in (*P[k].R[0], *P[k].R[1], *P[k].R[2], *P[k].p)]
+
+        self._all = generate(robot.n, flat, "fast_fk")
 
     def __call__(self, q: torch.Tensor) -> dict[str, Pose]:
-        cos, sin = torch.cos(q).unbind(-1), torch.sin(q).unbind(-1)
-        qs = q.unbind(-1)
+        """World poses of every link at `q (N, n)`, by the generated program."""
+        v = self._all(q)
+        return {k: Pose([v[12 * i:12 * i + 3], v[12 * i + 3:12 * i + 6], v[12 * i + 6:12 * i + 9]],
+                        v[12 * i + 9:12 * i + 12]) for i, k in enumerate(self._links)}
+
+    def program(self, outputs, name: str = "program"):
+        """`f(q (N, n)) -> list[Scalar]` computing `outputs(poses) -> list[Scalar]` (anything
+        written with this module's scalar algebra on the link poses: points, Jacobians, box
+        corners) as one generated program (see `generate`)."""
+        return generate(self.robot.n, lambda c, s, q: outputs(self.poses(c, s, q)), name)
+
+    def poses(self, cos: list[Scalar], sin: list[Scalar], qs: list[Scalar]) -> dict[str, Pose]:
+        """The folded FK on any Scalars: the controlled joints' cosines, sines and angles."""
         poses = {self.base_name: self._base}
         for st in self.steps:
             parent = poses[st.parent]
@@ -241,12 +350,12 @@ class FastFK:
                 out[st.index] = (axis, child.p)
         return out
 
-    def point_jacobian(self, poses: dict[str, Pose], point: Point) -> torch.Tensor:
-        """Jacobian `(N, 3, n)` of the world position of `point` w.r.t. the controlled
-        joints: column k is axis_k x (p - o_k) for an ancestor joint k, else 0."""
+    def point_jacobian_scalars(self, poses: dict[str, Pose], point: Point
+                               ) -> list[list[Scalar]]:
+        """The Jacobian of `point`'s world position as Scalars `[row][joint]` (3 x n): column
+        k is axis_k x (p - o_k) for an ancestor joint k, else 0."""
         target = self.point(poses, point)
-        ref = next(x for pose in poses.values() for x in pose.p if isinstance(x, torch.Tensor))
-        cols = [torch.zeros_like(ref).unsqueeze(-1).expand(-1, 3)] * self.robot.n
+        J: list[list[Scalar]] = [[0.0] * self.robot.n for _ in range(3)]
         axes = self.joint_axes(poses)
         for st in self._ancestor_steps(point.link):
             axis, origin = axes[st.index]
@@ -254,9 +363,18 @@ class FastFK:
             cross = [sub(mul(axis[1], r[2]), mul(axis[2], r[1])),
                      sub(mul(axis[2], r[0]), mul(axis[0], r[2])),
                      sub(mul(axis[0], r[1]), mul(axis[1], r[0]))]
-            cols[st.index] = torch.stack(
-                [c if isinstance(c, torch.Tensor) else torch.full_like(ref, c) for c in cross], -1)
-        return torch.stack(cols, dim=-1)
+            for i in range(3):
+                J[i][st.index] = cross[i]
+        return J
+
+    def point_jacobian(self, poses: dict[str, Pose], point: Point) -> torch.Tensor:
+        """Jacobian `(N, 3, n)` of the world position of `point` w.r.t. the controlled
+        joints (see `point_jacobian_scalars`)."""
+        ref = next(x for pose in poses.values() for x in pose.p if isinstance(x, torch.Tensor))
+        J = self.point_jacobian_scalars(poses, point)
+        return torch.stack([torch.stack([x if isinstance(x, torch.Tensor)
+                                         else torch.full_like(ref, x) for x in row], -1)
+                            for row in J], 1)
 
     def _ancestor_steps(self, link: str) -> list[_JointStep]:
         out = []

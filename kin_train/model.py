@@ -124,6 +124,9 @@ class KinematicModel:
         self.velocity_limit = torch.as_tensor(self.robot.velocity, **tensor)
         self.standing = torch.as_tensor(self.robot.q_standing, **tensor)
         self.compiled = compile
+        # hands, spine point, CoM and every box's world values as one generated program
+        self._order = list(self.boxes.order)
+        self._program = self.fast_fk.program(self._outputs, "kinematic_model")
         self._forward = torch.compile(self._forward_tensors, dynamic=False) if compile \
             else self._forward_tensors
         self._chain = None
@@ -169,18 +172,28 @@ class KinematicModel:
         hands = torch.stack([stack(self.fast_fk.point(poses, h)) for h in self.robot.hands], 1)
         return hands, stack(self.fast_fk.point(poses, self.robot.spine))
 
+    def _outputs(self, poses: dict[str, Pose]) -> list[Scalar]:
+        """The program's outputs: hands (6), spine point (3), CoM (3), then 12 values per box
+        of `self._order` (centre, rotation row-major)."""
+        out = [x for h in self.robot.hands for x in self.fast_fk.point(poses, h)]
+        out += self.fast_fk.point(poses, self.robot.spine) + self._com(poses)
+        for name in self._order:
+            out += self.boxes.box_values(poses, name)
+        return out
+
     def _forward_tensors(self, q: torch.Tensor):
-        poses = self.fast_fk(q)
+        v = self._program(q)
 
         def stack(xs: list[Scalar]) -> torch.Tensor:
             return torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
                                 for x in xs], dim=-1)
 
-        hands, spine_top = self.points(poses, q)
-        com = stack(self._com(poses))
+        hands = torch.stack([stack(v[0:3]), stack(v[3:6])], dim=1)
+        spine_top, com = stack(v[6:9]), stack(v[9:12])
         zmp = com[:, :2]
         margin = polygon_margin(zmp, self.polygon)
-        depth = self.boxes.sat_depth(poses, q)
+        values = {name: v[12 + 12 * k:24 + 12 * k] for k, name in enumerate(self._order)}
+        depth = self.boxes.sat_depth_values(values, q)
         return hands, spine_top, com, zmp, margin, depth
 
     # --- reference (tests) ------------------------------------------------------------------

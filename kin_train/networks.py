@@ -154,6 +154,10 @@ class DLSFeatures(nn.Module):
 
         self.robot = robot
         self.fk = FastFK(robot)
+        # the hands' Jacobian (6 x n, row-major) as one generated program
+        self._jacobian = self.fk.program(lambda poses: [
+            x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
+            for x in row], "hand_jacobian")
         self.damping, self.clip = damping, clip
         self.limits, self.limit_eps = limits, limit_eps
         scale = torch.as_tensor(robot.velocity * robot.control_dt, dtype=torch.float32)
@@ -175,8 +179,8 @@ class DLSFeatures(nn.Module):
         (all joints, also those the hint leaves out) and its A = J J^T + damping^2 I
         `(N, 6, 6)`."""
         q = obs[:, :self.robot.n]
-        poses = self.fk(q)
-        J = torch.cat([self.fk.point_jacobian(poses, h) for h in self.robot.hands], dim=1)
+        J = torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
+                         for x in self._jacobian(q)], -1).reshape(-1, 6, self.robot.n)
         err = hand_errors(obs)  # (N, 6) goal - hand
         dq, A = self._solve(J, err)
         if self.limits:

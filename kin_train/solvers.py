@@ -138,6 +138,11 @@ class PolicySolver(Solver):
 
         compile_time = 0.0
         if self.compile and q0.shape[0] not in self._warm:  # a one-off compile, timed apart
+            import sys
+
+            print(f"{self.name}: compiling the rollout for {q0.shape[0]} pairs (once per batch "
+                  "size; minutes on a fresh machine, --no-compile runs eagerly)",
+                  file=sys.stderr, flush=True)
             t0 = time.perf_counter()
             rollout(self.policy, q0, g, steps=2, model=self.model32, shield=self.shield)
             compile_time = time.perf_counter() - t0

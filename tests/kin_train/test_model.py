@@ -166,3 +166,26 @@ def test_block_layout_covers_every_pair_once(model64):
     order, blocks = _block_layout(small)
     got = sorted(tuple(sorted((x, y))) for x, lo, hi in blocks for y in order[lo:hi])
     assert got == sorted(tuple(sorted(p)) for p in small)
+
+
+def test_generated_programs_equal_the_folded_algebra(model64):
+    """The straight-line programs (fk.generate) compute exactly what the scalar algebra they
+    were traced from computes on tensors, and hold only tensor operations."""
+    from kin_train.fk import Pose
+
+    fk = model64.fast_fk
+    q = _random_q(model64, 7, 3)
+    cos, sin, qs = (list(x.unbind(-1)) for x in (torch.cos(q), torch.sin(q), q))
+    direct = fk.poses(cos, sin, qs)
+    generated = fk(q)
+    for name, pose in direct.items():
+        a = [*pose.R[0], *pose.R[1], *pose.R[2], *pose.p]
+        b = generated[name]
+        assert isinstance(b, Pose)
+        for x, y in zip(a, [*b.R[0], *b.R[1], *b.R[2], *b.p], strict=True):
+            if isinstance(x, float):
+                assert x == y
+            else:
+                torch.testing.assert_close(x, y, rtol=0, atol=1e-15)
+    source = fk._all.source
+    assert "torch.cos" in source and " 0.0 *" not in source and "* 1.0\n" not in source

@@ -1,0 +1,77 @@
+"""Latency of one query: a solver object built once, then solve() on 1, 10, 100, 1000 pairs.
+
+    python benchmarks/bench_latency.py [--robot humanoid27] [--sizes 1 10 100 1000]
+        [--solvers policy hybrid mink] [--repeats 3] [--out benchmarks/latency.json]
+
+Per solver and batch size, in one process on one thread: `cold` is building the solver
+(imports done; policy and models loaded, the fallback's pool on first use) plus its first
+solve of that batch size; `warm` is the median of `--repeats` further solves of fresh pairs of
+the same size. The policy solvers run eagerly (no torch.compile: a compile costs minutes once
+per batch size, see docs/evaluation.md). Pairs are drawn from a goal set of the robot with a
+seed the evaluation sets do not use. Figures are ms per query (the whole batch) and per pair.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import torch
+
+from kin_train.goals import generate_goal_set
+from kin_train.model import KinematicModel
+from kin_train.solvers import make_solver
+from robot import load_robot
+from robot.cli import add_robot_argument
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100, 1000])
+    parser.add_argument("--solvers", nargs="+", default=["policy", "hybrid", "mink"])
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--seed", type=int, default=90210)
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/latency.json"))
+    add_robot_argument(parser)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    robot = load_robot(args.robot)
+    model64 = KinematicModel(robot, dtype=torch.float64)
+    need = max(args.sizes) * (args.repeats + 1)
+    pairs = generate_goal_set(model64, need, args.seed)
+    q_all, g_all = pairs["q_start"], pairs["goals"]
+    rows = []
+    for name in args.solvers:
+        for n in args.sizes:
+            if name == "mink" and n > 100:  # one pair at a time: linear in n
+                continue
+            t0 = time.perf_counter()
+            solver = make_solver(name, model64)
+            r = solver.solve(q_all[:n], g_all[:n])
+            cold = time.perf_counter() - t0
+            warm = []
+            for k in range(1, args.repeats + 1):
+                q, g = q_all[k * n:(k + 1) * n], g_all[k * n:(k + 1) * n]
+                t1 = time.perf_counter()
+                solver.solve(q, g)
+                warm.append(time.perf_counter() - t1)
+            med = statistics.median(warm)
+            row = {"solver": name, "pairs": n, "cold_s": round(cold, 3),
+                   "warm_ms_per_query": round(med * 1e3, 2),
+                   "warm_ms_per_pair": round(med * 1e3 / n, 3),
+                   "first_solve_time_s": round(r.solve_time_s, 3)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    out = {"robot": robot.name, "date": time.strftime("%Y-%m-%d"),
+           "machine": f"{platform.machine()} {platform.processor() or ''}, 1 thread, torch "
+                      f"{torch.__version__}, {torch.backends.cpu.get_cpu_capability()}",
+           "rows": rows}
+    args.out.write_text(json.dumps(out, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
