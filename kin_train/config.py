@@ -12,8 +12,15 @@ Presets:
   setting `make train` runs, for every robot.
 - `td3`: the DDPG family with the usual improvements (twin critics, target smoothing, delayed
   actor, soft targets, Adam, observation normalisation, hindsight relabelling, many envs).
-- `paper`: DDPG with the paper's networks and settings (§3.2, Algorithm 1; docs/training.md
-  says which values the paper gives and which are chosen).
+- `paper`: DDPG with the paper's networks and every setting the paper gives (§3.2.1, §3.2.3,
+  Algorithm 1: 700-400 CReLU networks with batch norm and dropout, critic L2 0.01, RMSProp
+  1e-4 as TensorFlow 1 computes it, hard target copies every 1000 / 1100 updates, replay
+  50,000, minibatch 64, 10,000 episodes of 150 steps, decaying Gaussian noise, one
+  environment) and stability judged by the ZMP with its momentum terms (§4, Eq. 10). The
+  numbers the paper does not give are chosen, each for a stated reason, in docs/training.md
+  ("The paper preset"); kappa is derived (kin_train.env.derived_kappa). Other choices the
+  paper leaves open (weight initialisation, batch-norm momentum, dropout's random numbers)
+  are torch's, so this is the paper's recipe, not a reproduction of its code.
 """
 
 from __future__ import annotations
@@ -38,7 +45,9 @@ class DDPGConfig:
     critic_hidden: tuple[int, ...] = (700, 400)
     """Hidden layer widths of the critic."""
     optimizer: str = "rmsprop"
-    """'rmsprop' (paper) or 'adam'."""
+    """'rmsprop' (torch's: alpha 0.99, eps 1e-8 outside the root, mean square from 0),
+    'rmsprop_tf' (TensorFlow 1's, the paper's code base: decay 0.9, eps 1e-10 inside the root,
+    mean square from 1; kin_train.tf_rmsprop) or 'adam'."""
     actor_lr: float = 1e-4
     """Actor learning rate (paper 1e-4)."""
     critic_lr: float = 1e-4
@@ -51,8 +60,9 @@ class DDPGConfig:
     """Replay buffer capacity in transitions (paper 50,000)."""
     batch_size: int = 64
     """Minibatch size (paper 64)."""
-    warmup_steps: int = 64
-    """Transitions collected before the first update (Algorithm 1: R.size() > batch size)."""
+    warmup_steps: int = 65
+    """Transitions collected before the first update (at least batch_size; Algorithm 1 line 9,
+    R.size() > batch size: 65 for batch 64)."""
     updates_per_step: float = 1.0
     """Gradient updates per vectorised env step (update-to-data ratio x num_envs)."""
     tau: float = 0.0
@@ -234,15 +244,16 @@ PRESETS: dict[str, dict[str, Any]] = {
             "noise_min": 0.2, "obs_norm": True, "her_ratio": 0.5,
         },
     },
-    "paper": {
+    "paper": {  # each value's source: docs/training.md, "The paper preset"
         "algo": "ddpg",
         "time_budget_s": 0.0,
         "max_updates": 0,
-        "validate_every": 0,
         "max_episodes": 10_000,
-        "checkpoint_every": 5000,
-        "env": {"num_envs": 1},
-        "ddpg": {},
+        "validate_every": 5000,
+        "validate_pairs": 200,
+        "checkpoint_every": 2000,
+        "env": {"num_envs": 1, "zmp": "momentum"},
+        "ddpg": {"optimizer": "rmsprop_tf"},
     },
 }
 

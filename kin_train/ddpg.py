@@ -41,9 +41,13 @@ def make_critic(kind: str, hidden: tuple[int, ...], n_joints: int) -> nn.Module:
 def _optimizer(name: str, params, lr: float) -> torch.optim.Optimizer:
     if name == "rmsprop":
         return torch.optim.RMSprop(params, lr=lr)
+    if name == "rmsprop_tf":
+        from kin_train.tf_rmsprop import TFRMSprop
+
+        return TFRMSprop(params, lr=lr)
     if name == "adam":
         return torch.optim.Adam(params, lr=lr)
-    raise ValueError(f"unknown optimizer {name!r} (expected 'rmsprop' or 'adam')")
+    raise ValueError(f"unknown optimizer {name!r} (expected 'rmsprop', 'rmsprop_tf' or 'adam')")
 
 
 class DDPGTrainer:
@@ -128,13 +132,18 @@ class DDPGTrainer:
         critic_loss.backward()
         self.critic_opt.step()
         self.updates += 1
-        stats = {"critic_loss": float(critic_loss.detach()), "q_mean": float(q[0].detach().mean())}
+        stats = {"critic_loss": float(critic_loss.detach()), "q_mean": float(q[0].detach().mean()),
+                 "target_mean": float(y.mean()), "q_next_mean": float(q_next.mean()),
+                 "terminal_frac": float(terminal.float().mean())}
         if self.updates % d.policy_delay == 0:
             self.actor.train()
             self.critics.eval()
             for p in self.critics.parameters():
                 p.requires_grad_(False)
-            actor_loss = -self._critics[0](obs, self._actor(obs)).mean()
+            mu = self._actor(obs)
+            actor_loss = -self._critics[0](obs, mu).mean()
+            # share of the actor's action components at the tanh's ends (|a| > 0.99)
+            stats["action_saturation"] = float((mu.detach().abs() > 0.99).float().mean())
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()
             self.actor_opt.step()

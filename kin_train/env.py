@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from kin_train.dynamics import MomentumZMP
 from kin_train.model import KinematicModel, KinematicState
 from kin_train.observation import build_observation, obs_dim
 from kin_train.sampling import sample_valid
@@ -45,6 +46,12 @@ class EnvConfig:
     """Reach tolerance in m (default 1 cm)."""
     min_margin: float = 0.01
     """Minimum ZMP stability margin in m: below it the robot counts as unstable."""
+    zmp: str = "static"
+    """Which ZMP judges stability (the observation's flag, the violation, termination):
+    'static', the quasi-static ZMP (the CoM's ground projection: paper Eq. 10 with zero
+    momentum rates), or 'momentum', Eq. 10 with the rates of the linear and angular momentum
+    over each control period (kin_train.dynamics.MomentumZMP; every episode starts at rest,
+    where both agree). `info['margin']` is the judged margin."""
     terminate_on_violation: bool = True
     """End the episode on instability or self-collision (paper: yes)."""
     auto_reset: bool = True
@@ -63,6 +70,7 @@ class EnvConfig:
             "tolerance": self.tolerance > 0, "pool_size": self.pool_size >= 1,
             "alpha": self.alpha >= 0, "kappa": self.kappa is None or self.kappa >= 0,
             "pool_refresh_steps": self.pool_refresh_steps >= 1,
+            "zmp": self.zmp in ("static", "momentum"),
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -143,6 +151,8 @@ class ReachEnv:
         self.model = model
         self.kappa = resolve_kappa(self.cfg, model.robot)
         self.dt = model.robot.control_dt
+        # EnvConfig.zmp == 'momentum': stability judged by the momentum ZMP (paper Eq. 10)
+        self.momentum = MomentumZMP(model, self.dt) if self.cfg.zmp == "momentum" else None
         # torch.compile the whole pure transition (model, reward, observation) when asked,
         # or when the given model was built compiled.
         compile = compile or self.model.compiled
@@ -188,6 +198,8 @@ class ReachEnv:
         self.obs = torch.where(m1, fresh_obs, self.obs)
         self.t = torch.where(mask, 0, self.t)
         self.episode_return = torch.where(mask, 0.0, self.episode_return)
+        if self.momentum is not None:  # a new episode starts at rest
+            self.momentum.restart(self.q, mask)
 
     def reset(self, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Reset the environments where `mask (N,)` is True (all when None); others are left
@@ -205,6 +217,8 @@ class ReachEnv:
         self.t.zero_()
         self.episode_return.zero_()
         self.state = self.model(self.q)
+        if self.momentum is not None:  # at rest: the momentum ZMP is the quasi-static one
+            self.momentum.restart(self.q)
         unstable = self.state.margin < self.cfg.min_margin
         self.obs = build_observation(self.q, self.state.hands, self.goals, self.state.collided,
                                      unstable, self.state.spine_top)
@@ -215,13 +229,19 @@ class ReachEnv:
         return {"q": self.q, "goals": self.goals, "t": self.t, "obs": self.obs,
                 "episode_return": self.episode_return,
                 "pool": (self._pool_q, self._pool_hands, self._pool_spine),
-                "steps_since_pool": self._steps_since_pool}
+                "steps_since_pool": self._steps_since_pool,
+                "momentum": self.momentum.state_dict() if self.momentum is not None else None}
 
     def load_state_dict(self, sd: dict) -> None:
         self.q, self.goals, self.t, self.obs = sd["q"], sd["goals"], sd["t"], sd["obs"]
         self.episode_return = sd["episode_return"]
         self._pool_q, self._pool_hands, self._pool_spine = sd["pool"]
         self._steps_since_pool = sd["steps_since_pool"]
+        if self.momentum is not None:
+            if sd.get("momentum") is None:
+                raise ValueError("env state without the momentum ZMP's (EnvConfig.zmp is "
+                                 "'momentum')")
+            self.momentum.load_state_dict(sd["momentum"])
 
     def detach_(self) -> None:
         """Cut the autograd graph at the current state (truncated backpropagation)."""
@@ -239,6 +259,9 @@ class ReachEnv:
         cfg = self.cfg
         if cfg.auto_reset:
             raise RuntimeError("ReachEnv.replace_rows needs EnvConfig(auto_reset=False)")
+        if self.momentum is not None:
+            raise RuntimeError("ReachEnv.replace_rows judges with the quasi-static ZMP, not "
+                               "with EnvConfig(zmp='momentum')")
         goals = self.goals[rows]
         dist = (state.hands - goals).norm(dim=-1)
         unstable = state.margin < cfg.min_margin
@@ -256,19 +279,25 @@ class ReachEnv:
         v = action.clamp(-1.0, 1.0) * self.model.velocity_limit
         return torch.minimum(torch.maximum(q + v * self.dt, self.model.lower), self.model.upper)
 
-    def _transition_tensors(self, q: torch.Tensor, action: torch.Tensor, goals: torch.Tensor):
+    def _transition_tensors(self, q: torch.Tensor, action: torch.Tensor, goals: torch.Tensor,
+                            momentum: tuple | None = None):
         """The pure part of a step (integration, model, reward, observation): no state, no
-        randomness, so it compiles as one graph."""
+        randomness, so it compiles as one graph. `momentum`: the momentum ZMP's state of the
+        last configuration (EnvConfig.zmp 'momentum'), whose margin then judges stability;
+        its next state is returned last (None otherwise)."""
         cfg = self.cfg
         q = self.integrate(q, action)
         state = KinematicState(*self.model._forward_tensors(q))
+        margin, next_momentum = state.margin, None
+        if momentum is not None:
+            _, margin, *next_momentum = self.momentum._step_tensors(q, *momentum)
         dist = (state.hands - goals).norm(dim=-1)
         collided = state.collided
-        unstable = state.margin < cfg.min_margin
+        unstable = margin < cfg.min_margin
         terms = reward_terms(dist, collided | unstable, cfg, self.kappa)
         reward = sum(terms.values())
         obs = build_observation(q, state.hands, goals, collided, unstable, state.spine_top)
-        return q, state, dist, collided, unstable, terms, reward, obs
+        return q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum
 
     def step(self, action: torch.Tensor):
         """Advance all N environments by one control period.
@@ -280,8 +309,12 @@ class ReachEnv:
         `episode_return`, `episode_length`.
         """
         cfg = self.cfg
-        q, state, dist, collided, unstable, terms, reward, obs = self._transition(
-            self.q, action.to(self.dtype), self.goals)
+        mz = self.momentum
+        momentum = (mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1) if mz is not None else None
+        q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \
+            self._transition(self.q, action.to(self.dtype), self.goals, momentum)
+        if mz is not None:
+            mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1 = next_momentum
         violation = collided | unstable
         self.q, self.state = q, state
         self.t = self.t + 1
@@ -289,7 +322,7 @@ class ReachEnv:
         terminated = violation if cfg.terminate_on_violation else torch.zeros_like(violation)
         truncated = (self.t >= cfg.episode_length) & ~terminated
         info = {**terms, "dist": dist, "reached": dist < cfg.tolerance, "collided": collided,
-                "unstable": unstable, "margin": state.margin}
+                "unstable": unstable, "margin": margin}
         self.obs = obs
         if cfg.auto_reset:
             done = terminated | truncated

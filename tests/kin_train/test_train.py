@@ -64,7 +64,7 @@ def test_paper_preset_values():
     cfg = make_config("paper")
     d = cfg.ddpg
     assert (d.optimizer, d.actor_lr, d.critic_lr, d.buffer_size, d.batch_size) == \
-        ("rmsprop", 1e-4, 1e-4, 50_000, 64)
+        ("rmsprop_tf", 1e-4, 1e-4, 50_000, 64)
     assert (d.actor_target_every, d.critic_target_every, d.tau) == (1000, 1100, 0.0)
     assert cfg.max_episodes == 10_000 and cfg.env.episode_length == 150
     assert d.critic_l2 == 0.01 and d.actor == d.critic == "paper"
