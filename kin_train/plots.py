@@ -1,6 +1,11 @@
 """The paper's training figures for a run directory (and the evaluation's success curves).
 
     python -m kin_train.plots runs/<name>        # writes fig4_reward.png, fig5_error.png
+    python -m kin_train.plots runs/s0 runs/s1 runs/s2 --out runs/sweep   # over seeds
+
+Over several runs (seeds), Fig. 4 is as the paper draws it: the mean over seeds of each seed's
+average reward per episode (sliding window), with the 95% confidence interval of that mean
+over seeds (Student's t); Fig. 5 the same for each hand's final error.
 
 Fig. 4: average reward per episode vs episode, with a 95% confidence band (mean ± 1.96
 standard errors over a sliding window of episodes). Fig. 5: left (red) and right (blue) hand
@@ -96,6 +101,71 @@ def plot_run(run_dir: Path | str, window: int | None = None) -> list[Path]:
     return out
 
 
+def seed_band(curves: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and its 95% confidence interval (Student's t, n - 1 degrees of
+    freedom) of per-seed curves, over the episodes every seed has (the shortest)."""
+    from scipy import stats
+
+    n = min(len(c) for c in curves)
+    y = np.stack([c[:n] for c in curves])
+    mean = y.mean(0)
+    if len(curves) < 2:
+        return mean, mean, mean
+    half = stats.t.ppf(0.975, len(curves) - 1) * y.std(0, ddof=1) / np.sqrt(len(curves))
+    return mean, mean - half, mean + half
+
+
+def plot_seeds(run_dirs: list[Path | str], out_dir: Path | str, window: int | None = None
+               ) -> list[Path]:
+    """Fig. 4 (average reward per episode) and Fig. 5 (per-hand final error) over the seeds'
+    run folders, each a mean over seeds with its 95% band (`seed_band`), into `out_dir` as
+    fig4_reward_seeds.png and fig5_error_seeds.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [_read_episodes(Path(d)) for d in run_dirs]
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    n = min(len(r["episode"]) for r in runs)
+    window = window or max(10, n // 100)
+    x = np.arange(1, n + 1)
+    label = f"{len(runs)} seeds, {window}-episode window"
+    out = []
+    fig, ax = plt.subplots(figsize=(7, 4))
+    mean, lo, hi = seed_band([window_stats(r["avg_reward"], window)[0] for r in runs])
+    ax.plot(x, mean, color="C0", lw=1.5, label=f"average reward, mean over {label}")
+    ax.fill_between(x, lo, hi, color="C0", alpha=0.25, label="95% confidence interval (seeds)")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("average reward per step")
+    ax.set_title(f"Fig. 4 — average reward ({out_dir.name})")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    out.append(out_dir / "fig4_reward_seeds.png")
+    fig.savefig(out[-1], dpi=120)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for key, color, hand in (("err_left_mm", "red", "left hand"),
+                             ("err_right_mm", "blue", "right hand")):
+        mean, lo, hi = seed_band([window_stats(r[key], window)[0] for r in runs])
+        ax.plot(x, mean, color=color, lw=1.5, label=f"{hand} (mean over seeds)")
+        ax.fill_between(x, np.maximum(lo, 1e-1), hi, color=color, alpha=0.2)
+    ax.set_yscale("log")
+    ax.axhline(10.0, color="k", lw=0.8, ls=":", label="1 cm tolerance")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("final error (mm)")
+    ax.set_title(f"Fig. 5 — final hand errors ({out_dir.name}, {label})")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    out.append(out_dir / "fig5_error_seeds.png")
+    fig.savefig(out[-1], dpi=120)
+    plt.close(fig)
+    return out
+
+
 def plot_validation(run_dir: Path) -> Path:
     """Held-out validation success against updates (`validation.csv`), the best marked."""
     import matplotlib.pyplot as plt
@@ -168,12 +238,21 @@ def plot_success_vs_tolerance(curves: dict[str, tuple[np.ndarray, np.ndarray]], 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Plot the paper's Fig. 4-5 for a run folder.")
-    parser.add_argument("run_dir", type=Path)
+    parser = argparse.ArgumentParser(description="Plot the paper's Fig. 4-5 for a run folder "
+                                                 "(or over several: seeds, with --out).")
+    parser.add_argument("run_dir", type=Path, nargs="+")
     parser.add_argument("--window", type=int, default=None, help="episodes per window")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="with several run folders: where the seeds' figures go")
     args = parser.parse_args(argv)
     try:
-        for p in plot_run(args.run_dir, args.window):
+        if len(args.run_dir) > 1:
+            if args.out is None:
+                parser.exit(2, "error: several run folders need --out DIR\n")
+            paths = plot_seeds(args.run_dir, args.out, args.window)
+        else:
+            paths = plot_run(args.run_dir[0], args.window)
+        for p in paths:
             print(f"wrote {p}")
     except (FileNotFoundError, ValueError) as exc:
         parser.exit(2, f"error: {exc}\n")

@@ -173,3 +173,52 @@ def test_resumed_paper_run_continues_exactly_as_an_uninterrupted_one(tmp_path, s
     for key in ("actor", "critics", "actor_target", "critic_targets"):
         for k, v in wa[key].items():
             assert torch.equal(v, wb[key][k]), (key, k)
+
+
+def test_seed_band_is_the_t_interval_of_the_mean_over_seeds(tmp_path):
+    from scipy import stats
+
+    from kin_train.plots import plot_seeds, seed_band
+
+    curves = [np.array([1.0, 2.0, 3.0, 9.0]), np.array([2.0, 2.0, 5.0]), np.array([3.0, 5.0, 4.0])]
+    mean, lo, hi = seed_band(curves)
+    y = np.array([c[:3] for c in curves])
+    half = stats.t.ppf(0.975, 2) * y.std(0, ddof=1) / np.sqrt(3)
+    np.testing.assert_allclose(mean, y.mean(0))
+    np.testing.assert_allclose(hi - mean, half)
+    np.testing.assert_allclose(mean - lo, half)
+    dirs = []
+    for k in range(2):
+        d = tmp_path / f"seed_{k}"
+        d.mkdir()
+        with open(d / "episodes.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(["episode", "avg_reward", "err_left_mm", "err_right_mm", "wall_s", "success"])
+            for e in range(1, 30):
+                w.writerow([e, -e * (k + 1), 100 + e, 90 + e, e, False])
+        dirs.append(d)
+    paths = plot_seeds(dirs, tmp_path / "sweep")
+    assert all(p.is_file() for p in paths) and len(paths) == 2
+
+
+@pytest.mark.slow
+def test_tune_sweep_of_two_seeds_writes_run_folders_and_figures(tmp_path):
+    """experiments/tune.py end to end on a local Ray (slow: Ray's start)."""
+    pytest.importorskip("ray")
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[2]
+    out = tmp_path / "sweep"
+    res = subprocess.run(
+        [sys.executable, "experiments/tune.py", "--preset", "paper", "--seeds", "2",
+         "--run-dir", str(out), "--max-concurrent", "1", "--report-every", "15",
+         "--max_episodes", "6", "--env.episode_length", "10", "--env.pool_size", "256",
+         "--env.zmp", "static", "--ddpg.actor_hidden", "16", "8", "--ddpg.critic_hidden", "16",
+         "8", "--ddpg.batch_size", "8", "--ddpg.warmup_steps", "9", "--validate_every", "0"],
+        cwd=repo, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
+    for k in range(2):
+        assert (out / f"seed_{k}" / "checkpoint.pt").is_file()
+    assert (out / "fig4_reward_seeds.png").is_file() and (out / "seeds.json").is_file()
