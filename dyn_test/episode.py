@@ -72,7 +72,7 @@ class EpisodeResult:
 
     @property
     def success(self) -> bool:
-        """DESIGN.md success under dynamics: both hands within tolerance at the end, no step
+        """docs/design.md success under dynamics: both hands within tolerance at the end, no step
         unstable or in self-collision, no fall, no divergence, all steps run."""
         return self.completed and not self.fell and self.reached and not self.violation
 

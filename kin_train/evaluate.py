@@ -1,4 +1,4 @@
-"""Evaluate a solver on a goal file (DESIGN.md, Evaluation protocol).
+"""Evaluate a solver on a goal file (docs/design.md, Evaluation protocol).
 
     python -m kin_train.evaluate --goals runs/eval_goals.npz --out runs/eval/policy
     python -m kin_train.evaluate --goals runs/eval_goals.npz --out runs/eval/mink --solver mink

@@ -1,4 +1,4 @@
-"""Goal files (DESIGN.md): fixed sets of start configurations and reachable goal pairs.
+"""Goal files (docs/design.md): fixed sets of start configurations and reachable goal pairs.
 
     python -m kin_train.goals --n 1000 --seed 7 --out runs/goals_7.npz [--robot poppy_humanoid]
 

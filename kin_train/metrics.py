@@ -1,4 +1,4 @@
-"""Evaluation metrics (DESIGN.md, Evaluation protocol), the same for every solver.
+"""Evaluation metrics (docs/design.md, Evaluation protocol), the same for every solver.
 
 A solver's output is judged on its whole trajectory: the learned policy's control steps or
 an IK solver's iterations (every iteration is a step). `PathStates` holds what the metrics

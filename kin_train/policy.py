@@ -1,4 +1,4 @@
-"""The policy contract (DESIGN.md, Checkpoint): save and load a policy that is enough to act.
+"""The policy contract (docs/design.md, Checkpoint): save and load a policy that is enough to act.
 
 A policy file holds the actor weights (normaliser included), the actor spec, the training
 configuration that produced it, the observation layout version and the robot description hash.

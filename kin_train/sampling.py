@@ -1,4 +1,4 @@
-"""Sampling of valid configurations and reachable goal pairs (DESIGN.md evaluation protocol).
+"""Sampling of valid configurations and reachable goal pairs (docs/design.md evaluation protocol).
 
 A configuration is valid when its ZMP margin is at least `min_margin` and no checked
 link-box pair overlaps. A goal pair is both hand positions of a valid configuration, so it is

@@ -4,7 +4,7 @@
     python -m kin_train.ship runs/default-20261213-124720 [--eval runs/eval/policy.json ...]
     python -m kin_train.ship runs/ungated-... --name ungated   # kin_train/policies/ungated.pt
 
-Copies the run's `policy.pt` (actor only, the DESIGN.md policy contract) to `NAME.pt` and
+Copies the run's `policy.pt` (actor only, the docs/design.md policy contract) to `NAME.pt` and
 writes `NAME.json` beside it with the run's preset and configuration, seed, command, wall-clock,
 machine, and the evaluation metrics from the given evaluation JSON files. Nothing in the
 weights or numbers is edited: they are copied from the run and its evaluations.

@@ -8,7 +8,7 @@ Every config field is a flag (`--help` lists them all), e.g.
 
 A run directory holds `config.json`, `checkpoint.pt` (everything needed to resume, replay buffer
 included, written atomically every `checkpoint_every` updates and at the end), `policy.pt`
-(the policy alone, DESIGN.md contract: with `validate_every` the best on held-out validation
+(the policy alone, docs/design.md contract: with `validate_every` the best on held-out validation
 pairs, `validation.csv`, and the last one as `policy_last.pt`), `episodes.csv`, `updates.csv`
 and the paper's Fig. 4 and Fig. 5 as `fig4_reward.png`, `fig5_error.png`.
 """

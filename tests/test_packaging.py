@@ -4,6 +4,7 @@ every module imports from it."""
 from __future__ import annotations
 
 import os
+import shutil
 import site
 import subprocess
 import sys
@@ -28,8 +29,11 @@ def _sources() -> set[str]:
 
 
 def test_the_wheel_holds_every_module_and_data_file_and_imports(tmp_path):
+    # setuptools builds in ./build: start from an empty one (no stale module may slip in)
+    shutil.rmtree(ROOT / "build", ignore_errors=True)
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
                     "-q", "-w", str(tmp_path), str(ROOT)], check=True, capture_output=True)
+    shutil.rmtree(ROOT / "build", ignore_errors=True)
     wheel = next(tmp_path.glob("*.whl"))
     names = set(zipfile.ZipFile(wheel).namelist())
     missing = sorted(_sources() - names)
