@@ -312,7 +312,7 @@ def build_spec(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.M
                     diffuse=[0.8] * 3, castshadow=True)
     world.add_light(name="fill", pos=[-1.2 * H, 1.2 * H, 1.8 * H], dir=[0.5, -0.5, -1.0],
                     diffuse=[0.3] * 3, castshadow=False)
-    eye, target = np.array([1.25, -1.01, 0.74]) * H, np.array([0.0, 0.0, 0.43]) * H
+    eye, target = np.array([1.4, -1.13, 0.82]) * H, np.array([0.0, 0.0, 0.5]) * H
     world.add_camera(name=CAMERA, pos=eye.tolist(), quat=_look_at_quat(eye, target), fovy=45.0)
     for name, rgba in zip(GOAL_SITES, cfg.goal_rgba, strict=True):
         world.add_site(name=name, pos=[0.0, 0.0, -1.0], size=[0.014 * H, 0, 0],
