@@ -21,6 +21,12 @@ Presets:
   ("The paper preset"); kappa is derived (kin_train.env.derived_kappa). Other choices the
   paper leaves open (weight initialisation, batch-norm momentum, dropout's random numbers)
   are torch's, so this is the paper's recipe, not a reproduction of its code.
+- `paper_fixed`: `paper` with one change, the quasi-static ZMP judging stability: with the
+  momentum ZMP, the paper's white Gaussian exploration noise changes the commanded joint
+  velocities every 0.05 s period, and the accelerations alone topple the robot (std 0.1 of the
+  velocity limits: 96 % of random episodes violate within 10 steps, against 3 % with the
+  quasi-static ZMP), so the faithful preset's episodes end after 1-4 steps and never see a
+  reach (docs/training.md, "The paper preset").
 """
 
 from __future__ import annotations
@@ -253,6 +259,17 @@ PRESETS: dict[str, dict[str, Any]] = {
         "validate_pairs": 200,
         "checkpoint_every": 2000,
         "env": {"num_envs": 1, "zmp": "momentum"},
+        "ddpg": {"optimizer": "rmsprop_tf"},
+    },
+    "paper_fixed": {  # `paper` with the quasi-static ZMP (see the module docstring)
+        "algo": "ddpg",
+        "time_budget_s": 0.0,
+        "max_updates": 0,
+        "max_episodes": 10_000,
+        "validate_every": 5000,
+        "validate_pairs": 200,
+        "checkpoint_every": 2000,
+        "env": {"num_envs": 1, "zmp": "static"},
         "ddpg": {"optimizer": "rmsprop_tf"},
     },
 }

@@ -40,7 +40,7 @@ class PathStates:
     margin: torch.Tensor  # (T+1, N) ZMP stability margin, m (+ inside)
     collided: torch.Tensor  # (T+1, N) bool
     unstable: torch.Tensor  # (T+1, N) bool
-    q_final: torch.Tensor  # (N, 13)
+    q_final: torch.Tensor  # (N, n)
     hands_final: torch.Tensor  # (N, 2, 3)
     nonfinite: torch.Tensor | None = None  # (T+1, N) bool: a non-finite configuration at
     #                                         that step (more are found from dist and margin)
@@ -96,7 +96,7 @@ def evaluate_path(
     min_margin: float | None = None,
     chunk: int = 8192,
 ) -> PathStates:
-    """Judge configurations `q_path (T+1, N, 13)` towards `goals (N, 2, 3)` with `model`.
+    """Judge configurations `q_path (T+1, N, n)` towards `goals (N, 2, 3)` with `model`.
 
     With `iterations (N,)`, row n is taken to stand still after step iterations[n] (its
     later entries must repeat that configuration); only the distinct steps are evaluated,
@@ -108,7 +108,7 @@ def evaluate_path(
     steps = torch.arange(T1)[:, None]
     last = torch.full((n,), T1 - 1) if iterations is None else iterations.clamp(0, T1 - 1)
     distinct = steps <= last[None, :]  # (T+1, N)
-    flat_q = q_path[distinct]  # (M, 13)
+    flat_q = q_path[distinct]  # (M, n)
     hands, margin, collided = [], [], []
     for i in range(0, flat_q.shape[0], chunk):
         s = model(flat_q[i:i + chunk].to(model.device, model.dtype))

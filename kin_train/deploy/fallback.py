@@ -60,7 +60,7 @@ GOAL_IK = DLSConfig(max_iters=12, tol=1e-4)
 
 
 class ConfigurationPool:
-    """Valid configurations `q (P, 13)` and their hand positions `hands (P, 2, 3)` (world
+    """Valid configurations `q (P, n)` and their hand positions `hands (P, 2, 3)` (world
     frame, m), sampled once with a fixed seed on `model` (its dtype and device)."""
 
     def __init__(self, model: KinematicModel, size: int = POOL_SIZE, seed: int = 0,
@@ -74,7 +74,7 @@ class ConfigurationPool:
         self.setup_time_s = time.perf_counter() - t0
 
     def nearest(self, goals: torch.Tensor, k: int) -> torch.Tensor:
-        """The `k` pool configurations `(N, k, 13)` whose hands are nearest `goals (N, 2, 3)`
+        """The `k` pool configurations `(N, k, n)` whose hands are nearest `goals (N, 2, 3)`
         (Euclidean distance over both hands' 6 coordinates), nearest first."""
         d = torch.cdist(goals.reshape(-1, 6).to(self.hands), self.hands.reshape(-1, 6))
         idx = d.topk(min(k, d.shape[1]), dim=1, largest=False).indices
@@ -82,15 +82,15 @@ class ConfigurationPool:
 
 
 def segment_steps(q_from: torch.Tensor, q_to: torch.Tensor, step: torch.Tensor) -> torch.Tensor:
-    """Steps `(N,)` (at least 1) of straight segments `q_from -> q_to (N, 13)` so that no joint
-    moves more than `step (13,)` per step."""
+    """Steps `(N,)` (at least 1) of straight segments `q_from -> q_to (N, n)` so that no joint
+    moves more than `step (n,)` per step."""
     return ((q_to - q_from).abs() / step).amax(-1).ceil().clamp_min(1).long()
 
 
 def segment_points(q_from: torch.Tensor, q_to: torch.Tensor,
                    steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The points `q_from + (i / steps) (q_to - q_from)`, i = 1..steps, of N segments `(N, 13)`,
-    all segments' in order `(sum(steps), 13)`, and the segment of each point `(sum(steps),)`.
+    """The points `q_from + (i / steps) (q_to - q_from)`, i = 1..steps, of N segments `(N, n)`,
+    all segments' in order `(sum(steps), n)`, and the segment of each point `(sum(steps),)`.
     The one definition of a segment's path: what is checked is what is executed."""
     seg = torch.repeat_interleave(torch.arange(steps.shape[0], device=steps.device), steps)
     first = torch.cumsum(steps, 0) - steps
@@ -101,7 +101,7 @@ def segment_points(q_from: torch.Tensor, q_to: torch.Tensor,
 
 def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tensor,
                    steps: torch.Tensor, min_margin: float, eps: float) -> torch.Tensor:
-    """Whether every point (`segment_points`) of each segment `(N, 13)` is valid: `(N,)` bool.
+    """Whether every point (`segment_points`) of each segment `(N, n)` is valid: `(N,)` bool.
     All points of all segments in one model call."""
     points, seg = segment_points(q_from, q_to, steps)
     with torch.no_grad():
@@ -111,14 +111,14 @@ def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tens
 
 
 def _pad(path: torch.Tensor, length: int) -> torch.Tensor:
-    """`path (T+1, N, 13)` extended to `length` steps by holding its last configuration."""
+    """`path (T+1, N, n)` extended to `length` steps by holding its last configuration."""
     extra = length - path.shape[0]
     return path if extra <= 0 else torch.cat([path, path[-1:].expand(extra, -1, -1)])
 
 
 @dataclass
 class Segments:
-    """The chosen segment per row: `found (R,)`, `from_end (R,)`, `q_from`, `q_to (R, 13)`,
+    """The chosen segment per row: `found (R,)`, `from_end (R,)`, `q_from`, `q_to (R, n)`,
     `steps (R,)`; rows not found have arbitrary values."""
 
     found: torch.Tensor
@@ -131,24 +131,25 @@ class Segments:
 def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
              q_start: torch.Tensor, goals: torch.Tensor, seeds: torch.Tensor, tol: float,
              min_margin: float, eps: float) -> tuple[Segments, torch.Tensor]:
-    """Steps 1 and 2 of the module docstring for R rows: `q_end`, `q_start (R, 13)`, `end_ok
-    (R,)`, `goals (R, 2, 3)`, pool `seeds (R, k, 13)` (float64, CPU). Returns the segments and
+    """Steps 1 and 2 of the module docstring for R rows: `q_end`, `q_start (R, n)`, `end_ok
+    (R,)`, `goals (R, 2, 3)`, pool `seeds (R, k, n)` (float64, CPU). Returns the segments and
     which rows have at least one goal configuration `(R,)`. Also the trainer's teacher
     (kin_train.apg, `w_teacher`)."""
     r, k = seeds.shape[:2]
     dev, dt = model.device, model.dtype
     g = goals.to(dev, dt).repeat_interleave(k, 0)
-    q_goal = solve_dls(seeds.reshape(-1, 13).to(dev, dt), g, model, GOAL_IK).q_final
+    n = model.n_joints
+    q_goal = solve_dls(seeds.reshape(-1, n).to(dev, dt), g, model, GOAL_IK).q_final
     with torch.no_grad():
         s = model(q_goal.to(dev, dt))
     reached = ((s.hands - g).norm(dim=-1).amax(-1) < tol) & s.valid(min_margin, eps)
     reached = reached.cpu().reshape(r, k)
-    q_goal = q_goal.reshape(r, k, 13).to("cpu", torch.float64)
+    q_goal = q_goal.reshape(r, k, n).to("cpu", torch.float64)
     # candidates (origin, goal configuration): from the end first (if valid), then from the
     # start; fewest steps first within each
     step = (model.velocity_limit * model.robot.control_dt).to("cpu", torch.float64)
-    cand_from = torch.stack([q_end, q_start], 1)[:, :, None].expand(r, 2, k, 13).reshape(r, -1, 13)
-    cand_to = q_goal[:, None].expand(r, 2, k, 13).reshape(r, -1, 13)
+    cand_from = torch.stack([q_end, q_start], 1)[:, :, None].expand(r, 2, k, n).reshape(r, -1, n)
+    cand_to = q_goal[:, None].expand(r, 2, k, n).reshape(r, -1, n)
     cand_steps = segment_steps(cand_from, cand_to, step)  # (R, 2k)
     usable = torch.cat([reached & end_ok[:, None], reached], 1)
     key = cand_steps.double() + (torch.arange(2 * k) >= k).double() * 1e6
@@ -188,14 +189,14 @@ def with_fallback(
     min_margin: float | None = None,
     eps: float = 1e-5,
 ) -> tuple[torch.Tensor, torch.Tensor, dict]:
-    """Re-plan the rows of `q_path (T+1, N, 13)` (float64, CPU; `iterations (N,)` its steps
+    """Re-plan the rows of `q_path (T+1, N, n)` (float64, CPU; `iterations (N,)` its steps
     per row) that end further than `tol` (m) from `goals (N, 2, 3)` or invalid, as the module
-    docstring describes. `q_start (N, 13)`: where each path starts; `pool`: built on `model`
+    docstring describes. `q_start (N, n)`: where each path starts; `pool`: built on `model`
     if not given (its setup time is in the info, not in `time_s`). `neighbours`: increasing
     pool ranks per stage: (8, 32, 128) tries the 8 nearest postures for every row, then the
     9th to 32nd for the rows still without a segment, then the 33rd to 128th.
 
-    Returns the new path `(T'+1, N, 13)`, iterations `(N,)` and info: `rows` (how many were
+    Returns the new path `(T'+1, N, n)`, iterations `(N,)` and info: `rows` (how many were
     re-planned), `replaced` (paths that now end at a goal configuration), `from_end` /
     `from_start` (where their segments start), `goal_configs` (rows with at least one goal
     configuration), `per_stage` (rows replaced per stage), `segment_steps_max`, `time_s` (the

@@ -36,12 +36,12 @@ def refine(
     config: ConstrainedConfig | None = None,
     record_path: bool = False,
 ) -> tuple[torch.Tensor, dict]:
-    """Refine `q (N, 13)` towards `goals (N, 2, 3)` on `model` (its device and dtype).
+    """Refine `q (N, n)` towards `goals (N, 2, 3)` on `model` (its device and dtype).
 
-    Returns `q_refined (N, 13)` (the input's dtype and device) and `info` with `iterations
+    Returns `q_refined (N, n)` (the input's dtype and device) and `info` with `iterations
     (N,)`, `error_before`/`error_after (N,)` (larger hand error, m), `converged (N,)` (below
     `tol`), `invalid_start (N,)`, `time_s` (wall time of the whole batch) and, with
-    `record_path`, `path (T+1, N, 13)` (every iteration a step, float64 CPU)."""
+    `record_path`, `path (T+1, N, n)` (every iteration a step, float64 CPU)."""
     cfg = config or REFINE_CONFIG
     if max_iters is not None:
         cfg = replace(cfg, max_iters=max_iters)
@@ -74,7 +74,7 @@ def perturbed_valid(
     min_margin: float,
     rounds: int = 50,
 ) -> torch.Tensor:
-    """Valid configurations near `q_centre (N, 13)`: q_centre + N(0, sigma^2) per joint,
+    """Valid configurations near `q_centre (N, n)`: q_centre + N(0, sigma^2) per joint,
     clipped to the joint limits, re-drawn per row until stable with `min_margin` and
     collision-free (rows never valid after `rounds` draws keep q_centre). Used to stand in
     for a policy's final configurations when no trained policy exists."""

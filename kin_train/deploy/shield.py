@@ -85,7 +85,7 @@ class SafetyShield:
                                        device=model.device))
 
     def _evaluate(self, q: torch.Tensor) -> KinematicState:
-        """The model's state at `q (M, 13)`, padded to multiples of `bucket` rows when the
+        """The model's state at `q (M, n)`, padded to multiples of `bucket` rows when the
         model is compiled."""
         if not self.model.compiled:
             return self.model.eager(q)
@@ -99,10 +99,10 @@ class SafetyShield:
     @torch.no_grad()
     def correct(self, q_prev: torch.Tensor, q_next: torch.Tensor, state_next: KinematicState
                 ) -> tuple[torch.Tensor, torch.Tensor, KinematicState, torch.Tensor]:
-        """Check the proposed steps `q_prev (N, 13) -> q_next (N, 13)` (`state_next`: the
+        """Check the proposed steps `q_prev (N, n) -> q_next (N, n)` (`state_next`: the
         model's state at q_next) and shorten the invalid ones.
 
-        Returns `rows (R,)` (long: the rows shortened), their configurations `q (R, 13)` and
+        Returns `rows (R,)` (long: the rows shortened), their configurations `q (R, n)` and
         states (R rows), and `stayed (N,)` bool: the rows sent back to q_prev. A row that stayed
         sees the same observation again, so a deterministic policy would propose the same
         invalid step: `rollout` gives such rows a zero action from then on, which needs no
@@ -119,7 +119,7 @@ class SafetyShield:
             dq = self._ik.project(q0, dq, s0.margin, s0.pair_depth, self.step_bound)
             fractions = (1.0, *fractions)
         f = torch.tensor(fractions, dtype=q_prev.dtype, device=q_prev.device)
-        cand = (q0[None] + f[:, None, None] * dq[None]).reshape(-1, q0.shape[1])  # (F R, 13)
+        cand = (q0[None] + f[:, None, None] * dq[None]).reshape(-1, q0.shape[1])  # (F R, n)
         states = self._evaluate(cand)
         n_r = rows.numel()
         ok = self.valid(states).reshape(-1, n_r)

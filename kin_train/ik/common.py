@@ -15,7 +15,7 @@ class SolveResult:
     stalled or out of iterations) keeps its last configuration for the remaining steps.
     """
 
-    q_path: torch.Tensor  # (T+1, N, 13) rad; index 0 is the start configuration
+    q_path: torch.Tensor  # (T+1, N, n) rad; index 0 is the start configuration
     iterations: torch.Tensor  # (N,) long: iterations this row actually ran
     solve_time_s: float  # wall time of the whole solve (all rows)
     batched: bool  # True: all rows solved at once; time per pair = solve_time_s / N
@@ -31,7 +31,7 @@ class SolveResult:
 
 
 def stack_path(path: list[torch.Tensor]) -> torch.Tensor:
-    """List of (N, 13) configurations -> (T+1, N, 13) float64 on the CPU."""
+    """List of (N, n) configurations -> (T+1, N, n) float64 on the CPU."""
     return torch.stack([p.detach().to("cpu", torch.float64) for p in path])
 
 

@@ -109,9 +109,9 @@ class ConstrainedIK:
 
     def constraints(self, q: torch.Tensor, margin: torch.Tensor, depth: torch.Tensor, lin
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The linearised constraints on a step dq at valid `q (N, 13)` (margins `(N,)`, pair
-        depths `(N, P)`, `lin` its Linearization): bounds `lb, ub (N, 13)` (joint limits) and
-        rows `C (N, 1 + k, 13)`, `b (N, 1 + k)` with C dq <= b (ZMP margin, the k closest
+        """The linearised constraints on a step dq at valid `q (N, n)` (margins `(N,)`, pair
+        depths `(N, P)`, `lin` its Linearization): bounds `lb, ub (N, n)` (joint limits) and
+        rows `C (N, 1 + k, n)`, `b (N, 1 + k)` with C dq <= b (ZMP margin, the k closest
         pairs; b = inf for pairs beyond `activation`). dq = 0 is always feasible."""
         cfg, m = self.cfg, self.model
         lb = (m.lower - q).clamp_max(0.0)
@@ -127,7 +127,7 @@ class ConstrainedIK:
     @torch.no_grad()
     def project(self, q: torch.Tensor, dq: torch.Tensor, margin: torch.Tensor,
                 depth: torch.Tensor, bound: torch.Tensor | None = None) -> torch.Tensor:
-        """The step closest to `dq (N, 13)` (Euclidean, in joint space) that satisfies the
+        """The step closest to `dq (N, n)` (Euclidean, in joint space) that satisfies the
         linearised constraints at valid `q` (see `constraints`), with |dq_j| <= `bound (13,)`
         if given: a safety filter's projection (kin_train.deploy.shield)."""
         lin = self.lin.linearize(q, depth, self.cfg.k_pairs, self.cfg.activation)
@@ -140,7 +140,7 @@ class ConstrainedIK:
     @torch.no_grad()
     def step_direction(self, q: torch.Tensor, e: torch.Tensor, margin: torch.Tensor,
                        depth: torch.Tensor, mu: torch.Tensor) -> torch.Tensor:
-        """The QP step `dq (N, 13)` at valid `q` with hand errors `e (N, 6)`."""
+        """The QP step `dq (N, n)` at valid `q` with hand errors `e (N, 6)`."""
         cfg, m = self.cfg, self.model
         lin = self.lin.linearize(q, depth, cfg.k_pairs, cfg.activation)
         J = lin.J_hands
@@ -150,7 +150,7 @@ class ConstrainedIK:
         if cfg.posture_weight > 0:
             err = e.reshape(-1, 2, 3).norm(dim=-1).amax(-1)
             f = (err / cfg.posture_fade).clamp_max(1.0)[:, None]  # (N, 1)
-            wj = cfg.posture_weight * f / (m.upper - m.lower) ** 2  # (N, 13)
+            wj = cfg.posture_weight * f / (m.upper - m.lower) ** 2  # (N, n)
             H = H + torch.diag_embed(wj)
             c = c - wj * f * cfg.posture_step * (0.5 * (m.lower + m.upper) - q)
         lb, ub, C, b = self.constraints(q, margin, depth, lin)
@@ -163,7 +163,7 @@ class ConstrainedIK:
     @torch.no_grad()
     def line_search(self, q: torch.Tensor, dq: torch.Tensor, goals: torch.Tensor,
                     hands: torch.Tensor, margin: torch.Tensor, depth: torch.Tensor):
-        """Backtracking along `dq (R, 13)` from valid `q (R, 13)` with goals and current hands
+        """Backtracking along `dq (R, n)` from valid `q (R, n)` with goals and current hands
         `(R, 6)`, margins `(R,)` and pair depths `(R, P)`: per row the first fraction of
         `line_search` whose configuration is valid and closer to the goals. With more than
         `line_search_rows` candidates the first fraction is tried for every row, the remaining
@@ -203,7 +203,7 @@ class ConstrainedIK:
     @torch.no_grad()
     def solve(self, q_start: torch.Tensor, goals: torch.Tensor, record_path: bool = True,
               max_iters: int | None = None) -> SolveResult:
-        """Solve N pairs from `q_start (N, 13)` to `goals (N, 2, 3)`.
+        """Solve N pairs from `q_start (N, n)` to `goals (N, 2, 3)`.
 
         Rows whose start is not valid are left where they are (info["invalid_start"]).
         """

@@ -36,7 +36,7 @@ class DLSConfig:
 
 def solve_dls(q_start: torch.Tensor, goals: torch.Tensor, model: KinematicModel,
               config: DLSConfig | None = None) -> SolveResult:
-    """Solve N pairs `q_start (N, 13)`, `goals (N, 2, 3)` (model dtype/device) by DLS."""
+    """Solve N pairs `q_start (N, n)`, `goals (N, 2, 3)` (model dtype/device) by DLS."""
     cfg = config or DLSConfig()
     lin = Linearizer(model)
     q = q_start.to(model.device, model.dtype).clone()

@@ -120,3 +120,19 @@ def test_bad_neighbour_stages_are_refused(model64, pool, neighbours):
     with pytest.raises(ValueError, match="neighbours"):
         with_fallback(q0[None], torch.zeros(1, dtype=torch.long), q0, g, model64, pool,
                       neighbours=neighbours)
+
+
+def test_the_fallback_works_for_a_17_joint_robot():
+    """The G1 (17 controlled joints): unsolved rows (paths that never left their starts) get
+    checked segments to goal configurations, every point valid."""
+    from kin_train.model import KinematicModel
+
+    g1 = KinematicModel("unitree_g1", dtype=torch.float64)
+    q0, goals, _ = _pairs(g1, n=4, seed=5)
+    small = ConfigurationPool(g1, size=2048, seed=1)
+    path = q0[None].clone()
+    out, iterations, info = with_fallback(path, torch.zeros(4, dtype=torch.long), q0, goals, g1,
+                                          small)
+    assert out.shape[2] == 17 and info["rows"] == 4 and info["replaced"] >= 1
+    states = evaluate_path(g1, out, goals, iterations)
+    assert not states.violation.any()
