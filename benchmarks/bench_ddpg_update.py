@@ -1,6 +1,6 @@
 """Time of one DDPG update of the paper's networks at batch 64 (eager vs torch.compile).
 
-    python benchmarks/bench_ddpg_update.py [--threads 2] [--updates 200]
+    python benchmarks/bench_ddpg_update.py [--threads 1] [--updates 200] [--eager-only]
 
 One update = target actor + target critic forward, critic forward/backward/RMSProp step with
 L2, actor forward/backward through the critic and its step (paper §3.2). Also estimates the
@@ -53,18 +53,22 @@ def _fake_step(tr):
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--updates", type=int, default=200)
+    parser.add_argument("--eager-only", action="store_true",
+                        help="leave out the compiled networks (their compile takes minutes)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     out = {}
-    for compile in (False, True):
+    for compile in (False,) if args.eager_only else (False, True):
         r = measure(compile, args.updates)
         r["per_100_episodes_min"] = (r["update_ms_median"] + r["env_step_and_act_ms_median"]) \
             * 150 * 100 / 60e3
         out["compiled" if compile else "eager"] = r
         print(("compiled" if compile else "eager"), r, flush=True)
-    out["speedup"] = out["eager"]["update_ms_median"] / out["compiled"]["update_ms_median"]
+    if "compiled" in out:
+        out["speedup"] = out["eager"]["update_ms_median"] / out["compiled"]["update_ms_median"]
+    out["per_10000_episodes_h"] = out["eager"]["per_100_episodes_min"] * 100 / 60
     out["threads"] = args.threads
     print(json.dumps(out, indent=2))
 

@@ -222,3 +222,27 @@ def test_tune_sweep_of_two_seeds_writes_run_folders_and_figures(tmp_path):
     for k in range(2):
         assert (out / f"seed_{k}" / "checkpoint.pt").is_file()
     assert (out / "fig4_reward_seeds.png").is_file() and (out / "seeds.json").is_file()
+
+
+def test_td_target_is_eq4_with_the_target_networks_in_eval_mode():
+    """y = r + gamma (1 - terminal) Q'(s', mu'(s')) with both target networks in eval mode
+    (batch-norm running statistics, no dropout), before and after hard copies."""
+    from kin_train.ddpg import DDPGTrainer
+
+    cfg = make_config("paper", {"env": {"pool_size": 256, "zmp": "static"},
+                                "ddpg": {"actor_hidden": (16, 8), "critic_hidden": (16, 8),
+                                         "batch_size": 8, "warmup_steps": 9,
+                                         "actor_target_every": 3, "critic_target_every": 4}})
+    tr = DDPGTrainer(cfg)
+    while tr.buffer.size < 9:
+        tr.iterate()
+    for _ in range(6):
+        state = tr.generator.get_state()
+        g = torch.Generator().set_state(state)
+        obs, action, reward, next_obs, terminal = tr.buffer.sample(8, g)
+        with torch.no_grad():
+            y = reward + 0.99 * (~terminal).float() * tr.critic_targets[0](
+                next_obs, tr.actor_target(next_obs))
+        stats = tr.update()
+        assert stats["target_mean"] == pytest.approx(float(y.mean()), rel=1e-6)
+        assert not tr.actor_target.training and not any(m.training for m in tr.critic_targets.modules())
