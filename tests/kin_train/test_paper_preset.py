@@ -246,3 +246,11 @@ def test_td_target_is_eq4_with_the_target_networks_in_eval_mode():
         stats = tr.update()
         assert stats["target_mean"] == pytest.approx(float(y.mean()), rel=1e-6)
         assert not tr.actor_target.training and not any(m.training for m in tr.critic_targets.modules())
+
+
+def test_paper_fixed_is_the_paper_preset_with_the_quasi_static_zmp_only():
+    from kin_train.config import to_dict
+
+    paper, fixed = to_dict(make_config("paper")), to_dict(make_config("paper_fixed"))
+    assert fixed["env"].pop("zmp") == "static" and paper["env"].pop("zmp") == "momentum"
+    assert fixed == paper
