@@ -95,6 +95,9 @@ def test_default_preset_is_the_dataclass_defaults_and_fits_its_shipped_policy():
         for key, value in values.items():
             assert sidecar["config"][part].get(key, value) == value, key
     shipped["max_updates"] = default["max_updates"]  # the shipped run followed its budget
+    # DDPG's first update waits for batch + 1 transitions (Algorithm 1) since; APG ignores it
+    assert (shipped["ddpg"]["warmup_steps"], default["ddpg"]["warmup_steps"]) == (64, 65)
+    shipped["ddpg"]["warmup_steps"] = default["ddpg"]["warmup_steps"]
     # kappa (Eq. 8) only scales the env's logged return under APG: 10 then, derived since
     assert (shipped["env"]["kappa"], default["env"]["kappa"]) == (10.0, None)
     shipped["env"]["kappa"] = None
