@@ -28,6 +28,9 @@ from robot.boxes import LinkBox
 
 #: Added to |R_ij| in the SAT so that near-parallel edge pairs do not create false separations.
 SAT_EPS = 1e-6
+#: Most (configurations x pairs) that the eager SAT runs in its small-batch form: above it the
+#: blocks are faster even uncompiled (both cross near 4,000-8,000 on a 2-core AVX2 CPU).
+SMALL_BATCH = 8192
 
 
 class CollisionBoxes:
@@ -77,6 +80,14 @@ class CollisionBoxes:
 
         table = [torch.stack([full(values[name][k]) for name in self.order]) for k in range(12)]
         half = like.new_tensor([self.boxes[name].half for name in self.order])  # (K, 3)
+        if torch.compiler.is_compiling() or n * len(self.pairs) > SMALL_BATCH:
+            return self._sat_depth_blocks(values, table, half)
+        return self._sat_depth_small(torch.stack(table), half)
+
+    def _sat_depth_blocks(self, values: dict[str, list[Scalar]], table: list[torch.Tensor],
+                          half: torch.Tensor) -> torch.Tensor:
+        """The compiled form: `sat_depth_soa` per block, from 12 tables `(K, N)` of the boxes
+        of `order` and `half (K, 3)` -> `(N, P)`."""
         out = []
         for a, lo, hi in self.blocks:
             va, vb = values[a], [t[lo:hi] for t in table]  # 12 x (N,) and 12 x (B, N)
@@ -84,6 +95,22 @@ class CollisionBoxes:
             out.append(sat_depth_soa(va[:3], [va[3:6], va[6:9], va[9:12]], self.boxes[a].half,
                                      vb[:3], [vb[3:6], vb[6:9], vb[9:12]], hb))
         return torch.cat(out)[self._column].t()
+
+    def _sat_depth_small(self, table: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
+        """The small-batch form: `table (12, K, N)` (the boxes of `order`), `half (K, 3)` ->
+        `(N, P)`. The structure-of-arrays blocks are written for torch.compile to fuse; run
+        eagerly on a few rows they cost some 300 tiny kernels per block, so here every pair is
+        gathered once and tested by `sat_depth_batched` (tests: equal to the blocks)."""
+        if not hasattr(self, "_pair_index"):
+            index = {name: k for k, name in enumerate(self.order)}
+            self._pair_index = (torch.tensor([index[a] for a, _ in self.pairs]),
+                                torch.tensor([index[b] for _, b in self.pairs]))
+        ia, ib = (i.to(table.device) for i in self._pair_index)
+        poses = table.permute(2, 1, 0)  # (N, K, 12)
+        pa, pb = poses[:, ia], poses[:, ib]  # (N, P, 12)
+        n, p = pa.shape[:2]
+        return sat_depth_batched(pa[..., :3], pa[..., 3:].reshape(n, p, 3, 3), half[ia],
+                                 pb[..., :3], pb[..., 3:].reshape(n, p, 3, 3), half[ib])
 
     # --- reference --------------------------------------------------------------------------
     def fcl_collisions(self, q: np.ndarray) -> np.ndarray:
@@ -195,3 +222,26 @@ def sat_depth_soa(ca, Ra, ha, cb, Rb, hb) -> torch.Tensor:
     for x in overlaps[1:]:
         out = torch.minimum(out, x)
     return out
+
+
+# (i1, i2) of each i for the edge axes a_i x b_j: the other two indices, cyclic
+_NEXT, _AFTER = [1, 2, 0], [2, 0, 1]
+
+
+def sat_depth_batched(ca: torch.Tensor, Ra: torch.Tensor, ha: torch.Tensor,
+                      cb: torch.Tensor, Rb: torch.Tensor, hb: torch.Tensor) -> torch.Tensor:
+    """`sat_depth_soa` on stacked tensors, a few dozen kernels for any number of pairs: centres
+    `ca, cb (..., 3)` and rotations `Ra, Rb (..., 3, 3)` (axes as columns) in the world, half
+    extents `ha, hb (..., 3)` broadcastable to them. Returns `(...)`, > 0 when overlapping."""
+    C = Ra.transpose(-1, -2) @ Rb  # C[i, j] = a_i . b_j
+    aC = C.abs() + SAT_EPS
+    t = (Ra.transpose(-1, -2) @ (cb - ca).unsqueeze(-1)).squeeze(-1)  # in A's frame
+    face_a = ha + (aC @ hb.unsqueeze(-1)).squeeze(-1) - t.abs()
+    face_b = (ha.unsqueeze(-2) @ aC).squeeze(-2) + hb - (t.unsqueeze(-2) @ C).squeeze(-2).abs()
+    i1, i2 = _NEXT, _AFTER
+    ra = ha[..., i1, None] * aC[..., i2, :] + ha[..., i2, None] * aC[..., i1, :]
+    rb = hb[..., None, i1] * aC[..., :, i2] + hb[..., None, i2] * aC[..., :, i1]
+    proj = t[..., i2, None] * C[..., i1, :] - t[..., i1, None] * C[..., i2, :]
+    inv_norm = torch.rsqrt((1.0 - C * C).clamp_min(1e-12)).clamp_max(1e6)
+    edges = ((ra + rb - proj.abs()) * inv_norm).flatten(-2)
+    return torch.cat([face_a, face_b, edges], dim=-1).amin(dim=-1)

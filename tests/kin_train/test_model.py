@@ -101,6 +101,27 @@ def test_sat_agrees_with_python_fcl_on_10000_configurations(model64):
     assert disagree.mean() < 1e-4
 
 
+@pytest.mark.parametrize("name", ["humanoid27", "unitree_g1"])
+def test_small_batch_sat_equals_the_blocks_and_python_fcl(name, robot27):
+    """Batches of at most SMALL_BATCH configuration-pairs take the gathered form: its depths
+    equal the blocks' (the same rows inside a large batch) and its verdicts python-fcl's."""
+    import robot
+    from kin_train.collision import SMALL_BATCH
+    from kin_train.model import KinematicModel
+
+    model = KinematicModel(robot27 if name == "humanoid27" else robot.load_robot(name),
+                           dtype=torch.float64)
+    small = SMALL_BATCH // len(model.boxes.pairs)
+    q = _collision_heavy_configurations(model, 4 * small, 5)
+    large = model(q).pair_depth  # the blocks
+    depth = torch.cat([model(q[i:i + small]).pair_depth for i in range(0, len(q), small)])
+    assert (depth > 0).any(dim=1).float().mean() >= 0.2
+    assert torch.allclose(depth, large, rtol=0.0, atol=1e-12)
+    ref = model.boxes.fcl_collisions(q[:200].numpy())
+    disagree = (depth[:200] > 0).numpy() != ref
+    assert np.all(np.abs(depth[:200].numpy()[disagree]) < 1e-6)
+
+
 def test_sat_depth_is_penetration_depth_for_offset_boxes():
     """Two axis-aligned unit cubes offset along x overlap by 1 - dx; rotated copies agree."""
     one = torch.ones(())
