@@ -1,7 +1,7 @@
 """Batched kinematic rollouts: the public Python entry point for running a policy.
 
     from kin_train.rollout import rollout
-    traj = rollout("kin_train/policies/default.pt", q_start, goals, steps=150)
+    traj = rollout("kin_train/policies/humanoid27.pt", q_start, goals, steps=150)
     traj.hands[-1]   # (N, 2, 3) final hand positions, world frame
 
 The robot is the policy file's (or `model`'s, for a callable policy: default humanoid27).
@@ -111,6 +111,10 @@ def as_policy(policy: PolicyLike) -> Callable[[torch.Tensor], torch.Tensor]:
     return policy
 
 
+#: A step that moves no joint by more than this (rad) counts as standing still (`until_still`).
+STILL = 1e-6
+
+
 @torch.no_grad()
 def rollout(
     policy: PolicyLike,
@@ -122,13 +126,17 @@ def rollout(
     device: torch.device | str = "cpu",
     dtype: torch.dtype = torch.float32,
     shield: bool | ShieldConfig = False,
+    until_still: bool = False,
 ) -> Trajectory:
     """Roll N start configurations `q_start (N, n)` towards `goals (N, 2, 3)` for `steps`
     (default: the episode length, 150) with `policy`, all at once. Episodes are not cut short
     by violations: they are recorded so that the whole trajectory can be judged. With
     `shield`, a `kin_train.deploy.shield.SafetyShield` shortens every step that would leave the
     valid set (so a valid start gives a valid path); `Trajectory.shielded` marks those. The
-    shield's hold assumes a deterministic, memoryless policy (see kin_train.deploy.shield)."""
+    shield's hold assumes a deterministic, memoryless policy (see kin_train.deploy.shield).
+    With `until_still`, the rollout ends early once a step moves no joint of any row by more
+    than `STILL` rad: a deterministic, memoryless policy then stays where it is, so the path
+    is the full one less its motionless tail (T+1 is then at most steps + 1)."""
     act = as_policy(policy)
     if model is None:
         robot = act.robot if isinstance(act, Policy) else load_robot(DEFAULT_ROBOT)
@@ -175,6 +183,8 @@ def rollout(
         collided.append(env.state.collided)
         rewards.append(r)
         shielded.append(cut)
+        if until_still and float((env.q - q_prev).abs().max()) <= STILL:
+            break
     hands_t = torch.stack(hands)
     margin_t = torch.stack(margins)
     return Trajectory(

@@ -103,7 +103,8 @@ class PolicySolver(Solver):
     """The learned policy rolled out on the kinematic model (all pairs at once)."""
 
     name = "policy"
-    description = "learned policy, batched kinematic rollout (150 control steps), as trained"
+    description = ("learned policy, batched kinematic rollout (150 control steps, fewer once "
+                   "no pair moves), as trained")
     shield = False
     repel = True
 
@@ -148,7 +149,8 @@ class PolicySolver(Solver):
             compile_time = time.perf_counter() - t0
             self._warm.add(q0.shape[0])
         t0 = time.perf_counter()
-        traj = rollout(self.policy, q0, g, steps=steps, model=self.model32, shield=self.shield)
+        traj = rollout(self.policy, q0, g, steps=steps, model=self.model32, shield=self.shield,
+                       until_still=True)
         elapsed = time.perf_counter() - t0
         info = {"checkpoint": str(self.path), "steps": int(traj.q.shape[0] - 1),
                 "compiled": self.compile, "compile_time_s": round(compile_time, 2),

@@ -52,6 +52,30 @@ def test_whole_trajectories_and_zero_policy_stands_still(model64):
     assert not traj.violation.any()
 
 
+def test_until_still_ends_once_no_row_moves_and_keeps_the_path(model64):
+    """A row that stops (one pair) ends the rollout; one moving row keeps it going; the path
+    kept is the full path's beginning."""
+    q, g = _pairs(2)
+
+    def stops_after_3():
+        calls = [0]
+
+        def policy(obs):
+            calls[0] += 1
+            a = torch.zeros(obs.shape[0], 13, dtype=obs.dtype)
+            a[0, 0] = 0.5 if calls[0] <= 3 else 0.0
+            return a
+        return policy
+
+    full = rollout(stops_after_3(), q, g, steps=10, model=model64)
+    early = rollout(stops_after_3(), q, g, steps=10, model=model64, until_still=True)
+    assert full.q.shape[0] == 11 and early.q.shape[0] == 5  # 3 moving steps, 1 still one
+    torch.testing.assert_close(early.q, full.q[:5], rtol=0, atol=0)
+    moving = rollout(lambda obs: torch.full((obs.shape[0], 13), 0.01, dtype=obs.dtype), q, g,
+                     steps=6, model=model64, until_still=True)
+    assert moving.q.shape[0] == 7
+
+
 def test_checkpoint_path_policy(tmp_path, model64):
     from kin_train.networks import ActorSpec, build_actor
     from kin_train.policy import save_policy
