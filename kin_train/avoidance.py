@@ -89,10 +89,18 @@ class CollisionRepulsion(nn.Module):
         self.compiled = False
         self._compiled_parts: tuple | None = None  # made on first use (a deepcopy stays clean)
 
+    #: `repulsion` kept out of torch.compile's graphs (its rows are data-dependent; the parts
+    #: compile on their own). Made by `compile_parts`, not at import: importing torch's
+    #: compiler takes about 2 s, which an eager query should not pay.
+    _repulsion_outside_graph = None
+
     def compile_parts(self) -> CollisionRepulsion:
         """Run the screen and the gradient rows under torch.compile (worth it for the batches
         of training and evaluation; each compiles on its first call per batch size)."""
         self.compiled = True
+        if CollisionRepulsion._repulsion_outside_graph is None:
+            CollisionRepulsion._repulsion_outside_graph = torch.compiler.disable(
+                CollisionRepulsion.repulsion)
         return self
 
     def _parts(self) -> tuple:
@@ -174,7 +182,6 @@ class CollisionRepulsion(nn.Module):
         return r + (1.0 - r.abs().amax(1, keepdim=True)) * action
 
     @torch.no_grad()
-    @torch.compiler.disable  # data-dependent rows; the parts compile on their own
     def repulsion(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """The repulsion r `(N, n)` as an action in [-1, 1] for the proposed `action (N, n)`
         at `q (N, n)`: zero for the rows whose next configuration keeps every clearance. For
@@ -200,4 +207,6 @@ class CollisionRepulsion(nn.Module):
 
     def forward(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """`action (N, n)` with the repulsion put first (`compose`)."""
-        return self.compose(self.repulsion(q, action.detach()), action)
+        repulsion = CollisionRepulsion._repulsion_outside_graph if self.compiled else \
+            CollisionRepulsion.repulsion
+        return self.compose(repulsion(self, q, action.detach()), action)

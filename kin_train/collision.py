@@ -16,6 +16,7 @@ Two checkers give the same answer:
 
 from __future__ import annotations
 
+import functools
 import random
 
 import fcl
@@ -41,7 +42,8 @@ class CollisionBoxes:
         self.robot = robot
         self.boxes: dict[str, LinkBox] = dict(robot.boxes)
         self.pairs: list[tuple[str, str]] = list(robot.pairs)
-        self.order, self.blocks = _block_layout(self.pairs)
+        order, blocks = _block_layout(tuple(self.pairs))  # shared: copied
+        self.order, self.blocks = list(order), list(blocks)
         pos = {pair: k for k, pair in enumerate(
             (a, b) for a, lo, hi in self.blocks for b in self.order[lo:hi])}
         # Column of each checked pair (in `pairs` order) among the blocks' outputs.
@@ -144,11 +146,13 @@ def _reference_poses(robot: RobotModel, q: torch.Tensor) -> dict[str, np.ndarray
     return {k: v.numpy() for k, v in batch.items()}
 
 
-def _block_layout(pairs: list[tuple[str, str]], trials: int = 10, iters: int = 1000, seed: int = 0
-                  ) -> tuple[list[str], list[tuple[str, int, int]]]:
+@functools.lru_cache(maxsize=8)
+def _block_layout(pairs: tuple[tuple[str, str], ...], trials: int = 10, iters: int = 1000,
+                  seed: int = 0) -> tuple[list[str], list[tuple[str, int, int]]]:
     """An order of the boxes in `pairs` and blocks (a, lo, hi) covering every pair exactly
     once as a against order[lo:hi]. Few blocks make a fast SAT; a deterministic local search
-    over orders (swaps that do not add blocks) finds 7-8 for the 60 pairs of humanoid27."""
+    over orders (swaps that do not add blocks) finds 7-8 for the 60 pairs of humanoid27. It
+    takes most of a second, so a robot's float32 and float64 models share one."""
     boxes = sorted({x for pair in pairs for x in pair})
     partners = {x: set() for x in boxes}
     for a, b in pairs:

@@ -20,10 +20,11 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
-import pytorch_kinematics as pk
 import torch
 
 if TYPE_CHECKING:
+    import pytorch_kinematics as pk
+
     from robot import Point, RobotModel
 
 Scalar = float | torch.Tensor  # a folded constant or a (N,) tensor
@@ -243,6 +244,8 @@ def _rotate(R: list[list[Scalar]], terms: tuple[Const3, Const3, Const3], c: Scal
 def build_chain(robot: RobotModel, dtype: torch.dtype = torch.float64,
                 device: torch.device | str = "cpu") -> pk.Chain:
     """The pytorch-kinematics chain of the whole robot (every joint), rooted at its base."""
+    import pytorch_kinematics as pk  # the reference only: its import takes about a second
+
     # pytorch-kinematics parses joint origins in float32; set them from the robot's float64
     # origins (yourdfpy) and rebuild the chain so that a float64 chain is exact to rounding.
     chain = pk.build_chain_from_urdf(robot.source.clean_text().encode())

@@ -220,22 +220,19 @@ class HybridSolver(RefinedPolicySolver):
     refine_iters = HYBRID_REFINE_ITERS
 
     def __init__(self, model64: KinematicModel, **settings):
+        from kin_train.deploy.fallback import ConfigurationPool
+
         super().__init__(model64, **settings)
-        self.pool = None
+        self.pool = ConfigurationPool(model64)  # sampled by the first query that needs it
 
     def solve(self, q_start, goals) -> SolveResult:
-        from kin_train.deploy.fallback import ConfigurationPool, with_fallback
+        from kin_train.deploy.fallback import with_fallback
 
         result = super().solve(q_start, goals)
         q0, g = self._inputs(q_start, goals)
-        setup = 0.0
-        if self.pool is None:
-            t0 = time.perf_counter()
-            self.pool = ConfigurationPool(self.model64)
-            setup = time.perf_counter() - t0
         q_path, iterations, finfo = with_fallback(result.q_path, result.iterations, q0, g,
                                                   self.model64, self.pool)
-        finfo["pool_setup_s"] = round(setup, 2)
+        finfo["pool_setup_s"] = round(finfo["pool_setup_s"], 2)
         return SolveResult(q_path, iterations, result.solve_time_s + finfo["time_s"],
                            batched=True, info=result.info | {"fallback": finfo})
 

@@ -61,17 +61,39 @@ GOAL_IK = DLSConfig(max_iters=12, tol=1e-4)
 
 class ConfigurationPool:
     """Valid configurations `q (P, n)` and their hand positions `hands (P, 2, 3)` (world
-    frame, m), sampled once with a fixed seed on `model` (its dtype and device)."""
+    frame, m), sampled once with a fixed seed on `model` (its dtype and device) when first
+    needed: a query whose pairs all reach needs no pool."""
 
     def __init__(self, model: KinematicModel, size: int = POOL_SIZE, seed: int = 0,
                  min_margin: float | None = None):
         if size < 1:
             raise ValueError(f"ConfigurationPool: size must be positive, got {size}")
-        min_margin = EnvConfig().min_margin if min_margin is None else min_margin
+        self.model, self.size, self.seed = model, size, seed
+        self.min_margin = EnvConfig().min_margin if min_margin is None else min_margin
+        self._q: torch.Tensor | None = None
+        self._hands: torch.Tensor | None = None
+        self.setup_time_s = 0.0
+
+    def sample(self) -> float:
+        """Sample the pool unless done: the seconds this call took (0 once sampled)."""
+        if self._q is not None:
+            return 0.0
         t0 = time.perf_counter()
-        generator = torch.Generator(model.device).manual_seed(seed)
-        self.q, self.hands, _ = sample_valid(model, size, generator, min_margin)
+        generator = torch.Generator(self.model.device).manual_seed(self.seed)
+        self._q, self._hands, _ = sample_valid(self.model, self.size, generator,
+                                               self.min_margin)
         self.setup_time_s = time.perf_counter() - t0
+        return self.setup_time_s
+
+    @property
+    def q(self) -> torch.Tensor:
+        self.sample()
+        return self._q
+
+    @property
+    def hands(self) -> torch.Tensor:
+        self.sample()
+        return self._hands
 
     def nearest(self, goals: torch.Tensor, k: int) -> torch.Tensor:
         """The `k` pool configurations `(N, k, n)` whose hands are nearest `goals (N, 2, 3)`
@@ -217,10 +239,10 @@ def with_fallback(
     info = {"tol_m": tol, "neighbours": list(neighbours), "rows": int(rows.numel()),
             "replaced": 0, "from_end": 0, "from_start": 0, "goal_configs": 0, "per_stage": [],
             "segment_steps_max": 0, "pool_setup_s": 0.0}
-    if rows.numel() and pool is None:  # a one-off set-up, reported apart from time_s
-        pool = ConfigurationPool(model, min_margin=min_margin)
-        info["pool_setup_s"] = pool.setup_time_s
-        t0 += pool.setup_time_s
+    if rows.numel():  # the pool's one-off sampling is reported apart from time_s
+        pool = ConfigurationPool(model, min_margin=min_margin) if pool is None else pool
+        info["pool_setup_s"] = pool.sample()
+        t0 += info["pool_setup_s"]
     out, iterations = q_path, iterations.clone()
     has_goal = torch.zeros(rows.numel(), dtype=torch.bool)
     todo = torch.arange(rows.numel())
