@@ -77,19 +77,21 @@ class CollisionBoxes:
         if not self.pairs:
             return like.new_zeros(n, 0)
 
+        half = like.new_tensor([self.boxes[name].half for name in self.order])  # (K, 3)
+        if torch.compiler.is_compiling() or n * len(self.pairs) > SMALL_BATCH:
+            return self._sat_depth_blocks(values, like, half)
+        return self._sat_depth_small(values, like, half)
+
+    def _sat_depth_blocks(self, values: dict[str, list[Scalar]], like: torch.Tensor,
+                          half: torch.Tensor) -> torch.Tensor:
+        """The compiled form: `sat_depth_soa` per block, on 12 tables `(K, N)` of the boxes of
+        `order`, with `half (K, 3)` -> `(N, P)`."""
+        n = like.shape[0]
+
         def full(x: Scalar) -> torch.Tensor:
             return x if isinstance(x, torch.Tensor) else like.new_full((n,), x)
 
         table = [torch.stack([full(values[name][k]) for name in self.order]) for k in range(12)]
-        half = like.new_tensor([self.boxes[name].half for name in self.order])  # (K, 3)
-        if torch.compiler.is_compiling() or n * len(self.pairs) > SMALL_BATCH:
-            return self._sat_depth_blocks(values, table, half)
-        return self._sat_depth_small(torch.stack(table), half)
-
-    def _sat_depth_blocks(self, values: dict[str, list[Scalar]], table: list[torch.Tensor],
-                          half: torch.Tensor) -> torch.Tensor:
-        """The compiled form: `sat_depth_soa` per block, from 12 tables `(K, N)` of the boxes
-        of `order` and `half (K, 3)` -> `(N, P)`."""
         out = []
         for a, lo, hi in self.blocks:
             va, vb = values[a], [t[lo:hi] for t in table]  # 12 x (N,) and 12 x (B, N)
@@ -98,19 +100,28 @@ class CollisionBoxes:
                                      vb[:3], [vb[3:6], vb[6:9], vb[9:12]], hb))
         return torch.cat(out)[self._column].t()
 
-    def _sat_depth_small(self, table: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
-        """The small-batch form: `table (12, K, N)` (the boxes of `order`), `half (K, 3)` ->
-        `(N, P)`. The structure-of-arrays blocks are written for torch.compile to fuse; run
-        eagerly on a few rows they cost some 300 tiny kernels per block, so here every pair is
-        gathered once and tested by `sat_depth_batched` (tests: equal to the blocks)."""
+    def _sat_depth_small(self, values: dict[str, list[Scalar]], like: torch.Tensor,
+                         half: torch.Tensor) -> torch.Tensor:
+        """The small-batch form, `(N, P)`, with `half (K, 3)` of the boxes of `order`. The
+        structure-of-arrays blocks are written for torch.compile to fuse; run eagerly on a few
+        rows they cost some 300 tiny kernels per block, so here the boxes' poses become one
+        `(N, K, 12)` tensor (the folded constants in one go), every pair is gathered once and
+        tested by `sat_depth_batched` (tests: equal to the blocks)."""
+        n, k = like.shape[0], len(self.order)
         if not hasattr(self, "_pair_index"):
-            index = {name: k for k, name in enumerate(self.order)}
+            index = {name: i for i, name in enumerate(self.order)}
             self._pair_index = (torch.tensor([index[a] for a, _ in self.pairs]),
                                 torch.tensor([index[b] for _, b in self.pairs]))
-        ia, ib = (i.to(table.device) for i in self._pair_index)
-        poses = table.permute(2, 1, 0)  # (N, K, 12)
+        flat = [x for name in self.order for x in values[name]]  # K x 12, box by box
+        moving = [i for i, x in enumerate(flat) if isinstance(x, torch.Tensor)]
+        poses = like.new_tensor([0.0 if isinstance(x, torch.Tensor) else x for x in flat])
+        poses = poses.expand(n, -1).clone()
+        if moving:
+            poses[:, moving] = torch.stack([flat[i] for i in moving], 1).to(poses)
+        poses = poses.view(n, k, 12)
+        ia, ib = (i.to(like.device) for i in self._pair_index)
         pa, pb = poses[:, ia], poses[:, ib]  # (N, P, 12)
-        n, p = pa.shape[:2]
+        p = pa.shape[1]
         return sat_depth_batched(pa[..., :3], pa[..., 3:].reshape(n, p, 3, 3), half[ia],
                                  pb[..., :3], pb[..., 3:].reshape(n, p, 3, 3), half[ib])
 
