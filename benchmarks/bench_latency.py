@@ -4,9 +4,11 @@
         [--solvers policy hybrid mink] [--repeats 3] [--out benchmarks/latency.json]
 
 Per solver and batch size, in one process on one thread: `cold` is building the solver
-(imports done; policy and models loaded, the fallback's pool on first use) plus its first
-solve of that batch size; `warm` is the median of `--repeats` further solves of fresh pairs of
-the same size. The policy solvers run eagerly (no torch.compile: a compile costs minutes once
+(imports done; policy and models loaded) plus its first solve of that batch size and the
+one-off sampling of the hybrid's fallback pool (which the first query that needs the
+fallback pays); `warm` is the median of `--repeats` further solves of fresh pairs of the same
+size. `cold_start_s` (first row of each solver) is a new Python process with an empty
+torch.compile cache: imports, loading, one pair solved. The policy solvers run eagerly (no torch.compile: a compile costs minutes once
 per batch size, see docs/evaluation.md). Pairs are drawn from a goal set of the robot with a
 seed the evaluation sets do not use. Figures are ms per query (the whole batch) and per pair.
 """
@@ -15,11 +17,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from kin_train.goals import generate_goal_set
@@ -27,6 +34,34 @@ from kin_train.model import KinematicModel
 from kin_train.solvers import make_solver
 from robot import load_robot
 from robot.cli import add_robot_argument
+
+
+COLD_START = """
+import time
+t0 = time.perf_counter()
+import sys
+import numpy as np
+import torch
+torch.set_num_threads(1)
+from kin_train.solvers import make_solver
+from robot import load_robot
+solver = make_solver(sys.argv[1], load_robot(sys.argv[2]))
+pair = np.load(sys.argv[3])
+solver.solve(pair["q"], pair["g"])
+print(time.perf_counter() - t0)
+"""
+
+
+def cold_start(name: str, robot: str, q: np.ndarray, g: np.ndarray) -> float:
+    """Seconds from a new process's start to one solved pair: imports, loading, the solve,
+    with an empty TORCHINDUCTOR_CACHE_DIR (a warm compile cache does not count)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        np.savez(Path(tmp) / "pair.npz", q=q[None], g=g[None])
+        env = os.environ | {"TORCHINDUCTOR_CACHE_DIR": str(Path(tmp) / "inductor")}
+        out = subprocess.run([sys.executable, "-c", COLD_START, name, robot,
+                              str(Path(tmp) / "pair.npz")], env=env, check=True,
+                             capture_output=True, text=True)
+    return round(float(out.stdout.strip().splitlines()[-1]), 2)
 
 
 def main() -> None:
@@ -52,6 +87,8 @@ def main() -> None:
             t0 = time.perf_counter()
             solver = make_solver(name, model64)
             r = solver.solve(q_all[:n], g_all[:n])
+            if getattr(solver, "pool", None) is not None:
+                solver.pool.sample()
             cold = time.perf_counter() - t0
             warm = []
             for k in range(1, args.repeats + 1):
@@ -64,6 +101,8 @@ def main() -> None:
                    "warm_ms_per_query": round(med * 1e3, 2),
                    "warm_ms_per_pair": round(med * 1e3 / n, 3),
                    "first_solve_time_s": round(r.solve_time_s, 3)}
+            if n == args.sizes[0]:
+                row["cold_start_s"] = cold_start(name, args.robot, q_all[0], g_all[0])
             rows.append(row)
             print(json.dumps(row), flush=True)
     out = {"robot": robot.name, "date": time.strftime("%Y-%m-%d"),
