@@ -135,8 +135,8 @@ def rollout(
     valid set (so a valid start gives a valid path); `Trajectory.shielded` marks those. The
     shield's hold assumes a deterministic, memoryless policy (see kin_train.deploy.shield).
     With `until_still`, the rollout ends early once a step moves no joint of any row by more
-    than `STILL` rad: a deterministic, memoryless policy then stays where it is, so the path
-    is the full one less its motionless tail (T+1 is then at most steps + 1)."""
+    than `STILL` rad: a deterministic, memoryless policy that has stopped would only creep on,
+    so the path is the full one less its near-motionless tail (T+1 is at most steps + 1)."""
     act = as_policy(policy)
     if model is None:
         robot = act.robot if isinstance(act, Policy) else load_robot(DEFAULT_ROBOT)
