@@ -15,9 +15,10 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 from pathlib import Path
 
-from kin_train.policy import atomic_write_json, load_policy, shipped_policy
+from kin_train.policy import CheckpointError, atomic_write_json, load_policy, shipped_policy
 
 
 def ship(run_dir: Path, evals: list[Path], dest: Path | None = None,
@@ -71,7 +72,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.name is not None and not args.name.isidentifier():
         parser.error(f"--name must be a plain identifier, got {args.name!r}")
     dest = shipped_policy(args.name) if args.name else None
-    print(f"wrote {ship(args.run_dir, args.eval, dest=dest, invocation=args.invocation)}")
+    try:
+        written = ship(args.run_dir, args.eval, dest=dest, invocation=args.invocation)
+    except (CheckpointError, OSError, ValueError) as exc:  # one line, nothing half-written
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(f"wrote {written}")
     return 0
 
 
