@@ -261,18 +261,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "env": {"num_envs": 1, "zmp": "momentum"},
         "ddpg": {"optimizer": "rmsprop_tf"},
     },
-    "paper_fixed": {  # `paper` with the quasi-static ZMP (see the module docstring)
-        "algo": "ddpg",
-        "time_budget_s": 0.0,
-        "max_updates": 0,
-        "max_episodes": 10_000,
-        "validate_every": 5000,
-        "validate_pairs": 200,
-        "checkpoint_every": 2000,
-        "env": {"num_envs": 1, "zmp": "static"},
-        "ddpg": {"optimizer": "rmsprop_tf"},
-    },
 }
+#: `paper` with one change, the quasi-static ZMP (see the module docstring).
+PRESETS["paper_fixed"] = {**PRESETS["paper"], "env": {**PRESETS["paper"]["env"], "zmp": "static"}}
 
 
 def _apply(obj: Any, overrides: dict[str, Any], where: str = "") -> None:
