@@ -115,10 +115,11 @@ class CollisionBoxes:
         flat = [x for name in self.order for x in values[name]]  # K x 12, box by box
         moving = [i for i, x in enumerate(flat) if isinstance(x, torch.Tensor)]
         poses = like.new_tensor([0.0 if isinstance(x, torch.Tensor) else x for x in flat])
-        poses = poses.expand(n, -1).clone()
-        if moving:
-            poses[:, moving] = torch.stack([flat[i] for i in moving], 1).to(poses)
-        poses = poses.view(n, k, 12)
+        poses = poses.expand(n, -1)
+        if moving:  # out of place, so that torch.func (vmap, jacrev) can trace it
+            poses = poses.index_copy(1, torch.tensor(moving, device=like.device),
+                                     torch.stack([flat[i] for i in moving], 1).to(poses))
+        poses = poses.reshape(n, k, 12)
         ia, ib = (i.to(like.device) for i in self._pair_index)
         pa, pb = poses[:, ia], poses[:, ib]  # (N, P, 12)
         p = pa.shape[1]

@@ -184,7 +184,7 @@ def test_block_layout_covers_every_pair_once(model64):
     for (a, b), col in zip(boxes.pairs, boxes._column):
         assert frozenset(flat[col]) == frozenset((a, b))
     small = [("a", "b"), ("a", "c"), ("b", "c"), ("d", "a")]
-    order, blocks = _block_layout(small)
+    order, blocks = _block_layout(tuple(small))
     got = sorted(tuple(sorted((x, y))) for x, lo, hi in blocks for y in order[lo:hi])
     assert got == sorted(tuple(sorted(p)) for p in small)
 
