@@ -85,17 +85,7 @@ def plot_run(run_dir: Path | str, window: int | None = None) -> list[Path]:
         stride = max(1, n // 400)
         med = np.array([np.median(ep[key][max(0, i - window):i + 1]) for i in range(0, n, stride)])
         ax.plot(x[::stride], med, color=color, lw=1, ls="--", label=f"{label} (median)")
-    ax.set_yscale("log")
-    ax.axhline(10.0, color="k", lw=0.8, ls=":", label="1 cm tolerance")
-    ax.set_xlabel("episode")
-    ax.set_ylabel("final error (mm)")
-    ax.set_title(f"Fig. 5 — final hand errors ({run_dir.name})")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    out.append(run_dir / "fig5_error.png")
-    fig.savefig(out[-1], dpi=120)
-    plt.close(fig)
+    out.append(_finish_fig5(fig, ax, run_dir.name, run_dir / "fig5_error.png"))
     if (run_dir / "validation.csv").is_file():
         out.append(plot_validation(run_dir))
     return out
@@ -152,18 +142,25 @@ def plot_seeds(run_dirs: list[Path | str], out_dir: Path | str, window: int | No
         mean, lo, hi = seed_band([window_stats(r[key], window)[0] for r in runs])
         ax.plot(x, mean, color=color, lw=1.5, label=f"{hand} (mean over seeds)")
         ax.fill_between(x, np.maximum(lo, 1e-1), hi, color=color, alpha=0.2)
+    out.append(_finish_fig5(fig, ax, f"{out_dir.name}, {label}", out_dir / "fig5_error_seeds.png"))
+    return out
+
+
+def _finish_fig5(fig, ax, name: str, path: Path) -> Path:
+    """Fig. 5's axes (log final error in mm against episodes, the 1 cm line), saved to `path`."""
+    import matplotlib.pyplot as plt
+
     ax.set_yscale("log")
     ax.axhline(10.0, color="k", lw=0.8, ls=":", label="1 cm tolerance")
     ax.set_xlabel("episode")
     ax.set_ylabel("final error (mm)")
-    ax.set_title(f"Fig. 5 — final hand errors ({out_dir.name}, {label})")
+    ax.set_title(f"Fig. 5 — final hand errors ({name})")
     ax.grid(alpha=0.3, which="both")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    out.append(out_dir / "fig5_error_seeds.png")
-    fig.savefig(out[-1], dpi=120)
+    fig.savefig(path, dpi=120)
     plt.close(fig)
-    return out
+    return path
 
 
 def plot_validation(run_dir: Path) -> Path:
