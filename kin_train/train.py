@@ -264,7 +264,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
                                 fill={"weights": "live"})  # logs from before the average
     best_path = run_dir / "policy_best.pt"
 
-    validated_at = -1
+    # the update last validated: a resumed run that is already finished must not log it twice
+    validated_at = sd.get("validated_at", -1) if resume and validator is not None else -1
 
     def validate() -> None:
         nonlocal best, validation_rows, validated_at
@@ -310,7 +311,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
                            "elapsed_s": elapsed(), "budget_s": budget_used(),
                            "update_rows": update_rows,
                            "policy": trainer.policy(), "best_validation": best,
-                           "validation_rows": validation_rows}, ckpt_path)
+                           "validation_rows": validation_rows, "validated_at": validated_at},
+                          ckpt_path)
 
     def finished() -> bool:
         return bool((cfg.time_budget_s and budget_used() >= cfg.time_budget_s)

@@ -175,6 +175,22 @@ def test_resumed_paper_run_continues_exactly_as_an_uninterrupted_one(tmp_path, s
             assert torch.equal(v, wb[key][k]), (key, k)
 
 
+def test_resuming_a_finished_run_logs_no_validation_twice(tmp_path):
+    """A run resumed after its end (or killed just after a validation) adds no row for an
+    update it has already validated."""
+    from kin_train.train import train
+
+    tiny = {"max_updates": 20, "checkpoint_every": 10, "validate_every": 10, "max_episodes": 0,
+            "validate_pairs": 4, "env": {"episode_length": 12, "pool_size": 128},
+            "ddpg": {"actor_hidden": (16, 8), "critic_hidden": (16, 8), "batch_size": 8,
+                     "warmup_steps": 9, "buffer_size": 40}}
+    train(make_config("paper", tiny), tmp_path, quiet=True)
+    before = _read(tmp_path / "validation.csv")
+    assert [r["updates"] for r in before] == ["0", "10", "20"]
+    train(make_config("paper", tiny), tmp_path, resume=True, quiet=True)
+    assert _read(tmp_path / "validation.csv") == before
+
+
 def test_seed_band_is_the_t_interval_of_the_mean_over_seeds(tmp_path):
     from scipy import stats
 
