@@ -67,15 +67,7 @@ def plot_run(run_dir: Path | str, window: int | None = None) -> list[Path]:
     ax.plot(x, mean, color="C0", lw=1.5, label=f"average reward ({window}-episode window)")
     ax.fill_between(x, mean - 1.96 * se, mean + 1.96 * se, color="C0", alpha=0.25,
                     label="95% confidence interval")
-    ax.set_xlabel("episode")
-    ax.set_ylabel("average reward per step")
-    ax.set_title(f"Fig. 4 — average reward ({run_dir.name})")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right")
-    fig.tight_layout()
-    out.append(run_dir / "fig4_reward.png")
-    fig.savefig(out[-1], dpi=120)
-    plt.close(fig)
+    out.append(_finish_fig4(fig, ax, run_dir.name, run_dir / "fig4_reward.png"))
 
     fig, ax = plt.subplots(figsize=(7, 4))
     for key, color, label in (("err_left_mm", "red", "left hand"),
@@ -127,15 +119,8 @@ def plot_seeds(run_dirs: list[Path | str], out_dir: Path | str, window: int | No
     mean, lo, hi = seed_band([window_stats(r["avg_reward"], window)[0] for r in runs])
     ax.plot(x, mean, color="C0", lw=1.5, label=f"average reward, mean over {label}")
     ax.fill_between(x, lo, hi, color="C0", alpha=0.25, label="95% confidence interval (seeds)")
-    ax.set_xlabel("episode")
-    ax.set_ylabel("average reward per step")
-    ax.set_title(f"Fig. 4 — average reward ({out_dir.name})")
-    ax.grid(alpha=0.3)
-    ax.legend(loc="lower right", fontsize=8)
-    fig.tight_layout()
-    out.append(out_dir / "fig4_reward_seeds.png")
-    fig.savefig(out[-1], dpi=120)
-    plt.close(fig)
+    out.append(_finish_fig4(fig, ax, out_dir.name, out_dir / "fig4_reward_seeds.png",
+                            legend_size=8))
     fig, ax = plt.subplots(figsize=(7, 4))
     for key, color, hand in (("err_left_mm", "red", "left hand"),
                              ("err_right_mm", "blue", "right hand")):
@@ -144,6 +129,21 @@ def plot_seeds(run_dirs: list[Path | str], out_dir: Path | str, window: int | No
         ax.fill_between(x, np.maximum(lo, 1e-1), hi, color=color, alpha=0.2)
     out.append(_finish_fig5(fig, ax, f"{out_dir.name}, {label}", out_dir / "fig5_error_seeds.png"))
     return out
+
+
+def _finish_fig4(fig, ax, name: str, path: Path, legend_size: float | None = None) -> Path:
+    """Fig. 4's axes (average reward per step against episodes), saved to `path`."""
+    import matplotlib.pyplot as plt
+
+    ax.set_xlabel("episode")
+    ax.set_ylabel("average reward per step")
+    ax.set_title(f"Fig. 4 — average reward ({name})")
+    ax.grid(alpha=0.3)
+    ax.legend(loc="lower right", fontsize=legend_size)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def _finish_fig5(fig, ax, name: str, path: Path) -> Path:
