@@ -44,6 +44,10 @@ class CollisionBoxes:
         self.pairs: list[tuple[str, str]] = list(robot.pairs)
         order, blocks = _block_layout(tuple(self.pairs))  # shared: copied
         self.order, self.blocks = list(order), list(blocks)
+        index = {name: i for i, name in enumerate(self.order)}
+        # Each checked pair's two boxes in `order` (the small-batch SAT's gather).
+        self._pair_index = (torch.tensor([index[a] for a, _ in self.pairs], dtype=torch.long),
+                            torch.tensor([index[b] for _, b in self.pairs], dtype=torch.long))
         pos = {pair: k for k, pair in enumerate(
             (a, b) for a, lo, hi in self.blocks for b in self.order[lo:hi])}
         # Column of each checked pair (in `pairs` order) among the blocks' outputs.
@@ -108,10 +112,6 @@ class CollisionBoxes:
         `(N, K, 12)` tensor (the folded constants in one go), every pair is gathered once and
         tested by `sat_depth_batched` (tests: equal to the blocks)."""
         n, k = like.shape[0], len(self.order)
-        if not hasattr(self, "_pair_index"):
-            index = {name: i for i, name in enumerate(self.order)}
-            self._pair_index = (torch.tensor([index[a] for a, _ in self.pairs]),
-                                torch.tensor([index[b] for _, b in self.pairs]))
         flat = [x for name in self.order for x in values[name]]  # K x 12, box by box
         moving = [i for i, x in enumerate(flat) if isinstance(x, torch.Tensor)]
         poses = like.new_tensor([0.0 if isinstance(x, torch.Tensor) else x for x in flat])
