@@ -39,7 +39,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from kin_train.fk import Scalar
+from kin_train.fk import Scalar, float_rows_apply
 from kin_train.model import static_chunks
 from robot import RobotModel
 
@@ -121,6 +121,10 @@ class CollisionRepulsion(nn.Module):
 
     def screen(self, q: torch.Tensor) -> torch.Tensor:
         """The clearance deficit s `(N,)` (m, summed over pairs) at `q (N, n)`."""
+        if float_rows_apply(q):  # a few rows: the boxes by the float program, one table
+            depth = self.boxes.sat_depth_table(self._box_program.table(q).reshape(
+                q.shape[0], -1, 12))
+            return torch.relu(depth + self.clearance).sum(1)
         return self._deficit_at(self._box_program(q), q)
 
     def deficit(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

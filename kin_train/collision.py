@@ -109,8 +109,7 @@ class CollisionBoxes:
         """The small-batch form, `(N, P)`, with `half (K, 3)` of the boxes of `order`. The
         structure-of-arrays blocks are written for torch.compile to fuse; run eagerly on a few
         rows they cost some 300 tiny kernels per block, so here the boxes' poses become one
-        `(N, K, 12)` tensor (the folded constants in one go), every pair is gathered once and
-        tested by `sat_depth_batched` (tests: equal to the blocks)."""
+        `(N, K, 12)` tensor (the folded constants in one go) for `sat_depth_table`."""
         n, k = like.shape[0], len(self.order)
         flat = [x for name in self.order for x in values[name]]  # K x 12, box by box
         moving = [i for i, x in enumerate(flat) if isinstance(x, torch.Tensor)]
@@ -119,8 +118,20 @@ class CollisionBoxes:
         if moving:  # out of place, so that torch.func (vmap, jacrev) can trace it
             poses = poses.index_copy(1, torch.tensor(moving, device=like.device),
                                      torch.stack([flat[i] for i in moving], 1).to(poses))
-        poses = poses.reshape(n, k, 12)
-        ia, ib = (i.to(like.device) for i in self._pair_index)
+        return self.sat_depth_table(poses.reshape(n, k, 12), half)
+
+    def sat_depth_table(self, poses: torch.Tensor, half: torch.Tensor | None = None
+                        ) -> torch.Tensor:
+        """Signed SAT depth `(N, P)` from the boxes' world values as one tensor `poses
+        (N, K, 12)` (`box_values` of each box of `order`): every pair is gathered once and
+        tested by `sat_depth_batched` (tests: equal to the blocks). `half (K, 3)`: the boxes'
+        half extents (made here if not given)."""
+        n = poses.shape[0]
+        if not self.pairs:
+            return poses.new_zeros(n, 0)
+        if half is None:
+            half = poses.new_tensor([self.boxes[name].half for name in self.order])
+        ia, ib = (i.to(poses.device) for i in self._pair_index)
         pa, pb = poses[:, ia], poses[:, ib]  # (N, P, 12)
         p = pa.shape[1]
         return sat_depth_batched(pa[..., :3], pa[..., 3:].reshape(n, p, 3, 3), half[ia],
@@ -240,24 +251,32 @@ def sat_depth_soa(ca, Ra, ha, cb, Rb, hb) -> torch.Tensor:
     return out
 
 
-# (i1, i2) of each i for the edge axes a_i x b_j: the other two indices, cyclic
-_NEXT, _AFTER = [1, 2, 0], [2, 0, 1]
+def _cyclic(x: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """x with index i along `dim` (of size 3) replaced by i + 1 and by i + 2 (mod 3): the
+    (i1, i2) of the edge axes a_i x b_j. Two views of one doubled copy (a roll each would be
+    several kernels)."""
+    doubled = torch.cat([x, x], dim)
+    return doubled.narrow(dim, 1, 3), doubled.narrow(dim, 2, 3)
 
 
 def sat_depth_batched(ca: torch.Tensor, Ra: torch.Tensor, ha: torch.Tensor,
                       cb: torch.Tensor, Rb: torch.Tensor, hb: torch.Tensor) -> torch.Tensor:
     """`sat_depth_soa` on stacked tensors, a few dozen kernels for any number of pairs: centres
     `ca, cb (..., 3)` and rotations `Ra, Rb (..., 3, 3)` (axes as columns) in the world, half
-    extents `ha, hb (..., 3)` broadcastable to them. Returns `(...)`, > 0 when overlapping."""
-    C = Ra.transpose(-1, -2) @ Rb  # C[i, j] = a_i . b_j
+    extents `ha, hb (..., 3)` broadcastable to them. Returns `(...)`, > 0 when overlapping.
+    Written with broadcasts and rolls rather than matmuls and index lists: on a few rows each
+    kernel's dispatch is the cost, and a (3, 3) matmul or a list index is several."""
+    C = (Ra.unsqueeze(-1) * Rb.unsqueeze(-2)).sum(-3)  # C[i, j] = a_i . b_j
     aC = C.abs() + SAT_EPS
-    t = (Ra.transpose(-1, -2) @ (cb - ca).unsqueeze(-1)).squeeze(-1)  # in A's frame
-    face_a = ha + (aC @ hb.unsqueeze(-1)).squeeze(-1) - t.abs()
-    face_b = (ha.unsqueeze(-2) @ aC).squeeze(-2) + hb - (t.unsqueeze(-2) @ C).squeeze(-2).abs()
-    i1, i2 = _NEXT, _AFTER
-    ra = ha[..., i1, None] * aC[..., i2, :] + ha[..., i2, None] * aC[..., i1, :]
-    rb = hb[..., None, i1] * aC[..., :, i2] + hb[..., None, i2] * aC[..., :, i1]
-    proj = t[..., i2, None] * C[..., i1, :] - t[..., i1, None] * C[..., i2, :]
+    t = (Ra * (cb - ca).unsqueeze(-1)).sum(-2)  # (cb - ca) in A's frame
+    face_a = ha + (aC * hb.unsqueeze(-2)).sum(-1) - t.abs()
+    face_b = (ha.unsqueeze(-1) * aC).sum(-2) + hb - (t.unsqueeze(-1) * C).sum(-2).abs()
+    (ha1, ha2), (hb1, hb2) = _cyclic(ha.unsqueeze(-1), -2), _cyclic(hb.unsqueeze(-2), -1)
+    (aC_r1, aC_r2), (aC_c1, aC_c2) = _cyclic(aC, -2), _cyclic(aC, -1)  # rows, columns
+    (t1, t2), (C1, C2) = _cyclic(t.unsqueeze(-1), -2), _cyclic(C, -2)
+    ra = ha1 * aC_r2 + ha2 * aC_r1
+    rb = hb1 * aC_c2 + hb2 * aC_c1
+    proj = t2 * C1 - t1 * C2
     inv_norm = torch.rsqrt((1.0 - C * C).clamp_min(1e-12)).clamp_max(1e6)
     edges = ((ra + rb - proj.abs()) * inv_norm).flatten(-2)
     return torch.cat([face_a, face_b, edges], dim=-1).amin(dim=-1)

@@ -113,7 +113,7 @@ class _Sym:
         return self.trace.emit(f"-{self.name}", (self,))
 
     def abs(self) -> _Sym:
-        return self.trace.emit(f"{self.name}.abs()", (self,))
+        return self.trace.emit(f"abs({self.name})", (self,))  # tensors and floats alike
 
 
 class _Trace:
@@ -129,9 +129,53 @@ class _Trace:
         return _Sym(self, name)
 
 
-def generate(n_joints: int, body, name: str = "generated"):
+#: Up to this many rows, `Program.table` runs the program on Python floats, row by row: on a
+#: (1,) tensor each of its hundreds of operations is a kernel dispatch (a few microseconds), on
+#: a float some 50 ns, so one row costs about 1/80 of the tensor program; the tensor program's
+#: cost hardly grows with N, and the two cross near 90 rows (benchmarks/bench_latency.py).
+FLOAT_ROWS = 64
+
+
+def float_rows_apply(q: torch.Tensor) -> bool:
+    """Whether `q (N, n)` may take the float path: few rows on the CPU, outside torch.compile
+    and torch.func transforms, and no gradient wanted through it."""
+    return (q.shape[0] <= FLOAT_ROWS and q.device.type == "cpu"
+            and not torch.compiler.is_compiling()
+            and not (q.requires_grad and torch.is_grad_enabled())
+            and not torch._C._functorch.is_functorch_wrapped_tensor(q))
+
+
+class Program:
+    """A generated straight-line program (see `generate`) in two forms of the same lines: on
+    `(N,)` tensors (differentiable, what torch.compile traces) and on Python floats, one row
+    at a time (float64; the fast form for a few rows)."""
+
+    def __init__(self, tensor_fn, float_fn, slots: list[bool], consts: list[float | None],
+                 source: str):
+        self._tensor_fn, self._float_fn = tensor_fn, float_fn
+        self._slots, self._consts = slots, consts
+        self.source = source
+        self.width = len(slots)
+
+    def __call__(self, q: torch.Tensor) -> list[Scalar]:
+        """The outputs at `q (N, n)`: `(N,)` tensors, and floats where folded to constants."""
+        values = iter(self._tensor_fn(q))
+        return [next(values) if sym else c for sym, c in zip(self._slots, self._consts,
+                                                             strict=True)]
+
+    def table(self, q: torch.Tensor) -> torch.Tensor:
+        """Every output at `q (N, n)` as one `(N, width)` tensor of q's dtype: by the float
+        form for a few rows (`float_rows_apply`), else by the tensor program."""
+        if float_rows_apply(q):
+            rows = q.detach().to(torch.float64).tolist()
+            return torch.tensor([self._float_fn(r) for r in rows], dtype=q.dtype)
+        return torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
+                            for x in self(q)], -1)
+
+
+def generate(n_joints: int, body, name: str = "generated") -> Program:
     """Compile `body(cos, sin, q) -> list[Scalar]` (each argument a list of n_joints symbolic
-    (N,) tensors of the controlled joints' cosines, sines and angles) into a function
+    (N,) tensors of the controlled joints' cosines, sines and angles) into a `Program`
     `f(q (N, n)) -> list[Scalar]` that runs only the tensor operations left after constant
     folding, as straight-line code (no Python-level folding per call; torch.compile traces it
     quickly). Constant outputs are returned as floats."""
@@ -146,24 +190,25 @@ def generate(n_joints: int, body, name: str = "generated"):
         if line_name in needed:
             keep.append(f"    {line_name} = {expr}")
             needed.update(reads)
+    keep.reverse()
     names = ", ".join(f"{v}{i}" for v in "csq" for i in range(n_joints))
     src = [f"def {name}(q):",
            f"    {names}, = (*torch.cos(q).unbind(-1), *torch.sin(q).unbind(-1), "
            "*q.unbind(-1))",
-           *reversed(keep),
+           *keep,
            "    return (" + "".join(f"{o.name}, " for o in outputs if isinstance(o, _Sym)) + ")"]
-    namespace: dict = {"torch": torch}
+    # the same lines on one row of floats, every output (constants too) in order
+    float_src = [f"def {name}_row(q):",
+                 f"    {names}, = (*map(cos, q), *map(sin, q), *q)",
+                 *keep,
+                 "    return (" + "".join(f"{o.name if isinstance(o, _Sym) else repr(float(o))}, "
+                                          for o in outputs) + ")"]
+    namespace: dict = {"torch": torch, "cos": math.cos, "sin": math.sin}
     exec(compile("\n".join(src), f"<{name}>", "exec"), namespace)  # noqa: S102 - our own code
-    fn = namespace[name]
+    exec(compile("\n".join(float_src), f"<{name}_row>", "exec"), namespace)  # noqa: S102
     slots = [isinstance(o, _Sym) for o in outputs]
     consts = [None if isinstance(o, _Sym) else float(o) for o in outputs]
-
-    def run(q: torch.Tensor) -> list[Scalar]:
-        values = iter(fn(q))
-        return [next(values) if sym else c for sym, c in zip(slots, consts, strict=True)]
-
-    run.source = "\n".join(src)
-    return run
+    return Program(namespace[name], namespace[f"{name}_row"], slots, consts, "\n".join(src))
 
 
 @dataclass

@@ -16,7 +16,8 @@ from pathlib import Path
 import torch
 
 from kin_train.collision import CollisionBoxes
-from kin_train.fk import FastFK, Pose, Scalar, add, build_chain, mul, reference_link_poses
+from kin_train.fk import (FastFK, Pose, Scalar, add, build_chain, float_rows_apply, mul,
+                          reference_link_poses)
 from robot import RobotModel, load_robot
 
 
@@ -182,6 +183,12 @@ class KinematicModel:
         return out
 
     def _forward_tensors(self, q: torch.Tensor):
+        if float_rows_apply(q):  # a few rows: the program on floats, one table (fk.Program)
+            t = self._program.table(q)
+            hands, spine_top, com = t[:, :6].reshape(-1, 2, 3), t[:, 6:9], t[:, 9:12]
+            depth = self.boxes.sat_depth_table(t[:, 12:].reshape(q.shape[0], -1, 12))
+            return hands, spine_top, com, com[:, :2], polygon_margin(com[:, :2], self.polygon), \
+                depth
         v = self._program(q)
 
         def stack(xs: list[Scalar]) -> torch.Tensor:

@@ -179,8 +179,7 @@ class DLSFeatures(nn.Module):
         (all joints, also those the hint leaves out) and its A = J J^T + damping^2 I
         `(N, 6, 6)`."""
         q = obs[:, :self.robot.n]
-        J = torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
-                         for x in self._jacobian(q)], -1).reshape(-1, 6, self.robot.n)
+        J = self._jacobian.table(q).reshape(-1, 6, self.robot.n)
         err = hand_errors(obs)  # (N, 6) goal - hand
         dq, A = self._solve(J, err)
         if self.limits:

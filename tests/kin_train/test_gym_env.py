@@ -266,7 +266,7 @@ def test_goal_env_reward_is_compute_reward_of_its_observation(robot27):
     desired = np.stack([obs["achieved_goal"], obs["desired_goal"], obs["desired_goal"]])
     valid = {"collided": False, "unstable": False}
     r = env.compute_reward(both, desired, [valid, valid, {"collided": True, "unstable": False}])
-    dist = np.linalg.norm((both[1] - desired[1]).astype(np.float64).reshape(2, 3), axis=-1)
+    dist = np.linalg.norm((both[1].astype(np.float64) - desired[1]).reshape(2, 3), axis=-1)
     assert r.shape == (3,) and r[0] == pytest.approx(20.0)  # relabelled: both hands reached
     assert r[1] == pytest.approx(-10.0 * dist.sum() + (dist < 0.01).sum(), rel=1e-9)
     assert r[2] == pytest.approx(-2 * env.kappa + (dist < 0.01).sum())

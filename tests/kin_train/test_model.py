@@ -210,3 +210,31 @@ def test_generated_programs_equal_the_folded_algebra(model64):
                 torch.testing.assert_close(x, y, rtol=0, atol=1e-15)
     source = fk._all.source
     assert "torch.cos" in source and " 0.0 *" not in source and "* 1.0\n" not in source
+
+
+@pytest.mark.parametrize("name", ["humanoid27", "poppy_humanoid", "unitree_g1"])
+def test_float_rows_equal_the_tensor_program(name, robot27):
+    """A few rows without gradient take the generated programs' float form (fk.Program.table):
+    the same values as the tensor program, and the same kinematic state as those rows inside
+    a batch too large for it."""
+    from kin_train.fk import FLOAT_ROWS, float_rows_apply
+    from kin_train.model import KinematicModel
+
+    model = KinematicModel(robot27 if name == "humanoid27" else robot.load_robot(name),
+                           dtype=torch.float64)
+    q = _collision_heavy_configurations(model, 3 * FLOAT_ROWS, 9)
+    rows = q[:FLOAT_ROWS]
+    assert float_rows_apply(rows) and not float_rows_apply(q)
+    assert not float_rows_apply(rows.clone().requires_grad_(True))
+    for program in (model._program, model.fast_fk._all):
+        floats = program.table(rows)
+        tensors = program.table(rows.clone().requires_grad_(True)).detach()
+        assert floats.shape == (FLOAT_ROWS, program.width)
+        torch.testing.assert_close(floats, tensors, rtol=0, atol=1e-12)
+    large = model(q)
+    for i in (0, 1, 5):
+        one = model(q[i:i + 1])
+        for field in ("hands", "spine_top", "com", "margin", "pair_depth"):
+            torch.testing.assert_close(getattr(one, field)[0], getattr(large, field)[i],
+                                       rtol=0, atol=1e-12)
+    assert (model(rows).pair_depth > 0).any(dim=1).any()  # colliding rows among them

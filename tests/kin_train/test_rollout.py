@@ -137,3 +137,22 @@ def test_matmul_dtype_needs_the_mlp_actor(tmp_path):
     save_policy(tmp_path / "p.pt", build_actor(spec, R27), spec, {}, R27)
     with pytest.raises(ValueError, match="MLP actor"):
         load_policy(tmp_path / "p.pt").set_matmul_dtype(torch.bfloat16)
+
+
+def test_one_pair_rolls_out_as_in_a_large_batch(model64):
+    """The shipped policy (DLS features, collision repulsion) on one pair, where the generated
+    programs run on floats, follows the path that pair takes inside a batch large enough for
+    the tensor programs."""
+    from kin_train.fk import FLOAT_ROWS
+    from kin_train.policy import default_policy_path
+
+    from kin_train.goals import generate_goal_set
+
+    pairs = generate_goal_set(R27, FLOAT_ROWS + 6, seed=77)
+    q, g = pairs["q_start"], pairs["goals"]
+    path = default_policy_path(R27)
+    batch = rollout(path, q, g, steps=25, model=model64)
+    assert (batch.q[-1] - batch.q[0]).abs().amax() > 0.1
+    for i in (0, 3, 17):
+        one = rollout(path, q[i:i + 1], g[i:i + 1], steps=25, model=model64)
+        torch.testing.assert_close(one.q[:, 0], batch.q[:, i], rtol=0, atol=1e-9)
