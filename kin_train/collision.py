@@ -263,14 +263,12 @@ def sat_depth_batched(ca: torch.Tensor, Ra: torch.Tensor, ha: torch.Tensor,
                       cb: torch.Tensor, Rb: torch.Tensor, hb: torch.Tensor) -> torch.Tensor:
     """`sat_depth_soa` on stacked tensors, a few dozen kernels for any number of pairs: centres
     `ca, cb (..., 3)` and rotations `Ra, Rb (..., 3, 3)` (axes as columns) in the world, half
-    extents `ha, hb (..., 3)` broadcastable to them. Returns `(...)`, > 0 when overlapping.
-    Written with broadcasts and rolls rather than matmuls and index lists: on a few rows each
-    kernel's dispatch is the cost, and a (3, 3) matmul or a list index is several."""
-    C = (Ra.unsqueeze(-1) * Rb.unsqueeze(-2)).sum(-3)  # C[i, j] = a_i . b_j
+    extents `ha, hb (..., 3)` broadcastable to them. Returns `(...)`, > 0 when overlapping."""
+    C = Ra.transpose(-1, -2) @ Rb  # C[i, j] = a_i . b_j
     aC = C.abs() + SAT_EPS
-    t = (Ra * (cb - ca).unsqueeze(-1)).sum(-2)  # (cb - ca) in A's frame
-    face_a = ha + (aC * hb.unsqueeze(-2)).sum(-1) - t.abs()
-    face_b = (ha.unsqueeze(-1) * aC).sum(-2) + hb - (t.unsqueeze(-1) * C).sum(-2).abs()
+    t = (Ra.transpose(-1, -2) @ (cb - ca).unsqueeze(-1)).squeeze(-1)  # in A's frame
+    face_a = ha + (aC @ hb.unsqueeze(-1)).squeeze(-1) - t.abs()
+    face_b = (ha.unsqueeze(-2) @ aC).squeeze(-2) + hb - (t.unsqueeze(-2) @ C).squeeze(-2).abs()
     (ha1, ha2), (hb1, hb2) = _cyclic(ha.unsqueeze(-1), -2), _cyclic(hb.unsqueeze(-2), -1)
     (aC_r1, aC_r2), (aC_c1, aC_c2) = _cyclic(aC, -2), _cyclic(aC, -1)  # rows, columns
     (t1, t2), (C1, C2) = _cyclic(t.unsqueeze(-1), -2), _cyclic(C, -2)
