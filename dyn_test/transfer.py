@@ -172,6 +172,8 @@ def run(args) -> dict:
         robot = load_robot(args.robot)
     except RobotDescriptionError as exc:
         raise UsageError(str(exc)) from exc
+    for warning in robot.limit_warnings:
+        print(f"warning: {warning}", file=sys.stderr)
     q_start, goals = _load_goals(args, robot)
     policy, label = _load_policy(args, robot)
     if not 0 < args.action_scale <= 1:

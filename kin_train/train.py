@@ -39,7 +39,7 @@ from kin_train.policy import (
     safe_torch_load,
     state_mismatch,
 )
-from robot import DEFAULT_ROBOT, RobotDescriptionError
+from robot import DEFAULT_ROBOT, RobotDescriptionError, load_robot
 
 EPISODE_FIELDS = ["episode", "env_steps", "updates", "wall_s", "avg_reward", "return", "length",
                   "err_left_mm", "err_right_mm", "terminated", "collided", "success"]
@@ -419,6 +419,8 @@ def main(argv: list[str] | None = None) -> int:
             if (run_dir / "checkpoint.pt").exists():
                 raise CheckpointError(f"{run_dir} already holds a run: use --resume {run_dir} "
                                       "or another --run-dir")
+        for warning in load_robot(cfg.robot).limit_warnings:
+            print(f"warning: {warning}", file=sys.stderr)
         summary = train(cfg, run_dir, resume=resume, quiet=args.quiet)
     except (CheckpointError, ValueError, RobotDescriptionError) as exc:
         print(f"error: {exc}", file=sys.stderr)

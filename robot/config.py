@@ -23,8 +23,10 @@
     [standing_pose]              # joint angles (rad); joints not listed stand at 0
     l_shoulder_x = 0.2
 
-    [velocity_limits]            # rad/s, for joints whose URDF gives none (or 0)
-    [servo]                      # optional: MuJoCo position-servo settings, see SERVO_KEYS
+    [velocity_limits]            # rad/s, for joints whose URDF gives none (or 0) or a placeholder
+    [effort_limits]              # N m, the same for the MuJoCo servos' torque limits
+    [servo]                      # optional MuJoCo position-servo settings by role, see SERVO_FIELDS
+    held = { saturation = 0.02 }
     [collision]
     ignore_pairs = [["chest", "head"]]   # link pairs never to check (written by robot.check)
 
@@ -40,13 +42,20 @@ from pathlib import Path
 
 from robot.urdf import RobotDescriptionError, expand_path
 
-#: `[servo]` keys: gains of the MuJoCo position servos by joint role (dyn_test.scene), each a
-#: float; `*_saturation` is the position error (rad) at which the servo reaches its effort limit
-#: (kp = effort / saturation), `*_damping_ratio` sets kv from kp and the joint's inertia.
-SERVO_KEYS = ("held_saturation", "controlled_saturation", "damping_ratio")
+#: `[servo]`: the MuJoCo position servos' settings (dyn_test.scene.ServoRole) by joint role:
+#: `held` (legs, head), `shared` (the joints both hands hang from) and `arm`; per role any of
+#: saturation (rad of error at which a servo reaches its effort limit: kp = effort / it),
+#: time_constant (kv = time_constant kp, s), armature (kg m^2), damping (N m s / rad) and
+#: frictionloss (N m).
+SERVO_ROLES = ("held", "shared", "arm")
+SERVO_FIELDS = ("saturation", "time_constant", "armature", "damping", "frictionloss")
+
+#: Config tables that only the MuJoCo transfer test reads: they are left out of the robot's
+#: hash, so tuning the dynamic scene keeps a trained (kinematic) policy loadable.
+DYNAMICS_ONLY = ("servo", "effort_limits")
 
 _TOP_KEYS = {"name", "urdf", "package_root", "control_dt", "controlled_joints", "hands", "spine",
-             "feet", "standing_pose", "velocity_limits", "servo", "collision"}
+             "feet", "standing_pose", "velocity_limits", "effort_limits", "servo", "collision"}
 
 
 @dataclass(frozen=True)
@@ -82,14 +91,16 @@ class RobotConfig:
     soles: tuple[Sole, Sole] | None
     standing_pose: dict[str, float]
     velocity_limits: dict[str, float]
-    servo: dict[str, float]
+    effort_limits: dict[str, float]
+    servo: dict[str, dict[str, float]]
     ignore_pairs: tuple[tuple[str, str], ...]
     raw: dict = field(repr=False, compare=False, default_factory=dict)
 
     def hash_payload(self) -> dict:
         """The config as data, without its file locations (a user's own copy of the same
-        robot elsewhere hashes the same)."""
-        return {k: v for k, v in self.raw.items() if k not in ("urdf", "package_root")}
+        robot elsewhere hashes the same) and the tables only the dynamic scene reads."""
+        return {k: v for k, v in self.raw.items()
+                if k not in ("urdf", "package_root", *DYNAMICS_ONLY)}
 
 
 def _vec(value, n: int, where: str) -> tuple[float, ...]:
@@ -127,6 +138,30 @@ def _numbers(table, where: str) -> dict[str, float]:
         if not isinstance(v, (int, float)) or isinstance(v, bool):
             raise RobotDescriptionError(f"{where}.{k} must be a number, got {v!r}")
         out[str(k)] = float(v)
+    return out
+
+
+def _servo(table, where: str) -> dict[str, dict[str, float]]:
+    """`[servo]` as {role: {field: value}} (see SERVO_ROLES, SERVO_FIELDS)."""
+    if not isinstance(table, dict):
+        raise RobotDescriptionError(f"{where} must be a table of role = {{ field = number }}")
+    out = {}
+    for role, values in table.items():
+        if role not in SERVO_ROLES:
+            raise RobotDescriptionError(f"{where}: unknown role {role!r} (roles: "
+                                        f"{', '.join(SERVO_ROLES)})")
+        if not isinstance(values, dict):
+            raise RobotDescriptionError(f"{where}.{role} must be a table such as "
+                                        f"{{ saturation = 0.02 }}, got {values!r}")
+        bad = set(values) - set(SERVO_FIELDS)
+        if bad:
+            raise RobotDescriptionError(f"{where}.{role}: unknown fields {sorted(bad)} "
+                                        f"(fields: {', '.join(SERVO_FIELDS)})")
+        numbers = _numbers(values, f"{where}.{role}")
+        if any(v < 0 for v in numbers.values()) or numbers.get("saturation", 1.0) == 0:
+            raise RobotDescriptionError(f"{where}.{role}: values must be >= 0 and saturation "
+                                        "> 0")
+        out[role] = numbers
     return out
 
 
@@ -174,11 +209,7 @@ def load_config(path: Path | str) -> RobotConfig:
     dt = raw.get("control_dt", 0.05)
     if not isinstance(dt, (int, float)) or not 0 < dt <= 1:
         raise RobotDescriptionError(f"{where}: control_dt must be in (0, 1] s, got {dt!r}")
-    servo = _numbers(raw.get("servo", {}), f"{where}: servo")
-    bad = set(servo) - set(SERVO_KEYS)
-    if bad:
-        raise RobotDescriptionError(f"{where}: unknown [servo] keys {sorted(bad)} (known: "
-                                    f"{list(SERVO_KEYS)})")
+    servo = _servo(raw.get("servo", {}), f"{where}: servo")
     collision = raw.get("collision", {})
     if set(collision) - {"ignore_pairs"}:
         raise RobotDescriptionError(f"{where}: [collision] knows only `ignore_pairs`")
@@ -190,6 +221,9 @@ def load_config(path: Path | str) -> RobotConfig:
     velocity = _numbers(raw.get("velocity_limits", {}), f"{where}: velocity_limits")
     if any(v <= 0 for v in velocity.values()):
         raise RobotDescriptionError(f"{where}: velocity_limits must be positive (rad/s)")
+    effort = _numbers(raw.get("effort_limits", {}), f"{where}: effort_limits")
+    if any(v <= 0 for v in effort.values()):
+        raise RobotDescriptionError(f"{where}: effort_limits must be positive (N m)")
     folder = path.parent
     root = raw.get("package_root")
     return RobotConfig(
@@ -202,6 +236,6 @@ def load_config(path: Path | str) -> RobotConfig:
         spine=_point(raw["spine"], f"{where}: spine"),
         feet=(str(feet["left"]), str(feet["right"])), soles=soles,
         standing_pose=_numbers(raw.get("standing_pose", {}), f"{where}: standing_pose"),
-        velocity_limits=velocity, servo=servo,
+        velocity_limits=velocity, effort_limits=effort, servo=servo,
         ignore_pairs=tuple(tuple(sorted(p)) for p in pairs), raw=raw,
     )

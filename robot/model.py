@@ -35,6 +35,8 @@ from robot.urdf import RobotDescriptionError, UrdfSource
 #: Points of a foot's collision geometry within this height of its lowest point (m) form its
 #: footprint on the ground.
 SOLE_BAND = 0.002
+#: A controlled joint's velocity limit above this (rad/s) is reported as a likely placeholder.
+MAX_VELOCITY = 50.0
 #: The two soles' lowest points may differ in height by at most this (m) in the standing pose.
 SOLE_LEVEL_TOLERANCE = 0.001
 #: A footprint smaller than this (m^2) is no sole (a rounded or point-like foot).
@@ -252,6 +254,13 @@ class RobotModel:
         self.standing: dict[str, float] = pose
         self.lower = np.array([self.joints[n].lower for n in self.controlled])
         self.upper = np.array([self.joints[n].upper for n in self.controlled])
+        for table, allowed, what in ((cfg.velocity_limits, self.controlled, "controlled"),
+                                     (cfg.effort_limits, self.movable, "movable")):
+            bad = sorted(set(table) - set(allowed))
+            if bad:
+                key = "velocity_limits" if table is cfg.velocity_limits else "effort_limits"
+                raise RobotDescriptionError(f"{cw}: [{key}] names {bad}, which are not {what} "
+                                            f"joints (those: {list(allowed)})")
         velocity = []
         for n in self.controlled:
             v = cfg.velocity_limits.get(n, self.joints[n].velocity)
@@ -260,7 +269,7 @@ class RobotModel:
                                             f"`{n} = <rad/s>` to [velocity_limits] in {cfg.path}")
             velocity.append(v)
         self.velocity = np.array(velocity)
-        self.effort = {n: self.joints[n].effort for n in self.movable}
+        self.effort = {n: cfg.effort_limits.get(n, self.joints[n].effort) for n in self.movable}
         self.q_standing = np.array([pose[n] for n in self.controlled])
 
     def _read_points(self, where: str) -> None:
@@ -569,6 +578,26 @@ class RobotModel:
                       + float(np.linalg.norm(self.spine.offset)))
         return out
 
+    @cached_property
+    def limit_warnings(self) -> list[str]:
+        """Limits that look like a URDF's placeholders (some publish 50000 for unknown ones):
+        controlled joints faster than MAX_VELOCITY, and efforts above 10x the torque of the
+        whole robot's weight at the arm reach (the MuJoCo servos' gains scale with them)."""
+        out = []
+        for name, v in zip(self.controlled, self.velocity, strict=True):
+            if v > MAX_VELOCITY:
+                out.append(f"joint {name!r}: velocity limit {v:g} rad/s looks like a placeholder;"
+                           f" give `{name} = <rad/s>` in [velocity_limits]")
+        torque = 10.0 * self.total_mass * 9.81 * self.arm_reach
+        big = [n for n in self.movable if self.effort[n] > torque]
+        if big:
+            names = ", ".join(big[:4]) + (f" and {len(big) - 4} more" if len(big) > 4 else "")
+            out.append(f"joints {names}: effort limits up to {max(self.effort[n] for n in big):g} "
+                       f"N m, above 10x the robot's weight at its arm reach ({torque:.0f} N m), "
+                       "look like placeholders; the MuJoCo servos scale with them, so give real "
+                       "ones in [effort_limits] (N m) before the transfer test")
+        return out
+
     def describe(self) -> str:
         """A human-readable summary (joint groups, limits, boxes, pairs, the standing margin)."""
         g = self.joint_groups
@@ -591,6 +620,7 @@ class RobotModel:
         lines.append(f"  {len(self.boxes)} collision boxes, {len(self.pairs)} checked pairs "
                      f"({len(self.excluded_pairs)} pairs excluded: "
                      + ", ".join(f"{k} {v}" for k, v in self._exclusion_counts().items()) + ")")
+        lines += [f"  warning: {w}" for w in self.limit_warnings]
         return "\n".join(lines)
 
     def _exclusion_counts(self) -> dict[str, int]:

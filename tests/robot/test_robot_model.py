@@ -3,6 +3,7 @@ what real descriptions bring (package:// paths, file-name case, floating bases, 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import shutil
 from pathlib import Path
@@ -262,3 +263,57 @@ def test_frames_and_named_configurations_for_hardware():
             np.testing.assert_allclose(full[:, k], q[:, poppy.controlled.index(name)])
         else:
             assert (full[:, k] == poppy.standing[name]).all()
+
+
+def test_dynamics_only_tables_override_and_stay_out_of_the_hash(tmp_path):
+    """[effort_limits] and [servo] reach the MuJoCo servos and leave the robot's hash (and so
+    its trained policies) as they are; [velocity_limits] is part of it."""
+    from dyn_test.scene import SceneConfig, ServoRole
+
+    from robot.config import SERVO_FIELDS
+
+    assert set(SERVO_FIELDS) == {f.name for f in dataclasses.fields(ServoRole)}
+    base = robot.load_robot("poppy_humanoid")
+    extra = ('\n[effort_limits]\nl_elbow_y = 3.5\n'
+             '\n[servo]\narm = { saturation = 0.05, damping = 0.1 }\n')
+    tuned = robot.load_robot(_poppy_variant(tmp_path, config_edit=lambda t: t + extra))
+    assert tuned.hash == base.hash and tuned.effort["l_elbow_y"] == 3.5
+    servo = SceneConfig().for_robot(tuned).servo(tuned, "l_elbow_y")
+    assert servo.kp == pytest.approx(3.5 / 0.05) and servo.damping == 0.1
+    faster = robot.load_robot(_poppy_variant(
+        tmp_path / "v", config_edit=lambda t: t.replace("l_elbow_y = 3.0", "l_elbow_y = 2.0")))
+    assert faster.hash != base.hash
+
+
+@pytest.mark.parametrize("table, match", [
+    ('[servo]\nshared = 25.0', "servo.shared must be a table"),
+    ('[servo]\nlegs = { saturation = 0.1 }', "unknown role 'legs'"),
+    ('[servo]\narm = { kp = 10.0 }', r"unknown fields \['kp'\]"),
+    ('[effort_limits]\nl_elbow = 3.0', r"\[effort_limits\] names \['l_elbow'\]"),
+    ('[effort_limits]\nl_elbow_y = -1.0', "effort_limits must be positive"),
+])
+def test_bad_limit_and_servo_tables_are_named(tmp_path, table, match):
+    path = _poppy_variant(tmp_path, config_edit=lambda t: t + "\n" + table + "\n")
+    with pytest.raises(RobotDescriptionError, match=match):
+        robot.load_robot(path)
+
+
+def test_velocity_limits_of_other_joints_are_an_error(tmp_path):
+    path = _poppy_variant(tmp_path, config_edit=lambda t: t.replace("abs_y = 2.0",
+                                                                    "abs_y = 2.0\nl_knee_y = 3.0"))
+    with pytest.raises(RobotDescriptionError, match=r"\[velocity_limits\] names \['l_knee_y'\]"):
+        robot.load_robot(path)
+
+
+def test_placeholder_limits_are_reported(tmp_path):
+    """Some URDFs publish 50000 for unknown limits: robot.check (describe), training and the
+    transfer test report them."""
+    assert robot.load_robot("poppy_humanoid").limit_warnings == []
+    extra = '\n[effort_limits]\nl_knee_y = 50000.0\nhead_y = 50000.0\n'
+    r = robot.load_robot(_poppy_variant(tmp_path, config_edit=lambda t: t + extra))
+    (warning,) = r.limit_warnings
+    assert "l_knee_y" in warning and "head_y" in warning and "[effort_limits]" in warning
+    assert "warning: joints" in r.describe()
+    fast = robot.load_robot(_poppy_variant(
+        tmp_path / "v", config_edit=lambda t: t.replace("l_elbow_y = 3.0", "l_elbow_y = 5000.0")))
+    assert any("l_elbow_y" in w and "[velocity_limits]" in w for w in fast.limit_warnings)
