@@ -231,6 +231,11 @@ def test_float_rows_equal_the_tensor_program(name, robot27):
         tensors = program.table(rows.clone().requires_grad_(True)).detach()
         assert floats.shape == (FLOAT_ROWS, program.width)
         torch.testing.assert_close(floats, tensors, rtol=0, atol=1e-12)
+    odd = rows[:3].clone()
+    odd[0, 0], odd[1, 0] = float("inf"), float("nan")  # as the tensor program has them: NaN
+    torch.testing.assert_close(model._program.table(odd),
+                               model._program.table(odd.requires_grad_(True)).detach(),
+                               rtol=0, atol=1e-12, equal_nan=True)
     large = model(q)
     for i in (0, 1, 5):
         one = model(q[i:i + 1])
