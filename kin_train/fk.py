@@ -131,8 +131,8 @@ class _Trace:
 
 #: Up to this many rows, `Program.table` runs the program on Python floats, row by row: on a
 #: (1,) tensor each of its hundreds of operations is a kernel dispatch (a few microseconds), on
-#: a float some 50 ns, so one row costs about 1/80 of the tensor program; the tensor program's
-#: cost hardly grows with N, and the two cross near 90 rows (benchmarks/bench_latency.py).
+#: a float some 50 ns. Measured for humanoid27's model program on one AVX2 core: 17 µs a row
+#: against 1.4-1.6 ms for the tensor program at any N up to 64, so the two cross near 90 rows.
 FLOAT_ROWS = 64
 
 
