@@ -35,9 +35,9 @@ def sample_valid(
     """
     qs, hands, spines, have = [], [], [], 0
     for _ in range(max_rounds):
-        # twice what is missing (most robots accept over half), at least a small batch: a
-        # one-row request (a rollout's unused reset pool) stays on the float path
-        q = uniform_configurations(model, max(2 * (n - have), 32), generator)
+        # twice what is missing (most robots accept over half), at least 256 (32 per row
+        # asked below 8 rows: a rollout's one-row reset pool stays on the float path)
+        q = uniform_configurations(model, max(2 * (n - have), min(256, 32 * n)), generator)
         with torch.no_grad():
             state = model.eager(q)
         ok = state.valid(min_margin)
