@@ -28,10 +28,11 @@ def _mesh(kind: str, data) -> trimesh.Trimesh:
 
 
 def draw_robot(ax, robot: RobotModel, q: np.ndarray | None = None, boxes: bool = False,
-               alpha: float = 0.9) -> None:
+               alpha: float = 0.9, points: bool = False) -> None:
     """Draw the robot's collision geometry at controlled-joint angles `q (n,)` (default:
     standing) on a matplotlib 3-D axis, in the world frame; with `boxes`, the checked boxes as
-    wireframes (red for moving links, grey for the others)."""
+    wireframes (red for moving links, grey for the others); with `points`, the config's hand
+    points (left red, right blue) and spine point (black) as dots."""
     from mpl_toolkits.mplot3d.art3d import Line3DCollection, Poly3DCollection
 
     poses = robot.link_poses(q)
@@ -57,6 +58,18 @@ def draw_robot(ax, robot: RobotModel, q: np.ndarray | None = None, boxes: bool =
                                                  colors=color, linewidths=0.6))
     poly = np.vstack([robot.support_polygon, robot.support_polygon[:1]])
     ax.plot(poly[:, 0], poly[:, 1], np.zeros(len(poly)), color="tab:green", linewidth=1.2)
+    if points:  # after the view is set: projected to 2-D, so that no surface hides them
+        from matplotlib.lines import Line2D
+        from mpl_toolkits.mplot3d import proj3d
+
+        for point, color in ((robot.hands[0], "red"), (robot.hands[1], "blue"),
+                             (robot.spine, "black")):
+            T = poses[point.link]
+            x = T[:3, :3] @ np.asarray(point.offset) + T[:3, 3]
+            u, v, _ = proj3d.proj_transform(*x, ax.get_proj())
+            ax.add_artist(Line2D([u], [v], marker="o", markersize=7, color=color,
+                                 markeredgecolor="white", linestyle="", zorder=1e6,
+                                 transform=ax.transData))
 
 
 def render_png(path: Path | str, robot: RobotModel, q: np.ndarray | None = None,
@@ -74,17 +87,19 @@ def render_png(path: Path | str, robot: RobotModel, q: np.ndarray | None = None,
     fig = plt.figure(figsize=(8, 5))
     for k, (elev, azim) in enumerate(((12, -60), (8, 0))):
         ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-        draw_robot(ax, robot, q, boxes=boxes)
         ax.set_xlim(-half, half)
         ax.set_ylim(-half, half)
         ax.set_zlim(0.0, height * 1.05)
         ax.set_box_aspect((2 * half, 2 * half, height * 1.05))
         ax.view_init(elev=elev, azim=azim)
+        draw_robot(ax, robot, q, boxes=boxes, points=True)
         ax.set_xlabel("x (m)")
         ax.set_ylabel("y (m)")
         ax.set_zlabel("z (m)")
     fig.suptitle(title or f"{robot.name}, standing pose ({height:.2f} m, {robot.total_mass:.2f} kg)"
                  + (": collision boxes" if boxes else ""))
+    fig.text(0.5, 0.01, "hand points: left red, right blue; spine point: black", ha="center",
+             fontsize=9)
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
