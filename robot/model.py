@@ -254,11 +254,10 @@ class RobotModel:
         self.standing: dict[str, float] = pose
         self.lower = np.array([self.joints[n].lower for n in self.controlled])
         self.upper = np.array([self.joints[n].upper for n in self.controlled])
-        for table, allowed, what in ((cfg.velocity_limits, self.controlled, "controlled"),
-                                     (cfg.effort_limits, self.movable, "movable")):
-            bad = sorted(set(table) - set(allowed))
+        for key, allowed, what in (("velocity_limits", self.controlled, "controlled"),
+                                   ("effort_limits", self.movable, "movable")):
+            bad = sorted(set(getattr(cfg, key)) - set(allowed))
             if bad:
-                key = "velocity_limits" if table is cfg.velocity_limits else "effort_limits"
                 raise RobotDescriptionError(f"{cw}: [{key}] names {bad}, which are not {what} "
                                             f"joints (those: {list(allowed)})")
         velocity = []
