@@ -113,18 +113,20 @@ class CollisionRepulsion(nn.Module):
         return self._compiled_parts
 
     def _deficit_at(self, values: list[Scalar], q: torch.Tensor) -> torch.Tensor:
-        """s `(N,)`: relu(SAT depth + clearance) summed over the pairs, from the boxes' world
-        values at q (12 per box of `boxes.order`)."""
+        """s `(N,)` from the boxes' world values at q (12 per box of `boxes.order`)."""
         table = {name: values[12 * k:12 * k + 12] for k, name in enumerate(self._order)}
-        depth = self.boxes.sat_depth_values(table, q)  # (N, P), > 0 overlapping
+        return self._deficit(self.boxes.sat_depth_values(table, q))
+
+    def _deficit(self, depth: torch.Tensor) -> torch.Tensor:
+        """s `(N,)`: relu(SAT depth + clearance) summed over the pairs, from the depths
+        `(N, P)` (> 0 overlapping)."""
         return torch.relu(depth + self.clearance).sum(1)
 
     def screen(self, q: torch.Tensor) -> torch.Tensor:
         """The clearance deficit s `(N,)` (m, summed over pairs) at `q (N, n)`."""
         if float_rows_apply(q):  # a few rows: the boxes by the float program, one table
-            depth = self.boxes.sat_depth_table(self._box_program.table(q).reshape(
-                q.shape[0], -1, 12))
-            return torch.relu(depth + self.clearance).sum(1)
+            return self._deficit(self.boxes.sat_depth_table(
+                self._box_program.table(q).reshape(q.shape[0], -1, 12)))
         return self._deficit_at(self._box_program(q), q)
 
     def deficit(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -44,6 +44,9 @@ class CollisionBoxes:
         self.pairs: list[tuple[str, str]] = list(robot.pairs)
         order, blocks = _block_layout(tuple(self.pairs))  # shared: copied
         self.order, self.blocks = list(order), list(blocks)
+        # the boxes' half extents `(K, 3)` in `order` (cast to the caller's dtype per call)
+        self._half = torch.tensor([self.boxes[name].half for name in self.order],
+                                  dtype=torch.float64).reshape(-1, 3)
         index = {name: i for i, name in enumerate(self.order)}
         # Each checked pair's two boxes in `order` (the small-batch SAT's gather).
         self._pair_index = (torch.tensor([index[a] for a, _ in self.pairs], dtype=torch.long),
@@ -81,7 +84,7 @@ class CollisionBoxes:
         if not self.pairs:
             return like.new_zeros(n, 0)
 
-        half = like.new_tensor([self.boxes[name].half for name in self.order])  # (K, 3)
+        half = self._half.to(like)  # (K, 3)
         if torch.compiler.is_compiling() or n * len(self.pairs) > SMALL_BATCH:
             return self._sat_depth_blocks(values, like, half)
         return self._sat_depth_small(values, like, half)
@@ -130,7 +133,7 @@ class CollisionBoxes:
         if not self.pairs:
             return poses.new_zeros(n, 0)
         if half is None:
-            half = poses.new_tensor([self.boxes[name].half for name in self.order])
+            half = self._half.to(poses)
         ia, ib = (i.to(poses.device) for i in self._pair_index)
         pa, pb = poses[:, ia], poses[:, ib]  # (N, P, 12)
         p = pa.shape[1]

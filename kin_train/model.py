@@ -187,21 +187,19 @@ class KinematicModel:
             t = self._program.table(q)
             hands, spine_top, com = t[:, :6].reshape(-1, 2, 3), t[:, 6:9], t[:, 9:12]
             depth = self.boxes.sat_depth_table(t[:, 12:].reshape(q.shape[0], -1, 12))
-            return hands, spine_top, com, com[:, :2], polygon_margin(com[:, :2], self.polygon), \
-                depth
-        v = self._program(q)
+        else:
+            v = self._program(q)
 
-        def stack(xs: list[Scalar]) -> torch.Tensor:
-            return torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
-                                for x in xs], dim=-1)
+            def stack(xs: list[Scalar]) -> torch.Tensor:
+                return torch.stack([x if isinstance(x, torch.Tensor) else
+                                    q.new_full(q.shape[:1], x) for x in xs], dim=-1)
 
-        hands = torch.stack([stack(v[0:3]), stack(v[3:6])], dim=1)
-        spine_top, com = stack(v[6:9]), stack(v[9:12])
+            hands = torch.stack([stack(v[0:3]), stack(v[3:6])], dim=1)
+            spine_top, com = stack(v[6:9]), stack(v[9:12])
+            values = {name: v[12 + 12 * k:24 + 12 * k] for k, name in enumerate(self._order)}
+            depth = self.boxes.sat_depth_values(values, q)
         zmp = com[:, :2]
-        margin = polygon_margin(zmp, self.polygon)
-        values = {name: v[12 + 12 * k:24 + 12 * k] for k, name in enumerate(self._order)}
-        depth = self.boxes.sat_depth_values(values, q)
-        return hands, spine_top, com, zmp, margin, depth
+        return hands, spine_top, com, zmp, polygon_margin(zmp, self.polygon), depth
 
     # --- reference (tests) ------------------------------------------------------------------
     def reference(self, q: torch.Tensor) -> KinematicState:
