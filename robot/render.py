@@ -64,9 +64,7 @@ def draw_robot(ax, robot: RobotModel, q: np.ndarray | None = None, boxes: bool =
 
         for point, color in ((robot.hands[0], "red"), (robot.hands[1], "blue"),
                              (robot.spine, "black")):
-            T = poses[point.link]
-            x = T[:3, :3] @ np.asarray(point.offset) + T[:3, 3]
-            u, v, _ = proj3d.proj_transform(*x, ax.get_proj())
+            u, v, _ = proj3d.proj_transform(*robot.point_world(point, poses), ax.get_proj())
             ax.add_artist(Line2D([u], [v], marker="o", markersize=7, color=color,
                                  markeredgecolor="white", linestyle="", zorder=1e6,
                                  transform=ax.transData))
