@@ -170,8 +170,8 @@ class Program:
             try:
                 rows = [self._float_fn(r) for r in q.detach().to(torch.float64).tolist()]
             except ValueError:  # math.cos(inf) raises where torch.cos gives NaN: as tensors
-                rows = None
-            if rows is not None:  # through numpy: a third of torch.tensor's time on lists
+                pass
+            else:  # through numpy: a third of torch.tensor's time on nested lists
                 return torch.from_numpy(np.array(rows, dtype=np.float64)).to(q.dtype)
         return torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
                             for x in self(q)], -1)

@@ -144,9 +144,8 @@ def test_one_pair_rolls_out_as_in_a_large_batch(model64):
     programs run on floats, follows the path that pair takes inside a batch large enough for
     the tensor programs."""
     from kin_train.fk import FLOAT_ROWS
-    from kin_train.policy import default_policy_path
-
     from kin_train.goals import generate_goal_set
+    from kin_train.policy import default_policy_path
 
     pairs = generate_goal_set(R27, FLOAT_ROWS + 6, seed=77)
     q, g = pairs["q_start"], pairs["goals"]

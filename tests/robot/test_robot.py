@@ -186,14 +186,15 @@ def test_fast_fk_is_the_project_chain_exactly(r27):
 
 
 def test_check_picture_marks_the_hand_and_spine_points(tmp_path, r27):
-    """robot.check's picture shows where the config put the hands (red left, blue right) and
-    the spine point (black), drawn over the geometry: pure-colour dots in both views."""
+    """robot.check's picture shows where the config put the hands (red left, blue right),
+    drawn over the geometry: pure-colour dots in both views (the spine's black dot is not
+    told apart from the text here)."""
     import matplotlib.image
 
     from robot.render import render_png
 
     img = matplotlib.image.imread(render_png(tmp_path / "check.png", r27, boxes=True))[..., :3]
-    for rgb in ((1, 0, 0), (0, 0, 1)):  # (black is the text too)
+    for rgb in ((1, 0, 0), (0, 0, 1)):
         near = (np.abs(img - np.array(rgb)) < 0.05).all(-1)
         left, right = near[:, :img.shape[1] // 2], near[:, img.shape[1] // 2:]
         assert left.sum() > 20 and right.sum() > 20, rgb
