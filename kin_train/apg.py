@@ -273,8 +273,8 @@ class Teacher:
         goals = env.goals[rows].detach().to("cpu", torch.float64)
         seeds = self.pool.nearest(goals, NEIGHBOURS[0]).to(torch.float64)
         ok = torch.ones(rows.numel(), dtype=torch.bool)
-        seg, _ = connect(self.model, q, ok, q, goals, seeds, tol=1e-3,
-                         min_margin=self.cfg.env.min_margin, eps=1e-5)
+        seg, _, _ = connect(self.model, q, ok, q, goals, seeds, tol=1e-3,
+                            min_margin=self.cfg.env.min_margin, eps=1e-5)
         found = seg.found.to(rows.device)
         self.q_star[rows[found]] = seg.q_to[seg.found].to(self.q_star)
         self.active[rows[found]] = True

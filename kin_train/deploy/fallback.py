@@ -22,6 +22,11 @@ only part of those: they follow the same greedy descent. This fallback does not 
    applies to every step. Candidates are ranked from the end before from the start, fewest
    steps first; the first choice of every row is checked in one batched model call, all the
    other candidates of the rows it leaves in a second.
+3. **A via point.** A row whose every straight segment crosses an obstacle (an arm wrapped
+   close to the torso: the straight line sweeps the wrist through it) gets two: from its
+   origin to one of the `VIA_POOL` pool postures nearest it in joint space, and on to one of
+   its goal configurations (a one-node roadmap query over the pool). Both legs are checked
+   point by point like a straight segment; the pair with the fewest steps wins.
 
 An accepted segment is appended to the row's path (from its end) or replaces the path (from
 its start); rows with no valid segment keep theirs. Only the ends of the given paths are
@@ -57,6 +62,15 @@ NEIGHBOURS = (8, 32, 128)
 #: one, in 0.05 s for 744 postures; the constrained refinement brings 95 % in 0.3 s (8
 #: iterations), for no more rows solved.
 GOAL_IK = DLSConfig(max_iters=12, tol=1e-4)
+#: Via points tried per row left without a straight segment: the pool postures nearest its
+#: origin (in control steps). On the G1's default set 7 of the 8 rows that no straight
+#: segment serves get a two-leg path through one of their 512 nearest postures (1 to 21 of
+#: 1024 are reachable in a straight line; 5 of the 8 rows get one from 256).
+VIA_POOL = 512
+#: Reachable via points per row (fewest steps first) and goal configurations per row (pool
+#: rank order) whose second legs are checked: all pairs of the two.
+VIA_KEEP = 4
+VIA_GOALS = 16
 
 
 class ConfigurationPool:
@@ -122,14 +136,38 @@ def segment_points(q_from: torch.Tensor, q_to: torch.Tensor,
 
 
 def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tensor,
-                   steps: torch.Tensor, min_margin: float, eps: float) -> torch.Tensor:
+                   steps: torch.Tensor, min_margin: float, eps: float,
+                   rounds_from: int | None = None) -> torch.Tensor:
     """Whether every point (`segment_points`) of each segment `(N, n)` is valid: `(N,)` bool.
-    All points of all segments in one model call."""
-    points, seg = segment_points(q_from, q_to, steps)
-    with torch.no_grad():
-        ok = model(points).valid(min_margin, eps)
-    bad = torch.zeros(steps.shape[0], dtype=torch.long, device=steps.device)
-    return bad.index_add_(0, seg, (~ok).long()) == 0
+    All points of all segments in one model call; with `rounds_from = c`, the points are
+    checked in rounds (the first c of every segment, then the next 2c, 4c, ... of the
+    segments still valid): the same verdicts, for many candidates of which most fail early."""
+    if rounds_from is None:
+        points, seg = segment_points(q_from, q_to, steps)
+        with torch.no_grad():
+            ok = model(points).valid(min_margin, eps)
+        bad = torch.zeros(steps.shape[0], dtype=torch.long, device=steps.device)
+        return bad.index_add_(0, seg, (~ok).long()) == 0
+    if rounds_from < 1:
+        raise ValueError(f"segments_valid: rounds_from must be >= 1, got {rounds_from}")
+    valid = torch.ones(steps.shape[0], dtype=torch.bool, device=steps.device)
+    done, size = 0, rounds_from
+    while True:
+        rows = (valid & (steps > done)).nonzero().squeeze(1)
+        if rows.numel() == 0:
+            return valid
+        # points done+1 .. done+size of each remaining segment (fewer where it ends before)
+        count = (steps[rows] - done).clamp(max=size)
+        seg = torch.repeat_interleave(torch.arange(rows.numel(), device=steps.device), count)
+        first = torch.cumsum(count, 0) - count
+        i = torch.arange(seg.shape[0], device=steps.device) - first[seg] + 1 + done
+        t = (i.to(q_from.dtype) / steps[rows][seg].to(q_from.dtype))[:, None]
+        a, b = q_from[rows][seg], q_to[rows][seg]
+        with torch.no_grad():
+            ok = model(a + t * (b - a)).valid(min_margin, eps)
+        bad = torch.zeros(rows.numel(), dtype=torch.long, device=steps.device)
+        valid[rows] = bad.index_add_(0, seg, (~ok).long()) == 0
+        done, size = done + size, 2 * size
 
 
 def _pad(path: torch.Tensor, length: int) -> torch.Tensor:
@@ -140,23 +178,41 @@ def _pad(path: torch.Tensor, length: int) -> torch.Tensor:
 
 @dataclass
 class Segments:
-    """The chosen segment per row: `found (R,)`, `from_end (R,)`, `q_from`, `q_to (R, n)`,
-    `steps (R,)`; rows not found have arbitrary values."""
+    """The chosen path per row: `found (R,)`, `from_end (R,)`, `waypoints (R, W, n)` (its
+    origin, W - 2 via points, its goal configuration) and `leg_steps (R, W - 1)` (steps of
+    each straight leg between them); rows not found have arbitrary values."""
 
     found: torch.Tensor
     from_end: torch.Tensor
-    q_from: torch.Tensor
-    q_to: torch.Tensor
-    steps: torch.Tensor
+    waypoints: torch.Tensor
+    leg_steps: torch.Tensor
+
+    @property
+    def q_to(self) -> torch.Tensor:
+        """The goal configurations `(R, n)`."""
+        return self.waypoints[:, -1]
+
+    @property
+    def steps(self) -> torch.Tensor:
+        """Steps of the whole path `(R,)`."""
+        return self.leg_steps.sum(1)
+
+    def points(self, row: int) -> torch.Tensor:
+        """The path's points after its origin `(steps[row], n)`, leg by leg
+        (`segment_points`)."""
+        wp, legs = self.waypoints[row], self.leg_steps[row]
+        return torch.cat([segment_points(wp[w:w + 1], wp[w + 1:w + 2], legs[w:w + 1])[0]
+                          for w in range(legs.shape[0])])
 
 
 def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
              q_start: torch.Tensor, goals: torch.Tensor, seeds: torch.Tensor, tol: float,
-             min_margin: float, eps: float) -> tuple[Segments, torch.Tensor]:
+             min_margin: float, eps: float
+             ) -> tuple[Segments, torch.Tensor, torch.Tensor]:
     """Steps 1 and 2 of the module docstring for R rows: `q_end`, `q_start (R, n)`, `end_ok
-    (R,)`, `goals (R, 2, 3)`, pool `seeds (R, k, n)` (float64, CPU). Returns the segments and
-    which rows have at least one goal configuration `(R,)`. Also the trainer's teacher
-    (kin_train.apg, `w_teacher`)."""
+    (R,)`, `goals (R, 2, 3)`, pool `seeds (R, k, n)` (float64, CPU). Returns the segments,
+    the goal IK's ends `(R, k, n)` and which of them are goal configurations `(R, k)`. Also
+    the trainer's teacher (kin_train.apg, `w_teacher`)."""
     r, k = seeds.shape[:2]
     dev, dt = model.device, model.dtype
     g = goals.to(dev, dt).repeat_interleave(k, 0)
@@ -194,9 +250,63 @@ def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
         chosen[found] = order[found, first[found]]
     c = chosen.clamp_min(0)
     rows = torch.arange(r)
-    segments = Segments(chosen >= 0, chosen < k, cand_from[rows, c], cand_to[rows, c],
-                         cand_steps[rows, c])
-    return segments, reached.any(1)
+    segments = Segments(chosen >= 0, chosen < k,
+                        torch.stack([cand_from[rows, c], cand_to[rows, c]], 1),
+                        cand_steps[rows, c][:, None])
+    return segments, q_goal, reached
+
+
+def connect_via(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
+                q_start: torch.Tensor, q_goal: torch.Tensor, goal_ok: torch.Tensor,
+                pool: ConfigurationPool, min_margin: float, eps: float,
+                via_pool: int = VIA_POOL, keep: int = VIA_KEEP, goals_kept: int = VIA_GOALS
+                ) -> Segments:
+    """Step 3 of the module docstring for R rows: two-leg paths from the row's end `q_end
+    (R, n)` where `end_ok (R,)`, else its start `q_start (R, n)`, through one of the
+    `via_pool` pool postures nearest that origin (in control steps) to one of the goal
+    configurations `q_goal (R, G, n)` where `goal_ok (R, G)`: the second legs from the `keep`
+    reachable via points with the fewest steps to the first `goals_kept` goal configurations
+    of each row. float64, CPU."""
+    origin = torch.where(end_ok[:, None], q_end, q_start)
+    dev, dt = model.device, model.dtype
+    step = (model.velocity_limit * model.robot.control_dt).to("cpu", torch.float64)
+    r, n = origin.shape
+    pool_q = pool.q.to("cpu", torch.float64)
+    # the via candidates: the pool postures fewest steps from each origin
+    away = torch.stack([((pool_q - o) / step).abs().amax(1) for o in origin])  # (R, P)
+    near = away.topk(min(via_pool, pool_q.shape[0]), dim=1, largest=False).indices
+    vias = pool_q[near]  # (R, K, n)
+    k = vias.shape[1]
+    a = origin[:, None].expand(r, k, n).reshape(-1, n)
+    first = segment_steps(a, vias.reshape(-1, n), step)
+    ok1 = segments_valid(model, a.to(dev, dt), vias.reshape(-1, n).to(dev, dt), first.to(dev),
+                         min_margin, eps, rounds_from=1).cpu().reshape(r, k)
+    # per row the `keep` reachable vias with the fewest steps (vias are nearest first)
+    first = first.reshape(r, k)
+    rank = torch.where(ok1, first.double(), math.inf).argsort(1)[:, :keep]
+    kept_ok = ok1.gather(1, rank)  # (R, M)
+    kept = vias.gather(1, rank[..., None].expand(-1, -1, n))  # (R, M, n)
+    kept_first = first.gather(1, rank)
+    # every (kept via, goal configuration) pair of a row: the second legs
+    goal_ok = goal_ok & (goal_ok.cumsum(1) <= goals_kept)
+    usable = kept_ok[:, :, None] & goal_ok[:, None, :]  # (R, M, G)
+    rr, mm, gg = usable.nonzero().unbind(1)
+    found = torch.zeros(r, dtype=torch.bool)
+    waypoints = torch.zeros(r, 3, n, dtype=torch.float64)
+    leg_steps = torch.ones(r, 2, dtype=torch.long)
+    if rr.numel() == 0:
+        return Segments(found, end_ok, waypoints, leg_steps)
+    b_from, b_to = kept[rr, mm], q_goal[rr, gg]
+    second = segment_steps(b_from, b_to, step)
+    ok2 = segments_valid(model, b_from.to(dev, dt), b_to.to(dev, dt), second.to(dev),
+                         min_margin, eps, rounds_from=1).cpu()
+    total = torch.where(ok2, (kept_first[rr, mm] + second).double(), math.inf)
+    for row in rr[ok2].unique().tolist():  # the fewest steps over the row's valid pairs
+        j = torch.where(rr == row, total, math.inf).argmin()
+        found[row] = True
+        waypoints[row] = torch.stack([origin[row], b_from[j], b_to[j]])
+        leg_steps[row] = torch.stack([kept_first[row, mm[j]], second[j]])
+    return Segments(found, end_ok, waypoints, leg_steps)
 
 
 def with_fallback(
@@ -221,8 +331,9 @@ def with_fallback(
     Returns the new path `(T'+1, N, n)`, iterations `(N,)` and info: `rows` (how many were
     re-planned), `replaced` (paths that now end at a goal configuration), `from_end` /
     `from_start` (where their segments start), `goal_configs` (rows with at least one goal
-    configuration), `per_stage` (rows replaced per stage), `segment_steps_max`, `time_s` (the
-    whole fallback, including the checks) and `pool_setup_s`."""
+    configuration), `per_stage` (rows replaced by a straight segment per stage), `via` (rows
+    replaced by a two-leg path through a via point, step 3), `segment_steps_max`, `time_s`
+    (the whole fallback, including the checks) and `pool_setup_s`."""
     min_margin = EnvConfig().min_margin if min_margin is None else min_margin
     if not tol > 0:
         raise ValueError(f"with_fallback: tol must be positive, got {tol}")
@@ -244,26 +355,42 @@ def with_fallback(
         info["pool_setup_s"] = pool.sample()
         t0 += info["pool_setup_s"]
     out, iterations = q_path, iterations.clone()
-    has_goal = torch.zeros(rows.numel(), dtype=torch.bool)
+    n = q_path.shape[2]
+    # every row's goal configurations, pool rank by rank (for the via stage)
+    q_goal = torch.zeros(rows.numel(), ranks[-1], n, dtype=torch.float64)
+    goal_ok = torch.zeros(rows.numel(), ranks[-1], dtype=torch.bool)
     todo = torch.arange(rows.numel())
-    for lo, hi in zip(ranks, ranks[1:]):
-        if todo.numel() == 0:
-            break
-        cols = rows[todo]
-        seeds = pool.nearest(goals[cols].to(pool.hands), hi)[:, lo:].to("cpu", torch.float64)
-        seg, reached = connect(model, q_path[-1, cols], end_ok[cols], q_start[cols].double(),
-                                goals[cols].double(), seeds, tol, min_margin, eps)
-        has_goal[todo] |= reached
-        out, iterations = _append(out, iterations, cols, seg)
-        info["per_stage"].append(int(seg.found.sum()))
+
+    def record(seg: Segments) -> None:
         info["from_end"] += int((seg.found & seg.from_end).sum())
         info["from_start"] += int((seg.found & ~seg.from_end).sum())
         if seg.found.any():
             info["segment_steps_max"] = max(info["segment_steps_max"],
                                             int(seg.steps[seg.found].max()))
+
+    for lo, hi in zip(ranks, ranks[1:]):
+        if todo.numel() == 0:
+            break
+        cols = rows[todo]
+        seeds = pool.nearest(goals[cols].to(pool.hands), hi)[:, lo:].to("cpu", torch.float64)
+        seg, q_goal[todo, lo:hi], goal_ok[todo, lo:hi] = connect(
+            model, q_path[-1, cols], end_ok[cols], q_start[cols].double(), goals[cols].double(),
+            seeds, tol, min_margin, eps)
+        out, iterations = _append(out, iterations, cols, seg)
+        info["per_stage"].append(int(seg.found.sum()))
+        record(seg)
         todo = todo[~seg.found]
+    todo = todo[goal_ok[todo].any(1)]
+    info["via"] = 0
+    if todo.numel():
+        cols = rows[todo]
+        seg = connect_via(model, q_path[-1, cols], end_ok[cols], q_start[cols].double(),
+                          q_goal[todo], goal_ok[todo], pool, min_margin, eps)
+        out, iterations = _append(out, iterations, cols, seg)
+        info["via"] = int(seg.found.sum())
+        record(seg)
     info |= {"replaced": info["from_end"] + info["from_start"],
-             "goal_configs": int(has_goal.sum()), "time_s": time.perf_counter() - t0}
+             "goal_configs": int(goal_ok.any(1).sum()), "time_s": time.perf_counter() - t0}
     return out, iterations, info
 
 
@@ -274,14 +401,13 @@ def _append(q_path: torch.Tensor, iterations: torch.Tensor, cols: torch.Tensor,
     if not seg.found.any():
         return q_path, iterations
     begin = torch.where(seg.from_end, iterations[cols], 0)
-    length = max(q_path.shape[0], int((begin + seg.steps)[seg.found].max()) + 1)
+    steps = seg.steps
+    length = max(q_path.shape[0], int((begin + steps)[seg.found].max()) + 1)
     out = _pad(q_path, length).clone()
     iterations = iterations.clone()
-    found = seg.found.nonzero().squeeze(1)
-    points, which = segment_points(seg.q_from[found], seg.q_to[found], seg.steps[found])
-    for k, j in enumerate(found.tolist()):
-        col, b, n = int(cols[j]), int(begin[j]), int(seg.steps[j])
-        out[b + 1:b + n + 1, col] = points[which == k].to(out.dtype)
+    for j in seg.found.nonzero().squeeze(1).tolist():
+        col, b, n = int(cols[j]), int(begin[j]), int(steps[j])
+        out[b + 1:b + n + 1, col] = seg.points(j).to(out.dtype)
         out[b + n + 1:, col] = seg.q_to[j]
         iterations[col] = b + n
     return out, iterations

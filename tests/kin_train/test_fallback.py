@@ -7,7 +7,8 @@ import pytest
 import torch
 
 import robot
-from kin_train.deploy.fallback import ConfigurationPool, segment_steps, segments_valid, with_fallback
+from kin_train.deploy.fallback import (ConfigurationPool, connect_via, segment_points,
+                                       segment_steps, segments_valid, with_fallback)
 from kin_train.goals import generate_goal_set
 from kin_train.metrics import evaluate_path
 
@@ -39,6 +40,11 @@ def test_nearest_is_a_sort_of_the_pool_by_hand_distance(pool):
     torch.testing.assert_close(near, pool.q[d.argsort(1)[:, :3]])
 
 
+def _valid_point_by_point(model, a, b, steps) -> bool:
+    t = torch.arange(1, steps + 1, dtype=torch.float64)[:, None] / steps
+    return bool(model(a + t * (b - a)).valid(MIN_MARGIN, EPS).all())
+
+
 def test_segment_check_equals_a_point_by_point_check(model64, pool):
     # segments between random pool postures: some cross a collision or an unstable posture
     gen = torch.Generator().manual_seed(0)
@@ -46,14 +52,43 @@ def test_segment_check_equals_a_point_by_point_check(model64, pool):
     b = pool.q[torch.randint(0, 4096, (40,), generator=gen)]
     steps = segment_steps(a, b, _step(model64))
     got = segments_valid(model64, a, b, steps, MIN_MARGIN, EPS)
-    ref = []
-    for j in range(40):
-        t = torch.arange(1, int(steps[j]) + 1, dtype=torch.float64)[:, None] / steps[j]
-        ref.append(bool(model64(a[j] + t * (b[j] - a[j])).valid(MIN_MARGIN, EPS).all()))
-    assert got.tolist() == ref
+    in_rounds = segments_valid(model64, a, b, steps, MIN_MARGIN, EPS, rounds_from=1)
+    ref = [_valid_point_by_point(model64, a[j], b[j], int(steps[j])) for j in range(40)]
+    assert got.tolist() == ref and in_rounds.tolist() == ref
     assert 0 < sum(ref) < 40  # both outcomes occur: the check can fail
     # no joint moves more than one control step at its velocity limit
     assert ((b - a).abs() / steps[:, None] <= _step(model64) + 1e-12).all()
+
+
+class _Recorder:
+    """A stand-in model that calls every configuration valid and records what it was given."""
+
+    def __init__(self):
+        self.seen: list[torch.Tensor] = []
+
+    def __call__(self, q):
+        self.seen.append(q.clone())
+        return self
+
+    def valid(self, min_margin, eps):
+        return torch.ones(self.seen[-1].shape[0], dtype=torch.bool)
+
+
+@pytest.mark.parametrize("rounds_from", [1, 3])
+def test_the_rounds_check_every_point_of_a_valid_segment_once(rounds_from):
+    gen = torch.Generator().manual_seed(2)
+    a, b = torch.rand(5, 4, generator=gen, dtype=torch.float64), torch.rand(5, 4, generator=gen,
+                                                                          dtype=torch.float64)
+    steps = torch.tensor([1, 2, 7, 16, 40])
+    recorder = _Recorder()
+    assert segments_valid(recorder, a, b, steps, MIN_MARGIN, EPS, rounds_from=rounds_from).all()
+    seen = torch.cat(recorder.seen)
+    points, _ = segment_points(a, b, steps)
+    assert seen.shape == points.shape
+    order = lambda x: x[torch.argsort(x[:, 0] * 1e6 + x[:, 1])]  # noqa: E731
+    torch.testing.assert_close(order(seen), order(points), rtol=0, atol=0)
+    assert len(recorder.seen) == 1 + (40 > rounds_from) + (40 > 3 * rounds_from) + \
+        (40 > 7 * rounds_from) + (40 > 15 * rounds_from) + (40 > 31 * rounds_from)
 
 
 def test_unsolved_rows_get_checked_segments_to_goal_configurations(model64, pool):
@@ -94,6 +129,48 @@ def test_an_invalid_end_is_replanned_from_the_start(model64, pool):
         if iterations[row] != 1:  # re-planned: the bad end is gone from the path
             torch.testing.assert_close(out[0, row], q0[row])
             assert not (out[:, row] == bad[row]).all(-1).any()
+
+
+def test_a_via_point_connects_what_no_straight_segment_does(model64, pool):
+    """Pool postures as origins and goal configurations whose straight segment crosses an
+    obstacle: the two-leg path found is valid at every point, moves at most one velocity
+    step per step, and goes from the origin to one of the row's goal configurations."""
+    gen = torch.Generator().manual_seed(4)
+    a = pool.q[torch.randint(0, 4096, (200,), generator=gen)]
+    b = pool.q[torch.randint(0, 4096, (200,), generator=gen)]
+    step = _step(model64)
+    blocked = ~segments_valid(model64, a, b, segment_steps(a, b, step), MIN_MARGIN, EPS)
+    a, b = a[blocked][:6], b[blocked][:6]
+    goal_ok = torch.ones(6, 1, dtype=torch.bool)
+    goal_ok[5] = False  # a row with no goal configuration gets nothing
+    via_pool = 128
+    seg = connect_via(model64, a, torch.ones(6, dtype=torch.bool), a, b[:, None], goal_ok, pool,
+                      MIN_MARGIN, EPS, via_pool=via_pool, keep=via_pool)
+    assert seg.found.sum() >= 2 and not seg.found[5] and seg.from_end.all()
+    # the fewest steps over every via point of the row whose two legs pass the point-by-point
+    # check (none where no via point serves)
+    for row in range(5):
+        vias = pool.q[((pool.q - a[row]) / step).abs().amax(1).argsort()[:via_pool]]
+        best = None
+        for via in vias:
+            legs = [(a[row], via), (via, b[row])]
+            n = [int(segment_steps(x[None], y[None], step)) for x, y in legs]
+            if all(_valid_point_by_point(model64, x, y, k) for (x, y), k in zip(legs, n)):
+                best = sum(n) if best is None else min(best, sum(n))
+        assert (best is not None) == bool(seg.found[row])
+        if best is not None:
+            assert int(seg.steps[row]) == best
+    for row in seg.found.nonzero().squeeze(1).tolist():
+        path = torch.cat([a[row][None], seg.points(row)])
+        assert path.shape[0] == int(seg.steps[row]) + 1
+        torch.testing.assert_close(path[-1], b[row], rtol=0, atol=1e-12)
+        assert ((path[1:] - path[:-1]).abs() <= step + 1e-12).all()
+        assert model64(path).valid(MIN_MARGIN, EPS).all()
+        # the via point is a pool posture, and the legs are the module's straight segments
+        via = seg.waypoints[row, 1]
+        assert (pool.q == via).all(1).any()
+        first = segment_points(a[row][None], via[None], seg.leg_steps[row, :1])[0]
+        torch.testing.assert_close(path[1:first.shape[0] + 1], first, rtol=0, atol=0)
 
 
 def test_rows_with_no_goal_configuration_keep_their_paths(model64, pool):
