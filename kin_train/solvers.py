@@ -215,8 +215,9 @@ class HybridSolver(RefinedPolicySolver):
     description = ("policy+refine with 4 refinement iterations, then for the pairs it leaves "
                    "over 1 mm (or invalid) goal configurations from the nearest of 32768 valid "
                    "postures (DLS), reached by a straight joint-space segment at the velocity "
-                   "limits whose every step is checked (kin_train.deploy.fallback; the pool is sampled "
-                   "once per solver, on first use, and reported apart)")
+                   "limits whose every step is checked, or by two through a via posture of the pool "
+                   "where no straight one is valid (kin_train.deploy.fallback; the pool is "
+                   "sampled once per solver, on first use, and reported apart)")
     refine_iters = HYBRID_REFINE_ITERS
 
     def __init__(self, model64: KinematicModel, **settings):
