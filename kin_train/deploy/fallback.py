@@ -281,7 +281,7 @@ def connect_via(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor
     first = segment_steps(a, vias.reshape(-1, n), step)
     ok1 = segments_valid(model, a.to(dev, dt), vias.reshape(-1, n).to(dev, dt), first.to(dev),
                          min_margin, eps, rounds_from=1).cpu().reshape(r, k)
-    # per row the `keep` reachable vias with the fewest steps (vias are nearest first)
+    # per row the `keep` reachable vias with the fewest steps
     first = first.reshape(r, k)
     rank = torch.where(ok1, first.double(), math.inf).argsort(1)[:, :keep]
     kept_ok = ok1.gather(1, rank)  # (R, M)
