@@ -127,6 +127,7 @@ def rollout(
     dtype: torch.dtype = torch.float32,
     shield: bool | ShieldConfig = False,
     until_still: bool = False,
+    until_within: float | None = None,
 ) -> Trajectory:
     """Roll N start configurations `q_start (N, n)` towards `goals (N, 2, 3)` for `steps`
     (default: the episode length, 150) with `policy`, all at once. Episodes are not cut short
@@ -136,7 +137,10 @@ def rollout(
     shield's hold assumes a deterministic, memoryless policy (see kin_train.deploy.shield).
     With `until_still`, the rollout ends early once a step moves no joint of any row by more
     than `STILL` rad: a deterministic, memoryless policy that has stopped would only creep on,
-    so the path is the full one less its near-motionless tail (T+1 is at most steps + 1)."""
+    so the path is the full one less its near-motionless tail (T+1 is at most steps + 1).
+    `until_within = d` (m) also counts a row whose hands are both within d of their goals
+    as done: the rollout ends once every row is still or there (a refinement takes over
+    from such a row; see kin_train.solvers)."""
     act = as_policy(policy)
     if model is None:
         robot = act.robot if isinstance(act, Policy) else load_robot(DEFAULT_ROBOT)
@@ -183,8 +187,12 @@ def rollout(
         collided.append(env.state.collided)
         rewards.append(r)
         shielded.append(cut)
-        if until_still and float((env.q - q_prev).abs().max()) <= STILL:
-            break
+        if until_still:
+            done = (env.q - q_prev).abs().amax(1) <= STILL
+            if until_within is not None:
+                done |= (env.state.hands - env.goals).norm(dim=-1).amax(1) <= until_within
+            if bool(done.all()):
+                break
     hands_t = torch.stack(hands)
     margin_t = torch.stack(margins)
     return Trajectory(

@@ -76,6 +76,34 @@ def test_until_still_ends_once_no_row_moves_and_keeps_the_path(model64):
     assert moving.q.shape[0] == 7
 
 
+def test_until_within_also_ends_on_rows_at_their_goals(model64):
+    """A row that keeps creeping within 1 cm of its goals counts as done with
+    `until_within=0.01`, not without; the rollout then ends when the other row stops."""
+    q, g = _pairs(2)
+    g[0] = model64(torch.as_tensor(q[:1])).hands[0].numpy()  # row 0 starts at its goals
+
+    def policy_factory():
+        calls = [0]
+
+        def policy(obs):
+            calls[0] += 1
+            a = torch.zeros(obs.shape[0], 13, dtype=obs.dtype)
+            a[0] = 0.001  # creeps on, never still
+            a[1, 0] = 0.5 if calls[0] <= 3 else 0.0
+            return a
+        return policy
+
+    full = rollout(policy_factory(), q, g, steps=10, model=model64, until_still=True)
+    within = rollout(policy_factory(), q, g, steps=10, model=model64, until_still=True,
+                     until_within=0.01)
+    assert full.q.shape[0] == 11 and within.q.shape[0] == 5
+    torch.testing.assert_close(within.q, full.q[:5], rtol=0, atol=0)
+    assert (full.dist[:, 0] < 0.01).all()  # row 0 stays within the bound throughout
+    tight = rollout(policy_factory(), q, g, steps=10, model=model64, until_still=True,
+                    until_within=1e-9)
+    assert tight.q.shape[0] == 11  # row 0 leaves a bound it cannot hold: no early end
+
+
 def test_checkpoint_path_policy(tmp_path, model64):
     from kin_train.networks import ActorSpec, build_actor
     from kin_train.policy import save_policy
