@@ -10,6 +10,7 @@ in the world.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -81,7 +82,12 @@ def is_valid(margin: torch.Tensor, pair_depth: torch.Tensor, min_margin: float,
 def polygon_margin(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor:
     """Signed distance `(N,)` from `points (N, 2)` to the boundary of the convex polygon
     `vertices (V, 2)` (counter-clockwise): positive inside, negative outside (exact Euclidean
-    distance to the polygon on both sides)."""
+    distance to the polygon on both sides). A few finite rows without gradient are computed
+    on Python floats (some 20 tensor operations cost more than the arithmetic)."""
+    if float_rows_apply(points) and not vertices.requires_grad:
+        rows = points.tolist()
+        if all(math.isfinite(x) for row in rows for x in row):
+            return points.new_tensor([_margin_floats(x, y, vertices.tolist()) for x, y in rows])
     a = vertices
     b = torch.roll(vertices, -1, dims=0)
     edge = b - a  # (V, 2)
@@ -93,6 +99,19 @@ def polygon_margin(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor
     t = ((rel * edge).sum(-1) / length**2).clamp(0.0, 1.0)
     seg_dist = (rel - t[..., None] * edge).norm(dim=-1).min(dim=-1).values
     return torch.where(inside >= 0, inside, -seg_dist)
+
+
+def _margin_floats(x: float, y: float, vertices: list[list[float]]) -> float:
+    """`polygon_margin` of one point on floats (the same formulas)."""
+    inside, outside = math.inf, math.inf
+    for (ax, ay), (bx, by) in zip(vertices, vertices[1:] + vertices[:1]):
+        ex, ey = bx - ax, by - ay
+        length2 = ex * ex + ey * ey
+        rx, ry = x - ax, y - ay
+        inside = min(inside, (rx * -ey + ry * ex) / math.sqrt(length2))
+        t = min(max((rx * ex + ry * ey) / length2, 0.0), 1.0)
+        outside = min(outside, math.hypot(rx - t * ex, ry - t * ey))
+    return inside if inside >= 0 else -outside
 
 
 class KinematicModel:

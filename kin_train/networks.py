@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
+from kin_train.fk import float_rows_apply
 from kin_train.observation import hand_errors, obs_dim
 from robot import RobotModel
 
@@ -185,7 +186,10 @@ class DLSFeatures(nn.Module):
         if self.limits:
             lo, hi = self.lower.to(q.dtype), self.upper.to(q.dtype)
             blocked = ((q <= lo + self.limit_eps) & (dq < 0)) | ((q >= hi - self.limit_eps) & (dq > 0))
-            dq = self._solve(J * (~blocked).to(J.dtype).unsqueeze(1), err)[0]
+            # with nothing blocked the second solve repeats the first exactly: a few eager rows
+            # skip it (a batch or a traced graph solves again rather than branch on data)
+            if not (float_rows_apply(q) and not bool(blocked.any())):
+                dq = self._solve(J * (~blocked).to(J.dtype).unsqueeze(1), err)[0]
         return (dq / self.step_scale.to(obs.dtype)).clamp(-self.clip, self.clip), J, A
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:

@@ -48,7 +48,25 @@ def test_polygon_margin_against_hand_computed():
     pts = torch.tensor([[0.5, 0.5], [0.9, 0.5], [1.5, 0.5], [2.0, 2.0], [0.5, -0.25]],
                        dtype=torch.float64)
     expected = torch.tensor([0.5, 0.1, -0.5, -np.sqrt(2.0), -0.25], dtype=torch.float64)
-    torch.testing.assert_close(polygon_margin(pts, square), expected)
+    torch.testing.assert_close(polygon_margin(pts, square), expected)  # the float rows
+    graded = pts.clone().requires_grad_(True)  # the tensor form
+    torch.testing.assert_close(polygon_margin(graded, square).detach(), expected)
+
+
+def test_polygon_margin_float_rows_equal_the_tensor_form(model64):
+    """The robot's support polygon, 60 points in and around it: a few rows (floats) equal the
+    tensor form (a batch of 200 rows) to 1e-12 m; a NaN point gives NaN, not a margin."""
+    gen = torch.Generator().manual_seed(5)
+    pts = (torch.rand(200, 2, generator=gen, dtype=torch.float64) - 0.5) * 0.6
+    poly = model64.polygon
+    batch = polygon_margin(pts, poly)
+    assert (batch > 0).any() and (batch < 0).any()
+    rows = torch.cat([polygon_margin(pts[i:i + 20], poly) for i in range(0, 60, 20)])
+    torch.testing.assert_close(rows, batch[:60], rtol=0, atol=1e-12)
+    bad = pts[:3].clone()
+    bad[1, 0] = float("nan")
+    out = polygon_margin(bad, poly)
+    assert out[1].isnan() and torch.isfinite(out[[0, 2]]).all()
 
 
 def test_zmp_is_com_projection_and_margin_sign(model64):
