@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import torch
 
 from kin_train.dynamics import MomentumZMP
+from kin_train.fk import float_rows_apply
 from kin_train.model import KinematicModel, KinematicState
 from kin_train.observation import build_observation, obs_dim
 from kin_train.sampling import sample_valid
@@ -118,17 +119,14 @@ def reward_terms(
                              "pass kappa=resolve_kappa(cfg, robot) or the env's `env.kappa`")
         kappa = cfg.kappa
     reached = dist < cfg.tolerance
-    both = reached.all(dim=-1) & ~violation
-    v = violation[:, None]
-    zero = torch.zeros_like(dist)
-    per_hand = {
-        "reach": torch.where(v, zero, -cfg.alpha * dist),
-        "violation": torch.where(v, zero - kappa, zero),
-        "hand_bonus": cfg.lam * reached.to(dist.dtype),
+    both = reached.all(dim=-1) & ~violation  # never together with a violation
+    zero = dist.new_zeros(())
+    return {
+        "reach": torch.where(violation | both, zero, (-cfg.alpha * dist).sum(-1)),
+        "violation": torch.where(violation, zero - 2.0 * kappa, zero),
+        "hand_bonus": torch.where(both, zero, cfg.lam * reached.sum(-1).to(dist.dtype)),
+        "success": both.to(dist.dtype) * (2.0 * cfg.beta),
     }
-    terms = {k: torch.where(both, 0.0, x.sum(-1)) for k, x in per_hand.items()}
-    terms["success"] = both.to(dist.dtype) * (2.0 * cfg.beta)
-    return terms
 
 
 class ReachEnv:
@@ -189,6 +187,8 @@ class ReachEnv:
         n, p = self.num_envs, self.cfg.pool_size
         i_start = torch.randint(p, (n,), generator=self.generator, device=self.device)
         i_goal = torch.randint(p, (n,), generator=self.generator, device=self.device)
+        if float_rows_apply(self.q) and not bool(mask.any()):
+            return  # nothing to overwrite (the draws above keep the random stream as it was)
         m1, m2 = mask[:, None], mask[:, None, None]
         self.q = torch.where(m1, self._pool_q[i_start], self.q)
         self.goals = torch.where(m2, self._pool_hands[i_goal], self.goals)
