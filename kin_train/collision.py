@@ -48,9 +48,11 @@ class CollisionBoxes:
         self._half = torch.tensor([self.boxes[name].half for name in self.order],
                                   dtype=torch.float64).reshape(-1, 3)
         index = {name: i for i, name in enumerate(self.order)}
-        # Each checked pair's two boxes in `order` (the small-batch SAT's gather).
+        # Each checked pair's two boxes in `order` (the small-batch SAT's gather), and their
+        # half extents with `cross_halves` (P, 3), (P, 3, 3), per dtype and device when used
         self._pair_index = (torch.tensor([index[a] for a, _ in self.pairs], dtype=torch.long),
                             torch.tensor([index[b] for _, b in self.pairs], dtype=torch.long))
+        self._pair_halves: dict[tuple, tuple[torch.Tensor, ...]] = {}
         pos = {pair: k for k, pair in enumerate(
             (a, b) for a, lo, hi in self.blocks for b in self.order[lo:hi])}
         # Column of each checked pair (in `pairs` order) among the blocks' outputs.
@@ -84,10 +86,9 @@ class CollisionBoxes:
         if not self.pairs:
             return like.new_zeros(n, 0)
 
-        half = self._half.to(like)  # (K, 3)
         if torch.compiler.is_compiling() or n * len(self.pairs) > SMALL_BATCH:
-            return self._sat_depth_blocks(values, like, half)
-        return self._sat_depth_small(values, like, half)
+            return self._sat_depth_blocks(values, like, self._half.to(like))
+        return self._sat_depth_small(values, like)
 
     def _sat_depth_blocks(self, values: dict[str, list[Scalar]], like: torch.Tensor,
                           half: torch.Tensor) -> torch.Tensor:
@@ -107,12 +108,12 @@ class CollisionBoxes:
                                      vb[:3], [vb[3:6], vb[6:9], vb[9:12]], hb))
         return torch.cat(out)[self._column].t()
 
-    def _sat_depth_small(self, values: dict[str, list[Scalar]], like: torch.Tensor,
-                         half: torch.Tensor) -> torch.Tensor:
-        """The small-batch form, `(N, P)`, with `half (K, 3)` of the boxes of `order`. The
-        structure-of-arrays blocks are written for torch.compile to fuse; run eagerly on a few
-        rows they cost some 300 tiny kernels per block, so here the boxes' poses become one
-        `(N, K, 12)` tensor (the folded constants in one go) for `sat_depth_table`."""
+    def _sat_depth_small(self, values: dict[str, list[Scalar]], like: torch.Tensor
+                         ) -> torch.Tensor:
+        """The small-batch form, `(N, P)`. The structure-of-arrays blocks are written for
+        torch.compile to fuse; run eagerly on a few rows they cost some 300 tiny kernels per
+        block, so here the boxes' poses become one `(N, K, 12)` tensor (the folded constants
+        in one go) for `sat_depth_table`."""
         n, k = like.shape[0], len(self.order)
         flat = [x for name in self.order for x in values[name]]  # K x 12, box by box
         moving = [i for i, x in enumerate(flat) if isinstance(x, torch.Tensor)]
@@ -121,24 +122,25 @@ class CollisionBoxes:
         if moving:  # out of place, so that torch.func (vmap, jacrev) can trace it
             poses = poses.index_copy(1, torch.tensor(moving, device=like.device),
                                      torch.stack([flat[i] for i in moving], 1).to(poses))
-        return self.sat_depth_table(poses.reshape(n, k, 12), half)
+        return self.sat_depth_table(poses.reshape(n, k, 12))
 
-    def sat_depth_table(self, poses: torch.Tensor, half: torch.Tensor | None = None
-                        ) -> torch.Tensor:
+    def sat_depth_table(self, poses: torch.Tensor) -> torch.Tensor:
         """Signed SAT depth `(N, P)` from the boxes' world values as one tensor `poses
         (N, K, 12)` (`box_values` of each box of `order`): every pair is gathered once and
-        tested by `sat_depth_batched` (tests: equal to the blocks). `half (K, 3)`: the boxes'
-        half extents (made here if not given)."""
+        tested by `sat_depth_batched` (tests: equal to the blocks)."""
         n = poses.shape[0]
         if not self.pairs:
             return poses.new_zeros(n, 0)
-        if half is None:
-            half = self._half.to(poses)
-        ia, ib = (i.to(poses.device) for i in self._pair_index)
+        key = (poses.dtype, poses.device)
+        if key not in self._pair_halves:
+            ia, ib = (i.to(poses.device) for i in self._pair_index)
+            ha, hb = self._half.to(poses)[ia], self._half.to(poses)[ib]
+            self._pair_halves[key] = (ia, ib, ha, hb, cross_halves(ha), cross_halves(hb))
+        ia, ib, ha, hb, Ha, Hb = self._pair_halves[key]
         pa, pb = poses[:, ia], poses[:, ib]  # (N, P, 12)
         p = pa.shape[1]
-        return sat_depth_batched(pa[..., :3], pa[..., 3:].reshape(n, p, 3, 3), half[ia],
-                                 pb[..., :3], pb[..., 3:].reshape(n, p, 3, 3), half[ib])
+        return sat_depth_batched(pa[..., :3], pa[..., 3:].reshape(n, p, 3, 3), ha,
+                                 pb[..., :3], pb[..., 3:].reshape(n, p, 3, 3), hb, Ha, Hb)
 
     # --- reference --------------------------------------------------------------------------
     def fcl_collisions(self, q: np.ndarray) -> np.ndarray:
@@ -254,30 +256,44 @@ def sat_depth_soa(ca, Ra, ha, cb, Rb, hb) -> torch.Tensor:
     return out
 
 
-def _cyclic(x: torch.Tensor, dim: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """x with index i along `dim` (of size 3) replaced by i + 1 and by i + 2 (mod 3): the
-    (i1, i2) of the edge axes a_i x b_j. Two views of one doubled copy (a roll each would be
-    several kernels)."""
-    doubled = torch.cat([x, x], dim)
-    return doubled.narrow(dim, 1, 3), doubled.narrow(dim, 2, 3)
+#: ε as a (3, 9) map: t @ SKEW is the row-major [t]x, the cross-product matrix of t.
+SKEW = torch.tensor([[0, 0, 0, 0, 0, -1, 0, 1, 0],
+                     [0, 0, 1, 0, 0, 0, -1, 0, 0],
+                     [0, -1, 0, 1, 0, 0, 0, 0, 0]], dtype=torch.float64)
+#: (3, 9) map of half extents h to the row-major matrix H[i, l] = h[3 - i - l] (l != i), 0 on
+#: the diagonal: the edge axes' projected radii as matrix products (`sat_depth_batched`).
+CROSS = torch.tensor([[0, 0, 0, 0, 0, 1, 0, 1, 0],
+                      [0, 0, 1, 0, 0, 0, 1, 0, 0],
+                      [0, 1, 0, 1, 0, 0, 0, 0, 0]], dtype=torch.float64)
+
+
+def cross_halves(h: torch.Tensor) -> torch.Tensor:
+    """`H (..., 3, 3)` of half extents `h (..., 3)`: H[i, l] = h[m] for {i, l, m} = {0, 1, 2},
+    zero on the diagonal (see `sat_depth_batched`)."""
+    return (h.unsqueeze(-2) @ CROSS.to(h)).reshape(*h.shape[:-1], 3, 3)
 
 
 def sat_depth_batched(ca: torch.Tensor, Ra: torch.Tensor, ha: torch.Tensor,
-                      cb: torch.Tensor, Rb: torch.Tensor, hb: torch.Tensor) -> torch.Tensor:
+                      cb: torch.Tensor, Rb: torch.Tensor, hb: torch.Tensor,
+                      Ha: torch.Tensor | None = None, Hb: torch.Tensor | None = None
+                      ) -> torch.Tensor:
     """`sat_depth_soa` on stacked tensors, a few dozen kernels for any number of pairs: centres
     `ca, cb (..., 3)` and rotations `Ra, Rb (..., 3, 3)` (axes as columns) in the world, half
-    extents `ha, hb (..., 3)` broadcastable to them. Returns `(...)`, > 0 when overlapping."""
+    extents `ha, hb (..., 3)` broadcastable to them (`Ha, Hb`: their `cross_halves`, made here
+    if not given). Returns `(...)`, > 0 when overlapping.
+
+    The nine edge axes a_i x b_j as 3 x 3 matrices: with (i1, i2) and (j1, j2) the other two
+    indices (cyclic), A's projected radius ha[i1] |C[i2, j]| + ha[i2] |C[i1, j]| is
+    (Ha @ |C|)[i, j], B's is (|C| @ Hb)[i, j], and the centre's projection
+    t[i2] C[i1, j] - t[i1] C[i2, j] is -([t]x @ C)[i, j]."""
+    if Ha is None:
+        Ha, Hb = cross_halves(ha), cross_halves(hb)
     C = Ra.transpose(-1, -2) @ Rb  # C[i, j] = a_i . b_j
     aC = C.abs() + SAT_EPS
     t = (Ra.transpose(-1, -2) @ (cb - ca).unsqueeze(-1)).squeeze(-1)  # in A's frame
     face_a = ha + (aC @ hb.unsqueeze(-1)).squeeze(-1) - t.abs()
     face_b = (ha.unsqueeze(-2) @ aC).squeeze(-2) + hb - (t.unsqueeze(-2) @ C).squeeze(-2).abs()
-    (ha1, ha2), (hb1, hb2) = _cyclic(ha.unsqueeze(-1), -2), _cyclic(hb.unsqueeze(-2), -1)
-    (aC_r1, aC_r2), (aC_c1, aC_c2) = _cyclic(aC, -2), _cyclic(aC, -1)  # rows, columns
-    (t1, t2), (C1, C2) = _cyclic(t.unsqueeze(-1), -2), _cyclic(C, -2)
-    ra = ha1 * aC_r2 + ha2 * aC_r1
-    rb = hb1 * aC_c2 + hb2 * aC_c1
-    proj = t2 * C1 - t1 * C2
+    skew = (t.unsqueeze(-2) @ SKEW.to(t)).reshape(*t.shape[:-1], 3, 3)
     inv_norm = torch.rsqrt((1.0 - C * C).clamp_min(1e-12)).clamp_max(1e6)
-    edges = ((ra + rb - proj.abs()) * inv_norm).flatten(-2)
+    edges = ((Ha @ aC + aC @ Hb - (skew @ C).abs()) * inv_norm).flatten(-2)
     return torch.cat([face_a, face_b, edges], dim=-1).amin(dim=-1)
