@@ -6,8 +6,10 @@
 Per solver and batch size, in one process on one thread: `cold` is building the solver
 (imports done; policy and models loaded) plus its first solve of that batch size and the
 one-off sampling of the hybrid's fallback pool (which the first query that needs the
-fallback pays); `warm` is the median of `--repeats` further solves of fresh pairs of the same
-size. `cold_start_s` (first row of each solver) is a new Python process with an empty
+fallback pays); `warm` is the median of further solves of fresh pairs of the same size:
+`--repeats` of them, and at least `--min-pairs` pairs in all (100 single-pair queries: one
+pair's time depends on how many steps it takes, so three would be a draw of three).
+`cold_start_s` (first row of each solver) is a new Python process with an empty
 torch.compile cache: imports, loading, one pair solved. The policy solvers run eagerly (no torch.compile: a compile costs minutes once
 per batch size, see docs/evaluation.md). Pairs are drawn from a goal set of the robot with a
 seed the evaluation sets do not use. Figures are ms per query (the whole batch) and per pair.
@@ -69,6 +71,7 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100, 1000])
     parser.add_argument("--solvers", nargs="+", default=["policy", "hybrid", "mink"])
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--min-pairs", type=int, default=100)
     parser.add_argument("--seed", type=int, default=90210)
     parser.add_argument("--out", type=Path, default=Path("benchmarks/latency.json"))
     add_robot_argument(parser)
@@ -76,7 +79,11 @@ def main() -> None:
     torch.set_num_threads(1)
     robot = load_robot(args.robot)
     model64 = KinematicModel(robot, dtype=torch.float64)
-    need = max(args.sizes) * (args.repeats + 1)
+
+    def queries(n: int) -> int:
+        return max(args.repeats, -(-args.min_pairs // n))
+
+    need = max(n * (queries(n) + 1) for n in args.sizes)
     pairs = generate_goal_set(model64, need, args.seed)
     q_all, g_all = pairs["q_start"], pairs["goals"]
     rows = []
@@ -91,13 +98,13 @@ def main() -> None:
                 solver.pool.sample()
             cold = time.perf_counter() - t0
             warm = []
-            for k in range(1, args.repeats + 1):
+            for k in range(1, queries(n) + 1):
                 q, g = q_all[k * n:(k + 1) * n], g_all[k * n:(k + 1) * n]
                 t1 = time.perf_counter()
                 solver.solve(q, g)
                 warm.append(time.perf_counter() - t1)
             med = statistics.median(warm)
-            row = {"solver": name, "pairs": n, "cold_s": round(cold, 3),
+            row = {"solver": name, "pairs": n, "queries": len(warm), "cold_s": round(cold, 3),
                    "warm_ms_per_query": round(med * 1e3, 2),
                    "warm_ms_per_pair": round(med * 1e3 / n, 3),
                    "first_solve_time_s": round(r.solve_time_s, 3)}
