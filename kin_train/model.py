@@ -83,11 +83,13 @@ def polygon_margin(points: torch.Tensor, vertices: torch.Tensor) -> torch.Tensor
     """Signed distance `(N,)` from `points (N, 2)` to the boundary of the convex polygon
     `vertices (V, 2)` (counter-clockwise): positive inside, negative outside (exact Euclidean
     distance to the polygon on both sides). A few finite rows without gradient are computed
-    on Python floats (some 20 tensor operations cost more than the arithmetic)."""
+    on Python floats (some 20 tensor operations cost more than the arithmetic); non-finite
+    values or a repeated vertex take the tensor form (NaN where it gives NaN)."""
     if float_rows_apply(points) and not vertices.requires_grad:
-        rows = points.tolist()
-        if all(math.isfinite(x) for row in rows for x in row):
-            return points.new_tensor([_margin_floats(x, y, vertices.tolist()) for x, y in rows])
+        rows, corners = points.tolist(), vertices.tolist()
+        if all(math.isfinite(x) for row in rows + corners for x in row) and all(
+                a != b for a, b in zip(corners, corners[1:] + corners[:1])):
+            return points.new_tensor([_margin_floats(x, y, corners) for x, y in rows])
     a = vertices
     b = torch.roll(vertices, -1, dims=0)
     edge = b - a  # (V, 2)

@@ -141,6 +141,9 @@ def rollout(
     `until_within = d` (m) also counts a row whose hands are both within d of their goals
     as done: the rollout ends once every row is still or there (a refinement takes over
     from such a row; see kin_train.solvers)."""
+    if until_within is not None and not until_still:
+        raise InputError("rollout: until_within needs until_still=True (it adds a way for a "
+                         "row to count as done)")
     act = as_policy(policy)
     if model is None:
         robot = act.robot if isinstance(act, Policy) else load_robot(DEFAULT_ROBOT)

@@ -26,7 +26,9 @@ only part of those: they follow the same greedy descent. This fallback does not 
    close to the torso: the straight line sweeps the wrist through it) gets two: from its
    origin to one of the `VIA_POOL` pool postures nearest it in joint space, and on to one of
    its goal configurations (a one-node roadmap query over the pool). Both legs are checked
-   point by point like a straight segment; the pair with the fewest steps wins.
+   point by point like a straight segment; of the `VIA_KEEP` reachable via points with the
+   fewest steps and the row's first `VIA_GOALS` goal configurations, the valid pair with the
+   fewest steps wins.
 
 An accepted segment is appended to the row's path (from its end) or replaces the path (from
 its start); rows with no valid segment keep theirs. Only the ends of the given paths are
@@ -141,7 +143,8 @@ def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tens
     """Whether every point (`segment_points`) of each segment `(N, n)` is valid: `(N,)` bool.
     All points of all segments in one model call; with `rounds_from = c`, the points are
     checked in rounds (the first c of every segment, then the next 2c, 4c, ... of the
-    segments still valid): the same verdicts, for many candidates of which most fail early."""
+    segments still valid), for many candidates of which most fail early: the same verdicts
+    up to rounding at the thresholds (a round of a few rows takes the model's float path)."""
     if rounds_from is None:
         points, seg = segment_points(q_from, q_to, steps)
         with torch.no_grad():
@@ -355,10 +358,12 @@ def with_fallback(
         info["pool_setup_s"] = pool.sample()
         t0 += info["pool_setup_s"]
     out, iterations = q_path, iterations.clone()
-    n = q_path.shape[2]
+    n, width = q_path.shape[2], ranks[-1]
+    if rows.numel():
+        width = min(width, pool.q.shape[0])  # a small pool has fewer ranks than asked
     # every row's goal configurations, pool rank by rank (for the via stage)
-    q_goal = torch.zeros(rows.numel(), ranks[-1], n, dtype=torch.float64)
-    goal_ok = torch.zeros(rows.numel(), ranks[-1], dtype=torch.bool)
+    q_goal = torch.zeros(rows.numel(), width, n, dtype=torch.float64)
+    goal_ok = torch.zeros(rows.numel(), width, dtype=torch.bool)
     todo = torch.arange(rows.numel())
 
     def record(seg: Segments) -> None:
@@ -373,6 +378,9 @@ def with_fallback(
             break
         cols = rows[todo]
         seeds = pool.nearest(goals[cols].to(pool.hands), hi)[:, lo:].to("cpu", torch.float64)
+        if seeds.shape[1] == 0:  # the pool has no more ranks
+            break
+        hi = lo + seeds.shape[1]
         seg, q_goal[todo, lo:hi], goal_ok[todo, lo:hi] = connect(
             model, q_path[-1, cols], end_ok[cols], q_start[cols].double(), goals[cols].double(),
             seeds, tol, min_margin, eps)

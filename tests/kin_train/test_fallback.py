@@ -183,6 +183,18 @@ def test_rows_with_no_goal_configuration_keep_their_paths(model64, pool):
     assert out is path and iterations.tolist() == [1, 1]
 
 
+def test_a_pool_smaller_than_the_last_stage_is_used_whole(model64):
+    """Stages up to rank 128 over a pool of 20 postures: the second stage takes ranks 9-20,
+    the third has none left."""
+    q0, g, _ = _pairs(model64, n=2)
+    tiny = ConfigurationPool(model64, size=20, seed=2)
+    far = g + torch.tensor([5.0, 0.0, 0.0], dtype=torch.float64)  # no goal configuration
+    path = torch.stack([q0, q0])
+    out, iterations, info = with_fallback(path, torch.ones(2, dtype=torch.long), q0, far,
+                                          model64, tiny)
+    assert info["rows"] == 2 and info["replaced"] == 0 and len(info["per_stage"]) == 2
+
+
 def test_nothing_to_do_returns_the_path_unchanged(model64, pool):
     q0, g, q_goal = _pairs(model64, n=3)
     path = torch.stack([q0, q_goal])

@@ -67,6 +67,12 @@ def test_polygon_margin_float_rows_equal_the_tensor_form(model64):
     bad[1, 0] = float("nan")
     out = polygon_margin(bad, poly)
     assert out[1].isnan() and torch.isfinite(out[[0, 2]]).all()
+    broken = poly.clone()
+    broken[2, 1] = float("nan")  # a NaN corner: NaN margins, as the tensor form gives
+    assert polygon_margin(pts[:3], broken).isnan().all()
+    repeated = torch.cat([poly[:1], poly])  # a zero-length edge: the tensor form, no error
+    torch.testing.assert_close(polygon_margin(pts[:3], repeated).isnan(),
+                               polygon_margin(pts[:3].requires_grad_(), repeated).isnan())
 
 
 def test_zmp_is_com_projection_and_margin_sign(model64):

@@ -102,6 +102,8 @@ def test_until_within_also_ends_on_rows_at_their_goals(model64):
     tight = rollout(policy_factory(), q, g, steps=10, model=model64, until_still=True,
                     until_within=1e-9)
     assert tight.q.shape[0] == 11  # row 0 leaves a bound it cannot hold: no early end
+    with pytest.raises(InputError, match="until_still"):
+        rollout(policy_factory(), q, g, steps=10, model=model64, until_within=0.01)
 
 
 def test_checkpoint_path_policy(tmp_path, model64):
