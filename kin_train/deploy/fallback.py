@@ -21,7 +21,7 @@ only part of those: they follow the same greedy descent. This fallback does not 
    `min_margin + eps`, every checked box pair apart by `eps`), the test the evaluation
    applies to every step. Candidates are ranked from the end before from the start, fewest
    steps first; the first choice of every row is checked in one batched model call, all the
-   other candidates of the rows it leaves in a second.
+   other candidates of the rows it leaves in a second (in rounds: most of them fail early).
 3. **A via point.** A row whose every straight segment crosses an obstacle (an arm wrapped
    close to the torso: the straight line sweeps the wrist through it) gets two: from its
    origin to one of the `VIA_POOL` pool postures nearest it in joint space, and on to one of
@@ -247,7 +247,8 @@ def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
         c = order[rr, jj]
         ok_sorted[rr, jj] = segments_valid(
             model, cand_from[rr, c].to(dev, dt), cand_to[rr, c].to(dev, dt),
-            cand_steps[rr, c].to(dev), min_margin, eps).cpu()
+            cand_steps[rr, c].to(dev), min_margin, eps,
+            rounds_from=None if ranks.start == 0 else 2).cpu()
         first = ok_sorted.float().argmax(1)  # the best-ranked valid candidate
         found = ok_sorted.any(1) & (chosen < 0)
         chosen[found] = order[found, first[found]]
