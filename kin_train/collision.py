@@ -134,7 +134,8 @@ class CollisionBoxes:
         key = (poses.dtype, poses.device)
         if key not in self._pair_halves:
             ia, ib = (i.to(poses.device) for i in self._pair_index)
-            ha, hb = self._half.to(poses)[ia], self._half.to(poses)[ib]
+            half = self._half.to(poses)
+            ha, hb = half[ia], half[ib]
             self._pair_halves[key] = (ia, ib, ha, hb, cross_halves(ha), cross_halves(hb))
         ia, ib, ha, hb, Ha, Hb = self._pair_halves[key]
         pa, pb = poses[:, ia], poses[:, ib]  # (N, P, 12)

@@ -188,7 +188,7 @@ class DLSFeatures(nn.Module):
             blocked = ((q <= lo + self.limit_eps) & (dq < 0)) | ((q >= hi - self.limit_eps) & (dq > 0))
             # with nothing blocked the second solve repeats the first exactly: a few eager rows
             # skip it (a batch or a traced graph solves again rather than branch on data)
-            if not (float_rows_apply(q) and not bool(blocked.any())):
+            if not float_rows_apply(q) or bool(blocked.any()):
                 dq = self._solve(J * (~blocked).to(J.dtype).unsqueeze(1), err)[0]
         return (dq / self.step_scale.to(obs.dtype)).clamp(-self.clip, self.clip), J, A
 

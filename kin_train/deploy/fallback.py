@@ -125,14 +125,17 @@ def segment_steps(q_from: torch.Tensor, q_to: torch.Tensor, step: torch.Tensor) 
     return ((q_to - q_from).abs() / step).amax(-1).ceil().clamp_min(1).long()
 
 
-def segment_points(q_from: torch.Tensor, q_to: torch.Tensor,
-                   steps: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The points `q_from + (i / steps) (q_to - q_from)`, i = 1..steps, of N segments `(N, n)`,
-    all segments' in order `(sum(steps), n)`, and the segment of each point `(sum(steps),)`.
-    The one definition of a segment's path: what is checked is what is executed."""
-    seg = torch.repeat_interleave(torch.arange(steps.shape[0], device=steps.device), steps)
-    first = torch.cumsum(steps, 0) - steps
-    i = torch.arange(seg.shape[0], device=steps.device) - first[seg] + 1
+def segment_points(q_from: torch.Tensor, q_to: torch.Tensor, steps: torch.Tensor,
+                   done: int = 0, count: torch.Tensor | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The points `q_from + (i / steps) (q_to - q_from)`, i = done + 1 .. done + count
+    (default: 1..steps), of N segments `(N, n)`, all segments' in order `(sum(count), n)`, and
+    the segment of each point `(sum(count),)`. The one definition of a segment's path: what
+    is checked is what is executed."""
+    count = steps - done if count is None else count
+    seg = torch.repeat_interleave(torch.arange(steps.shape[0], device=steps.device), count)
+    first = torch.cumsum(count, 0) - count
+    i = torch.arange(seg.shape[0], device=steps.device) - first[seg] + 1 + done
     t = (i.to(q_from.dtype) / steps[seg].to(q_from.dtype))[:, None]
     return q_from[seg] + t * (q_to[seg] - q_from[seg]), seg
 
@@ -145,29 +148,21 @@ def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tens
     checked in rounds (the first c of every segment, then the next 2c, 4c, ... of the
     segments still valid), for many candidates of which most fail early: the same verdicts
     up to rounding at the thresholds (a round of a few rows takes the model's float path)."""
-    if rounds_from is None:
-        points, seg = segment_points(q_from, q_to, steps)
-        with torch.no_grad():
-            ok = model(points).valid(min_margin, eps)
-        bad = torch.zeros(steps.shape[0], dtype=torch.long, device=steps.device)
-        return bad.index_add_(0, seg, (~ok).long()) == 0
-    if rounds_from < 1:
+    if rounds_from is not None and rounds_from < 1:
         raise ValueError(f"segments_valid: rounds_from must be >= 1, got {rounds_from}")
     valid = torch.ones(steps.shape[0], dtype=torch.bool, device=steps.device)
-    done, size = 0, rounds_from
+    if steps.numel() == 0:
+        return valid
+    done, size = 0, int(steps.max()) if rounds_from is None else rounds_from
     while True:
         rows = (valid & (steps > done)).nonzero().squeeze(1)
         if rows.numel() == 0:
             return valid
         # points done+1 .. done+size of each remaining segment (fewer where it ends before)
-        count = (steps[rows] - done).clamp(max=size)
-        seg = torch.repeat_interleave(torch.arange(rows.numel(), device=steps.device), count)
-        first = torch.cumsum(count, 0) - count
-        i = torch.arange(seg.shape[0], device=steps.device) - first[seg] + 1 + done
-        t = (i.to(q_from.dtype) / steps[rows][seg].to(q_from.dtype))[:, None]
-        a, b = q_from[rows][seg], q_to[rows][seg]
+        points, seg = segment_points(q_from[rows], q_to[rows], steps[rows], done,
+                                     (steps[rows] - done).clamp(max=size))
         with torch.no_grad():
-            ok = model(a + t * (b - a)).valid(min_margin, eps)
+            ok = model(points).valid(min_margin, eps)
         bad = torch.zeros(rows.numel(), dtype=torch.long, device=steps.device)
         valid[rows] = bad.index_add_(0, seg, (~ok).long()) == 0
         done, size = done + size, 2 * size
