@@ -122,7 +122,6 @@ class ContactSummary:
 
     checked_depth: float  # deepest penetration (m, >= 0) among checked self-collision pairs; 0
     checked_pairs: list[tuple[int, int]]  # geom pairs of those contacts
-    other_self: int  # self-contacts between robot geoms outside the checked pairs
     non_sole_floor: int  # contacts between the floor and a robot geom other than a foot
 
     @property
@@ -131,11 +130,12 @@ class ContactSummary:
 
 
 def classify_contacts(data: mujoco.MjData, sets: ContactSets) -> ContactSummary:
-    """Self-collisions among the checked pairs (penetrating contacts, dist < 0), other
-    self-contacts, and floor contacts of robot geoms other than the feet."""
+    """Self-collisions among the checked pairs (penetrating contacts, dist < 0; the scene
+    makes self-contacts for those pairs only) and floor contacts of robot geoms other than
+    the feet."""
     ncon = data.ncon
     if ncon == 0:
-        return ContactSummary(0.0, [], 0, 0)
+        return ContactSummary(0.0, [], 0)
     geom = data.contact.geom[:ncon]
     dist = data.contact.dist[:ncon]
     g1, g2 = geom[:, 0], geom[:, 1]
@@ -146,5 +146,4 @@ def classify_contacts(data: mujoco.MjData, sets: ContactSets) -> ContactSummary:
         (g2 == sets.floor) & sets.robot[g1] & ~sets.foot[g1])
     pairs = [(int(a), int(b)) for a, b in geom[checked]]
     depth = float(-dist[checked].min()) if pairs else 0.0
-    return ContactSummary(depth, pairs, int((self_contact & ~checked).sum()),
-                          int((floor_hit & penetrating).sum()))
+    return ContactSummary(depth, pairs, int((floor_hit & penetrating).sum()))

@@ -146,7 +146,6 @@ class SubstepMonitor:
         self.collided = False
         self.depth = 0.0
         self.pairs: set[tuple[int, int]] = set()
-        self.other_self = 0
         self.non_sole_floor = 0
 
     def __call__(self, data: mujoco.MjData) -> None:
@@ -158,7 +157,6 @@ class SubstepMonitor:
             self.collided = True
             self.depth = max(self.depth, cs.checked_depth)
             self.pairs.update(cs.checked_pairs)
-        self.other_self += cs.other_self
         self.non_sole_floor += cs.non_sole_floor
         self.substeps += 1
 
@@ -229,7 +227,6 @@ class StepRecord:
     collided: bool  # a checked-pair self-contact during the period
     collision_depth: float  # m, deepest such penetration
     collision_pairs: list[tuple[str, str]]
-    other_self_contacts: int  # substep-contacts between robot geoms outside the checked pairs
     non_sole_floor: int  # substep-contacts of non-foot robot geoms with the floor
     base_height: float  # m, base origin
     base_tilt: float  # rad, base's world-up axis from vertical
@@ -377,7 +374,6 @@ class ReachTask(base.Task):
             collision_depth=mon.depth,
             collision_pairs=sorted({tuple(sorted(
                 m.body(m.geom_bodyid[g]).name for g in p)) for p in mon.pairs}),
-            other_self_contacts=mon.other_self,
             non_sole_floor=mon.non_sole_floor,
             base_height=float(d.xpos[idx.base_body, 2]),
             base_tilt=float(np.arccos(np.clip((R @ self._base_up)[2], -1.0, 1.0))),

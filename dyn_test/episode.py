@@ -34,7 +34,6 @@ class EpisodeResult:
     collided: np.ndarray  # (T+1,) bool: checked-pair self-contact during the period
     collision_depth: np.ndarray  # (T+1,) m
     collision_pairs: list[tuple[str, str]]  # every checked pair that touched
-    other_self_contacts: int  # substep-contacts outside the checked pairs (e.g. leg-leg)
     base_height: np.ndarray  # (T+1,) m
     base_tilt: np.ndarray  # (T+1,) rad
     slip: np.ndarray  # (T+1, 2) m
@@ -156,7 +155,6 @@ def _collect(records, qpos, goals, steps, fell, fall_step, diverged, message, ta
         unstable=np.array([task.unstable(r) for r in records], dtype=bool),
         collided=np.array([r.collided for r in records], dtype=bool),
         collision_depth=arr("collision_depth"), collision_pairs=pairs,
-        other_self_contacts=int(sum(r.other_self_contacts for r in records)),
         base_height=arr("base_height"), base_tilt=arr("base_tilt"), slip=arr("slip", (2,)),
         non_sole_floor=arr("non_sole_floor"),
         qpos=np.array(qpos) if qpos else np.zeros((0, 0)),

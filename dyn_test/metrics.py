@@ -71,7 +71,6 @@ def dynamic_record(r: EpisodeResult, wall_s: float,
         "collision_pairs": [list(p) for p in r.collision_pairs],
         "max_collision_depth_mm": float(r.collision_depth.max() * 1000) if r.steps >= 0 and len(
             r.collision_depth) else 0.0,
-        "other_self_contacts": r.other_self_contacts,
         "non_sole_floor_contacts": int(r.non_sole_floor.sum()) if len(r.non_sole_floor) else 0,
         "min_cop_margin_m": _finite(r.cop_margin.min()) if len(r.cop_margin) else None,
         "max_foot_slip_mm": float(r.slip.max() * 1000) if len(r.slip) else None,
@@ -125,8 +124,6 @@ def summarise(dyn: list[dict], kin: list[dict]) -> dict:
                 "diverged_fraction": float(np.mean([r["diverged"] for r in records])),
                 "foot_slip_mm": {"median": float(np.median(slips)) if slips else None,
                                  "max": float(np.max(slips)) if slips else None},
-                "episodes_with_other_self_contacts": int(sum(r["other_self_contacts"] > 0
-                                                             for r in records)),
                 "failures": _counts([r["failure"] for r in records if r["failure"]]),
                 "instability_source": _counts([r.get("instability_source", "")
                                                for r in records if r.get("instability_source")]),

@@ -13,12 +13,22 @@ the contact filter. The compiled `MjModel` is handed to dm_control through
 trip through XML text and has no URDF importer of its own; MjSpec is MuJoCo's native
 model-editing API and keeps one source of truth.
 
-Contacts: every robot geom collides with the floor. Self-contacts are generated between every
-pair of robot geoms except (a) geometric neighbours: the nearest ancestors that carry geometry
-(the same rule as the kinematic model's collision boxes), and (b) pairs already touching in
-the standing pose. Which of the generated self-contacts *count* as a self-collision is decided
-by `dyn_test.contacts` from the kinematic model's checked pairs. MuJoCo collides meshes by
-their convex hulls, which lie inside the kinematic model's boxes.
+Contacts: the scene collides what the kinematic model judges, so that the transfer test
+measures dynamics and not a second collision model.
+- The feet touch the floor at the vertices of their sole polygons (`RobotModel.sole_polygons`,
+  the support polygon the kinematic model judges the ZMP against), each a 1 mm sphere of sole
+  friction; the feet's own geoms do not touch the floor. MuJoCo collides a mesh with a plane
+  at a few of its vertices (four for a flat sole), which need not be the footprint's corners:
+  Poppy's mesh soles stood on four points spanning a polygon up to 10 mm narrower than their
+  footprint, and postures 11 mm inside the kinematic support polygon tipped over standing
+  still. Every other robot geom collides with the floor (a fall).
+- Self-contacts are generated for the kinematic model's checked pairs only (`RobotModel.pairs`,
+  as explicit contact pairs of their links' geoms). MuJoCo collides meshes by their convex
+  hulls, which lie inside the kinematic model's boxes; the hull of a concave link is larger
+  than the link, and for the pairs the model leaves out (adjacent links, the config's ignored
+  pairs, boxes touching when standing) it overlapped its neighbours in ordinary postures: the
+  G1's torso hull pushed both upper arms aside in the first period of a start posture and the
+  robot fell standing still.
 
 Actuators: one MuJoCo `position` actuator per movable joint, force-limited to the URDF effort
 limit, with gains by the joint's role (held, shared by both arms, arm; `SceneConfig`):
@@ -47,6 +57,12 @@ ROOT_JOINT = "root"
 #: velocity and gravity feedforward offsets (dyn_test.env); the targets themselves are clipped
 #: to the limits, and the joint limits are enforced by MuJoCo either way.
 CTRL_MARGIN = 0.5
+#: Radius (m) of the sole contact points (see the module docstring).
+SOLE_POINT_RADIUS = 0.001
+# Contact bits (MuJoCo collides two geoms when contype1 & conaffinity2 or contype2 &
+# conaffinity1): the floor meets the robot's geoms other than the feet's, and the sole
+# points; no two robot geoms meet but through the explicit pairs (see the module docstring).
+_BODY, _FLOOR = 1, 2
 
 
 @dataclass(frozen=True)
@@ -107,16 +123,16 @@ class SceneConfig:
                                      damping=0.05, frictionloss=0.005)
     """Servo of the controlled joints of one arm."""
     sole_friction: tuple[float, float, float] = (1.0, 0.01, 0.0001)
-    """Sliding, torsional and rolling friction of the foot geoms (rubber soles)."""
+    """Sliding, torsional and rolling friction of the sole contact points (rubber soles)."""
     floor_friction: tuple[float, float, float] = (0.8, 0.005, 0.0001)
     """Friction of the floor (MuJoCo takes the larger of the two geoms' values)."""
     body_friction: tuple[float, float, float] = (0.5, 0.005, 0.0001)
     """Friction of the other robot geoms (self-contacts, falls)."""
     ground_solref: tuple[float, float] = (0.004, 1.0)
-    """Contact time constant (s) and damping ratio of the floor and the soles: a stiff floor
+    """Contact time constant (s) and damping ratio of the floor and the sole points: a stiff floor
     (MuJoCo's default 0.02 s lets a loaded toe sink by millimetres and tilts the stance)."""
     ground_solimp: tuple[float, float, float, float, float] = (0.95, 0.99, 0.001, 0.5, 2.0)
-    """Contact impedance of the floor and the soles."""
+    """Contact impedance of the floor and the sole points."""
     integrator: str = "implicitfast"
     """MuJoCo integrator: implicitfast treats actuator damping implicitly (stable at 2 ms)."""
     goal_rgba: tuple[tuple[float, ...], tuple[float, ...]] = ((0.9, 0.15, 0.15, 0.8),
@@ -167,18 +183,6 @@ class SceneConfig:
         return role.servo(effort)
 
 
-def _geometric_parents(robot: RobotModel) -> dict[str, str | None]:
-    """For each link with collision geometry, its nearest ancestor that also has some."""
-    shaped = set(robot.collision)
-    out: dict[str, str | None] = {}
-    for name in shaped:
-        p = robot.parent_joint[name].parent if name in robot.parent_joint else None
-        while p is not None and p not in shaped:
-            p = robot.parent_joint[p].parent if p in robot.parent_joint else None
-        out[name] = p
-    return out
-
-
 def _quat_from_rotation(R: np.ndarray) -> list[float]:
     q = np.zeros(4)
     mujoco.mju_mat2Quat(q, np.ascontiguousarray(R, dtype=float).reshape(9))
@@ -193,22 +197,6 @@ def _look_at_quat(eye: np.ndarray, target: np.ndarray) -> list[float]:
     right /= np.linalg.norm(right)
     up = np.cross(back, right)
     return _quat_from_rotation(np.stack([right, up, back], axis=1))
-
-
-def _standing_touch_pairs(spec: mujoco.MjSpec, robot: RobotModel) -> set[tuple[str, str]]:
-    """Body pairs whose geoms touch in the standing pose (given the current exclusions)."""
-    model = spec.compile()
-    data = mujoco.MjData(model)
-    set_standing(model, data, robot)
-    mujoco.mj_forward(model, data)
-    floor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, FLOOR)
-    out = set()
-    for c in data.contact[: data.ncon]:
-        if floor in (c.geom1, c.geom2):
-            continue
-        b1, b2 = (model.body(model.geom_bodyid[g]).name for g in (c.geom1, c.geom2))
-        out.add(tuple(sorted((b1, b2))))
-    return out
 
 
 def robot_height(robot: RobotModel) -> float:
@@ -243,16 +231,17 @@ def build_spec(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.M
     base.pos = T[:3, 3].tolist()
     base.quat = _quat_from_rotation(T[:3, :3])
 
-    # Name every imported (collision) geom after its body; set frictions.
+    # Name every imported (collision) geom after its body; set frictions and contact bits (a
+    # foot's own geoms do not meet the floor: its sole points do).
     feet = set(robot.feet)
+    collision_geoms: dict[str, list[str]] = {}
     for body in spec.bodies:
         for k, geom in enumerate(body.geoms):
             geom.name = body.name if k == 0 else f"{body.name}_{k}"
-            geom.friction = list(cfg.sole_friction if body.name in feet else cfg.body_friction)
-            if body.name in feet:
-                geom.solref, geom.solimp = list(cfg.ground_solref), list(cfg.ground_solimp)
+            geom.friction = list(cfg.body_friction)
             geom.condim = 3
-            geom.contype, geom.conaffinity = 1, 1
+            geom.contype, geom.conaffinity = _BODY, 0 if body.name in feet else _FLOOR
+            collision_geoms.setdefault(body.name, []).append(geom.name)
 
     # Visual-only housings for the links that have a visual sphere but no collision shape.
     for name, link in robot.urdf.link_map.items():
@@ -275,6 +264,18 @@ def build_spec(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.M
         T_foot_world = np.linalg.inv(standing[foot])
         spec.body(foot).add_site(name=name, pos=(T_foot_world @ np.append(centre, 1))[:3].tolist(),
                                  quat=_quat_from_rotation(T_foot_world[:3, :3]), **marker)
+
+    # The sole contact points, in each foot's frame: r above the sole polygon's vertices.
+    for foot, polygon in zip(robot.feet, robot.sole_polygons, strict=True):
+        T_foot_world = np.linalg.inv(standing[foot])
+        for k, (x, y) in enumerate(polygon):
+            centre = (T_foot_world @ np.array([x, y, SOLE_POINT_RADIUS, 1.0]))[:3]
+            spec.body(foot).add_geom(
+                name=f"{foot}_sole_{k}", type=mujoco.mjtGeom.mjGEOM_SPHERE,
+                size=[SOLE_POINT_RADIUS, 0, 0], pos=centre.tolist(), contype=0,
+                conaffinity=_FLOOR, condim=3, friction=list(cfg.sole_friction),
+                solref=list(cfg.ground_solref), solimp=list(cfg.ground_solimp), mass=0.0,
+                density=0.0, group=3)
 
     # Joints and position actuators (every movable joint).
     for name in robot.movable:
@@ -306,7 +307,7 @@ def build_spec(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.M
     world.add_geom(name=FLOOR, type=mujoco.mjtGeom.mjGEOM_PLANE,
                    size=[max(2.0, 3 * H), max(2.0, 3 * H), 0.05],
                    friction=list(cfg.floor_friction), material="grid", condim=3,
-                   contype=1, conaffinity=1, solref=list(cfg.ground_solref),
+                   contype=_FLOOR, conaffinity=0, solref=list(cfg.ground_solref),
                    solimp=list(cfg.ground_solimp))
     world.add_light(name="key", pos=[0.7 * H, -0.95 * H, 2.4 * H], dir=[-0.3, 0.4, -1.0],
                     diffuse=[0.8] * 3, castshadow=True)
@@ -318,12 +319,13 @@ def build_spec(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.M
         world.add_site(name=name, pos=[0.0, 0.0, -1.0], size=[0.014 * H, 0, 0],
                        type=mujoco.mjtGeom.mjGEOM_SPHERE, rgba=list(rgba), group=2)
 
-    # Self-contact filter: exclude geometric neighbours, then pairs touching when standing.
-    for child, parent in _geometric_parents(robot).items():
-        if parent is not None:
-            spec.add_exclude(bodyname1=parent, bodyname2=child)
-    for b1, b2 in sorted(_standing_touch_pairs(spec, robot)):
-        spec.add_exclude(bodyname1=b1, bodyname2=b2)
+    # Self-contacts: the checked pairs' geoms, pair by pair (MuJoCo's default contact
+    # parameters, the robot's friction: sliding, torsional, rolling twice).
+    sliding, torsional, rolling = cfg.body_friction
+    for a, b in robot.pairs:
+        for g1, g2 in itertools.product(collision_geoms.get(a, []), collision_geoms.get(b, [])):
+            spec.add_pair(geomname1=g1, geomname2=g2, condim=3,
+                          friction=[sliding, sliding, torsional, rolling, rolling])
     return spec
 
 
@@ -435,15 +437,8 @@ def build_model(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.
     return spec.compile()
 
 
-def robot_body_pairs(model: mujoco.MjModel, robot: RobotModel) -> list[tuple[str, str]]:
-    """Body pairs (sorted names) for which the compiled model generates self-contacts."""
-    excluded = {tuple(sorted((model.body(int(s) >> 16).name, model.body(int(s) & 0xFFFF).name)))
-                for s in model.exclude_signature}
-    idx = SceneIndex(model, robot)
-    bodies = sorted({model.body(model.geom_bodyid[g]).name for g in idx.robot_geoms})
-    parent = {model.body(b).name: model.body(model.body_parentid[b]).name
-              for b in range(1, model.nbody)}
-    weld = {model.body(b).name: int(model.body_weldid[b]) for b in range(1, model.nbody)}
-    return [(a, b) for a, b in itertools.combinations(bodies, 2)
-            if (a, b) not in excluded and parent.get(a) != b and parent.get(b) != a
-            and weld[a] != weld[b]]
+def robot_body_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:
+    """Body pairs (sorted names) for which the compiled model generates self-contacts: its
+    explicit pairs (no two robot geoms meet otherwise)."""
+    return sorted({tuple(sorted(model.body(model.geom_bodyid[g]).name for g in (g1, g2)))
+                   for g1, g2 in zip(model.pair_geom1, model.pair_geom2, strict=True)})

@@ -118,22 +118,39 @@ def test_standing_soles_on_the_floor_and_match_the_support_polygon(built):
         assert np.min(np.linalg.norm(ours - v, axis=1)) < 1e-9
 
 
-def test_self_contact_filter_covers_the_checked_pairs_and_is_clear_when_standing(built):
-    scene, model64 = built
-    m, r = scene.model, scene.robot
-    generated = set(robot_body_pairs(m, r))
-    assert {tuple(sorted(p)) for p in model64.pairs} <= generated
+def test_the_feet_meet_the_floor_at_every_vertex_of_their_sole_polygons(built):
+    """Pressed 0.5 mm into the floor in the standing pose, the robot touches it at exactly the
+    vertices of the kinematic model's sole polygons (MuJoCo's own mesh-plane contacts would
+    be four points per foot, inside Poppy's footprint) and with nothing else."""
+    scene, _ = built
+    m, r, idx = scene.model, scene.robot, scene.index
     d = mujoco.MjData(m)
     set_standing(m, d, r)
-    d.qpos[2] += 0.01  # lift off the floor: no contact at all in the standing pose
+    d.qpos[idx.root_qpos + 2] -= 0.0005
     mujoco.mj_forward(m, d)
-    assert d.ncon == 0
+    floor = [c for c in d.contact[:d.ncon] if idx.floor_geom in (c.geom1, c.geom2)]
+    vertices = np.concatenate(r.sole_polygons)
+    assert len(floor) == len(vertices)
+    touched = np.array([c.pos[:2] for c in floor])
+    for v in vertices:
+        assert np.min(np.linalg.norm(touched - v, axis=1)) < 1e-9
+    feet = set(idx.foot_bodies.tolist())
+    assert all(m.geom_bodyid[c.geom1 + c.geom2 - idx.floor_geom] in feet for c in floor)
 
 
-def test_humanoid27s_neighbours_never_touch(scene):
-    generated = set(robot_body_pairs(scene.model, scene.robot))
-    # geometric neighbours (across the massless housings) never generate contacts
-    assert ("chest", "l_upper_arm") not in generated and ("l_thigh", "pelvis") not in generated
+def test_self_contacts_are_the_checked_pairs_and_clear_at_valid_configurations(built):
+    """MuJoCo generates self-contacts for exactly the kinematic model's checked pairs, so a
+    configuration the model finds collision-free touches nowhere but the floor (the G1's
+    torso hull overlapped the upper arms in such configurations before)."""
+    scene, model64 = built
+    m, r = scene.model, scene.robot
+    assert set(robot_body_pairs(m)) == {tuple(sorted(p)) for p in model64.pairs}
+    d = mujoco.MjData(m)
+    for q in [None, *_random_valid(model64, 40, 5).numpy()]:
+        set_standing(m, d, r, q)
+        d.qpos[2] += 0.01  # lifted off the floor: no contact at all
+        mujoco.mj_forward(m, d)
+        assert d.ncon == 0
 
 
 def test_goal_sites_are_visual_only(scene):
