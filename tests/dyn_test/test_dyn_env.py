@@ -12,6 +12,7 @@ from dyn_test.env import DynConfig, make_environment
 from dyn_test.episode import run_episode
 from dyn_test.scripted import JointTargetPolicy, ZeroPolicy
 from kin_train.env import EnvConfig, ReachEnv
+from kin_train.model import KinematicModel
 from kin_train.observation import obs_dim
 from tests.poses import GOALS, pose
 
@@ -293,3 +294,27 @@ def test_start_ramp_scales_the_first_periods(kin_pairs):
         prev = task.q_target.copy()
     np.testing.assert_allclose(moves, step * np.array([0.25, 0.5, 0.75, 1.0, 1.0, 1.0]),
                                atol=1e-12)
+
+
+#: Poppy start postures of the transfer set (seed 2718) near the edge of the support polygon:
+#: 11 mm inside its outer side, 20 mm inside its front. Both fell standing still before the
+#: feet met the floor at their sole polygons' vertices and the legs got stiffer servos.
+POPPY_NEAR_EDGE = (
+    [-0.6767, 0.5928, -1.2727, -0.6444, 0.0173, 0.7605, -0.6297, -1.1848, -0.86, -0.4166,
+     1.8227, 0.0879, 2.5129],
+    [-0.6388, -0.6112, -0.8493, -0.5595, -0.5125, 1.8893, -1.4256, 0.8159, -1.3912, 0.7758,
+     1.0289, -1.3303, 0.3479],
+)
+
+
+def test_poppy_stands_still_near_the_edge_of_its_soles():
+    poppy = robot.load_robot("poppy_humanoid")
+    model = KinematicModel(poppy, dtype=torch.float64)
+    env, task = make_environment(poppy, seed=0)
+    for q in POPPY_NEAR_EDGE:
+        q = np.array(q)
+        margin = float(model(torch.as_tensor(q[None])).margin[0])
+        assert 0.01 < margin < 0.021  # valid, near the edge
+        r = run_episode(env, task, ZeroPolicy(), q, GOALS, steps=30)
+        assert r.completed and not r.fell and r.base_tilt.max() < 0.02
+        assert r.cop_margin.min() > 0.005
