@@ -149,6 +149,15 @@ def _poppy_variant(tmp_path, edit=lambda text: text, config_edit=lambda text: te
     return path
 
 
+def _servo_table(table: str):
+    """A config edit that puts `table` (TOML text) in place of the config's own `[servo]`."""
+    def edit(text: str) -> str:
+        start = text.index("[servo]\n")
+        end = text.index("\n\n", start)
+        return text[:start] + text[end + 2:] + "\n" + table + "\n"
+    return edit
+
+
 def test_package_paths_resolve_with_case_differences(tmp_path):
     """Poppy's URDF says `package://meshes/l_hip_respondable.STL`; the disk has `.stl`."""
     r = robot.load_robot("poppy_humanoid")
@@ -274,9 +283,9 @@ def test_dynamics_only_tables_override_and_stay_out_of_the_hash(tmp_path):
 
     assert set(SERVO_FIELDS) == {f.name for f in dataclasses.fields(ServoRole)}
     base = robot.load_robot("poppy_humanoid")
-    extra = ('\n[effort_limits]\nl_elbow_y = 3.5\n'
-             '\n[servo]\narm = { saturation = 0.05, damping = 0.1 }\n')
-    tuned = robot.load_robot(_poppy_variant(tmp_path, config_edit=lambda t: t + extra))
+    extra = ('[effort_limits]\nl_elbow_y = 3.5\n'
+             '\n[servo]\narm = { saturation = 0.05, damping = 0.1 }')
+    tuned = robot.load_robot(_poppy_variant(tmp_path, config_edit=_servo_table(extra)))
     assert tuned.hash == base.hash and tuned.effort["l_elbow_y"] == 3.5
     servo = SceneConfig().for_robot(tuned).servo(tuned, "l_elbow_y")
     assert servo.kp == pytest.approx(3.5 / 0.05) and servo.damping == 0.1
@@ -293,7 +302,7 @@ def test_dynamics_only_tables_override_and_stay_out_of_the_hash(tmp_path):
     ('[effort_limits]\nl_elbow_y = -1.0', "effort_limits must be positive"),
 ])
 def test_bad_limit_and_servo_tables_are_named(tmp_path, table, match):
-    path = _poppy_variant(tmp_path, config_edit=lambda t: t + "\n" + table + "\n")
+    path = _poppy_variant(tmp_path, config_edit=_servo_table(table))
     with pytest.raises(RobotDescriptionError, match=match):
         robot.load_robot(path)
 
