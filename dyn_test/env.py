@@ -58,7 +58,7 @@ from dyn_test.contacts import (
     support_polygon,
 )
 from dyn_test.governor import GovernorConfig, ZMPGovernor
-from dyn_test.scene import Scene, SceneConfig, SceneIndex, set_standing
+from dyn_test.scene import Scene, SceneConfig, SceneIndex, UncheckedOverlaps, set_standing
 from kin_train.api import EnvConfig, build_observation, resolve_kappa, reward_terms
 from robot import RobotModel
 
@@ -228,6 +228,8 @@ class StepRecord:
     collision_depth: float  # m, deepest such penetration
     collision_pairs: list[tuple[str, str]]
     non_sole_floor: int  # substep-contacts of non-foot robot geoms with the floor
+    unchecked_overlap: float  # m, deepest overlap of an unchecked pair's meshes (not judged)
+    unchecked_pairs: list[tuple[str, str]]  # those pairs (dyn_test.scene.UncheckedOverlaps)
     base_height: float  # m, base origin
     base_tilt: float  # rad, base's world-up axis from vertical
     slip: np.ndarray  # (2,) horizontal displacement of each sole since the episode start, m
@@ -264,6 +266,7 @@ class ReachTask(base.Task):
         self._ff = np.zeros(self.n)
         self._inv_kp = np.zeros(self.n)
         self._upper_dof = np.zeros(0, dtype=int)
+        self.overlaps = UncheckedOverlaps(robot)
         self.governor = None if self.cfg.zmp_governor is None else ZMPGovernor(
             robot, self.cfg.zmp_governor, self.cfg.min_margin,
             compile=self.cfg.governor_compile)
@@ -363,6 +366,7 @@ class ReachTask(base.Task):
         m = physics.model.ptr
         R = d.xmat[idx.base_body].reshape(3, 3)
         cop = mon.cop
+        overlap, overlap_pairs = self.overlaps(d.qpos)
         return StepRecord(
             q=d.qpos[idx.joint_qpos[idx.upper_in_all]].copy(),
             q_target=self.q_target.copy(),
@@ -375,6 +379,7 @@ class ReachTask(base.Task):
             collision_pairs=sorted({tuple(sorted(
                 m.body(m.geom_bodyid[g]).name for g in p)) for p in mon.pairs}),
             non_sole_floor=mon.non_sole_floor,
+            unchecked_overlap=overlap, unchecked_pairs=overlap_pairs,
             base_height=float(d.xpos[idx.base_body, 2]),
             base_tilt=float(np.arccos(np.clip((R @ self._base_up)[2], -1.0, 1.0))),
             slip=np.linalg.norm(d.site_xpos[idx.sole_sites, :2] - self._sole_start, axis=-1),

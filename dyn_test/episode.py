@@ -38,6 +38,8 @@ class EpisodeResult:
     base_tilt: np.ndarray  # (T+1,) rad
     slip: np.ndarray  # (T+1, 2) m
     non_sole_floor: np.ndarray  # (T+1,) substep-contacts of non-foot geoms with the floor
+    unchecked_overlap: np.ndarray  # (T+1,) m, deepest mesh overlap of an unchecked pair
+    unchecked_pairs: list[tuple[str, str]]  # every unchecked pair that overlapped
     qpos: np.ndarray  # (T+1, nq) full MuJoCo state for snapshots and video
     steps_planned: int
     fell: bool
@@ -157,6 +159,8 @@ def _collect(records, qpos, goals, steps, fell, fall_step, diverged, message, ta
         collision_depth=arr("collision_depth"), collision_pairs=pairs,
         base_height=arr("base_height"), base_tilt=arr("base_tilt"), slip=arr("slip", (2,)),
         non_sole_floor=arr("non_sole_floor"),
+        unchecked_overlap=arr("unchecked_overlap"),
+        unchecked_pairs=sorted({p for r in records for p in r.unchecked_pairs}),
         qpos=np.array(qpos) if qpos else np.zeros((0, 0)),
         steps_planned=steps, fell=fell, fall_step=fall_step, diverged=diverged,
         divergence=message, tolerance=task.cfg.tolerance,

@@ -72,6 +72,10 @@ def dynamic_record(r: EpisodeResult, wall_s: float,
         "max_collision_depth_mm": float(r.collision_depth.max() * 1000) if r.steps >= 0 and len(
             r.collision_depth) else 0.0,
         "non_sole_floor_contacts": int(r.non_sole_floor.sum()) if len(r.non_sole_floor) else 0,
+        "unchecked_overlap_steps": int((r.unchecked_overlap > 0).sum()),
+        "max_unchecked_overlap_mm": float(r.unchecked_overlap.max() * 1000)
+        if len(r.unchecked_overlap) else 0.0,
+        "unchecked_overlap_pairs": [list(p) for p in r.unchecked_pairs],
         "min_cop_margin_m": _finite(r.cop_margin.min()) if len(r.cop_margin) else None,
         "max_foot_slip_mm": float(r.slip.max() * 1000) if len(r.slip) else None,
         "max_base_tilt_rad": float(r.base_tilt.max()) if len(r.base_tilt) else None,
@@ -124,6 +128,8 @@ def summarise(dyn: list[dict], kin: list[dict]) -> dict:
                 "diverged_fraction": float(np.mean([r["diverged"] for r in records])),
                 "foot_slip_mm": {"median": float(np.median(slips)) if slips else None,
                                  "max": float(np.max(slips)) if slips else None},
+                "episodes_with_unchecked_overlaps": int(sum(r["unchecked_overlap_steps"] > 0
+                                                            for r in records)),
                 "failures": _counts([r["failure"] for r in records if r["failure"]]),
                 "instability_source": _counts([r.get("instability_source", "")
                                                for r in records if r.get("instability_source")]),
@@ -200,6 +206,8 @@ def table(summary: dict) -> str:
         ("falls", "-", str(summary["falls"])),
         ("diverged", "-", str(summary["diverged"])),
         ("foot slip max (mm)", "-", f(d["foot_slip_mm"]["max"])),
+        ("unchecked pairs' meshes overlapping (episodes, not judged)", "-",
+         str(d["episodes_with_unchecked_overlaps"])),
     ]
     if "governor" in d:
         g = d["governor"]

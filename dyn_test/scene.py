@@ -8,7 +8,7 @@ The base body (the URDF's root) gets a free joint *inside the imported spec* and
 bodies. The rest is added to the same spec from the robot's config: sites at the hand and spine
 points and the sole centres, the floor, lights, a camera scaled to the robot's height,
 visual-only goal sites, visual-only joint housings, a position actuator per movable joint and
-the contact filter. The compiled `MjModel` is handed to dm_control through
+the contact pairs. The compiled `MjModel` is handed to dm_control through
 `dm_control.mujoco.Physics.from_model` (see `dyn_test.env`). dm_control.mjcf would need a round
 trip through XML text and has no URDF importer of its own; MjSpec is MuJoCo's native
 model-editing API and keeps one source of truth.
@@ -23,12 +23,15 @@ measures dynamics and not a second collision model.
   footprint, and postures 11 mm inside the kinematic support polygon tipped over standing
   still. Every other robot geom collides with the floor (a fall).
 - Self-contacts are generated for the kinematic model's checked pairs only (`RobotModel.pairs`,
-  as explicit contact pairs of their links' geoms). MuJoCo collides meshes by their convex
-  hulls, which lie inside the kinematic model's boxes; the hull of a concave link is larger
-  than the link, and for the pairs the model leaves out (adjacent links, the config's ignored
-  pairs, boxes touching when standing) it overlapped its neighbours in ordinary postures: the
-  G1's torso hull pushed both upper arms aside in the first period of a start posture and the
-  robot fell standing still.
+  as explicit contact pairs of their links' geoms; MuJoCo collides meshes by their convex
+  hulls, which lie inside the kinematic model's boxes). The pairs the model leaves out
+  (neighbours, the config's ignored pairs, boxes touching when standing, links that never
+  move against each other, such as the legs) get no contacts. For the G1 the meshes of some of
+  them interpenetrate in postures the kinematic model calls valid (elbow and shoulder links in
+  the torso by up to 24 mm: its config ignores those pairs, whose boxes overlap in a third to
+  a half of all postures), and as contacts they pushed the arms aside at the first period and
+  felled a robot standing still. So the scene follows the kinematic model, and
+  `UncheckedOverlaps` reports where such meshes overlap, without acting on the simulation.
 
 Actuators: one MuJoCo `position` actuator per movable joint, force-limited to the URDF effort
 limit, with gains by the joint's role (held, shared by both arms, arm; `SceneConfig`):
@@ -207,8 +210,10 @@ def robot_height(robot: RobotModel) -> float:
     return float(max(tops))
 
 
-def build_spec(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.MjSpec:
-    """The scene of `robot` as an editable MjSpec (see the module docstring)."""
+def build_spec(robot: RobotModel, config: SceneConfig | None = None,
+               pairs: list[tuple[str, str]] | None = None) -> mujoco.MjSpec:
+    """The scene of `robot` as an editable MjSpec (see the module docstring); `pairs`: the link
+    pairs given self-contacts (default: the checked pairs, `robot.pairs`)."""
     cfg = (config or SceneConfig()).for_robot(robot)
     cfg.n_substeps(robot)  # the control period must be a whole number of physics steps
     text = robot.source.clean_text(
@@ -322,8 +327,11 @@ def build_spec(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.M
     # Self-contacts: the checked pairs' geoms, pair by pair (MuJoCo's default contact
     # parameters, the robot's friction: sliding, torsional, rolling twice).
     sliding, torsional, rolling = cfg.body_friction
-    for a, b in robot.pairs:
-        for g1, g2 in itertools.product(collision_geoms.get(a, []), collision_geoms.get(b, [])):
+    for a, b in robot.pairs if pairs is None else pairs:
+        if a not in collision_geoms or b not in collision_geoms:
+            raise ValueError(f"checked pair ({a}, {b}) of {robot.name}: a link without "
+                             "collision geometry in the MuJoCo scene")
+        for g1, g2 in itertools.product(collision_geoms[a], collision_geoms[b]):
             spec.add_pair(geomname1=g1, geomname2=g2, condim=3,
                           friction=[sliding, sliding, torsional, rolling, rolling])
     return spec
@@ -435,6 +443,82 @@ def build_model(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.
     set_standing(model, data, robot)
     spec.add_key(name="standing", qpos=data.qpos.tolist(), ctrl=data.ctrl.tolist())
     return spec.compile()
+
+
+def unchecked_pairs(robot: RobotModel) -> list[tuple[str, str]]:
+    """The link pairs with collision geometry that the kinematic model leaves out (its config's
+    ignored pairs, boxes touching when standing, pairs it finds out of reach) but whose meshes
+    can meet: not neighbours (the nearest ancestor with geometry), not welded together, apart
+    in the standing pose. The scene makes no contacts for them; `UncheckedOverlaps` reports
+    where they overlap."""
+    shaped = sorted(set(robot.collision))
+    parent = {}
+    for name in shaped:
+        p = robot.parent_joint[name].parent if name in robot.parent_joint else None
+        while p is not None and p not in shaped:
+            p = robot.parent_joint[p].parent if p in robot.parent_joint else None
+        parent[name] = p
+    checked = {tuple(sorted(p)) for p in robot.pairs}
+    moving = set(robot.movable)
+    candidates = [(a, b) for a, b in itertools.combinations(shaped, 2)
+                  if (a, b) not in checked and parent[a] != b and parent[b] != a
+                  and _joined_by_movable(robot, a, b, moving)]
+    model = build_spec(robot, pairs=candidates).compile()
+    data = mujoco.MjData(model)
+    set_standing(model, data, robot)
+    mujoco.mj_forward(model, data)
+    touching = set(_overlapping_pairs(model, data, 0.0))
+    return [p for p in candidates if p not in touching]
+
+
+def _joined_by_movable(robot: RobotModel, a: str, b: str, moving: set[str]) -> bool:
+    """Whether a movable joint lies on the tree path between links a and b (else they are
+    welded together and never move relative to each other)."""
+    def up(link: str) -> list[str]:
+        chain = [link]
+        while chain[-1] in robot.parent_joint:
+            chain.append(robot.parent_joint[chain[-1]].parent)
+        return chain
+
+    pa, pb = up(a), up(b)
+    common = next(x for x in pa if x in pb)
+    path = pa[:pa.index(common)] + pb[:pb.index(common)]
+    return any(robot.parent_joint[x].name in moving for x in path)
+
+
+def _overlapping_pairs(model: mujoco.MjModel, data: mujoco.MjData, below: float
+                       ) -> list[tuple[str, str]]:
+    """Body pairs (sorted names) of the current contacts with distance below `below` (m)."""
+    out = set()
+    for c in data.contact[:data.ncon]:
+        if c.dist < below:
+            out.add(tuple(sorted(model.body(model.geom_bodyid[g]).name
+                                 for g in (c.geom1, c.geom2))))
+    return sorted(out)
+
+
+class UncheckedOverlaps:
+    """Where the meshes of `unchecked_pairs` overlap, without touching the simulation: a second
+    model of the same robot whose only contacts are those pairs, fed the simulation's
+    configuration (collision detection only, a fraction of a millisecond)."""
+
+    def __init__(self, robot: RobotModel):
+        self.pairs = unchecked_pairs(robot)
+        self.model = build_spec(robot, pairs=self.pairs).compile()
+        self.model.geom_contype[:] = 0  # the explicit pairs only (no floor, no sole points)
+        self.model.geom_conaffinity[:] = 0
+        self.data = mujoco.MjData(self.model)
+
+    def __call__(self, qpos: np.ndarray) -> tuple[float, list[tuple[str, str]]]:
+        """(deepest penetration, m, 0 if none; the overlapping pairs) at `qpos` (the scene's)."""
+        if not self.pairs:
+            return 0.0, []
+        self.data.qpos[:] = qpos
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_collision(self.model, self.data)
+        dist = self.data.contact.dist[:self.data.ncon]
+        depth = float(-dist.min()) if len(dist) and dist.min() < 0 else 0.0
+        return depth, _overlapping_pairs(self.model, self.data, 0.0) if depth > 0 else []
 
 
 def robot_body_pairs(model: mujoco.MjModel) -> list[tuple[str, str]]:

@@ -15,6 +15,7 @@ from dyn_test.scene import (
     SPINE_SITE,
     Scene,
     SceneConfig,
+    UncheckedOverlaps,
     robot_body_pairs,
     set_standing,
 )
@@ -151,6 +152,32 @@ def test_self_contacts_are_the_checked_pairs_and_clear_at_valid_configurations(b
         d.qpos[2] += 0.01  # lifted off the floor: no contact at all
         mujoco.mj_forward(m, d)
         assert d.ncon == 0
+
+
+def test_unchecked_overlaps_report_what_the_scene_does_not_collide(built):
+    """The pairs left out of the checked ones (the config's ignored pairs among them) get no
+    contacts in the scene; `UncheckedOverlaps` finds where their meshes overlap: never when
+    standing, and for the G1 in a third of the configurations the kinematic model calls
+    valid (its elbow-torso and shoulder-torso pairs are ignored: their boxes overlap
+    structurally)."""
+    scene, model64 = built
+    m, r = scene.model, scene.robot
+    probe = UncheckedOverlaps(r)
+    checked = {tuple(sorted(p)) for p in model64.pairs}
+    assert probe.pairs and not checked & set(probe.pairs)
+    d = mujoco.MjData(m)
+    set_standing(m, d, r)
+    assert probe(d.qpos) == (0.0, [])
+    found = 0
+    for q in _random_valid(model64, 30, 5).numpy():
+        set_standing(m, d, r, q)
+        depth, pairs = probe(d.qpos)
+        assert set(pairs) <= set(probe.pairs) and (depth > 0) == bool(pairs)
+        found += depth > 0
+    if r.name == "unitree_g1":
+        assert found >= 5
+    if r.name == "humanoid27":
+        assert found == 0
 
 
 def test_goal_sites_are_visual_only(scene):

@@ -121,7 +121,7 @@ def _rec(success, fell=False, unstable=False, collided=False, err=(1.0, 2.0)):
     return {"success": success, "failure": "" if success else "fell" if fell else "x",
             "final_error_mm": list(err), "fell": fell, "diverged": False,
             "unstable_any": unstable, "collided_any": collided, "min_cop_margin_m": 0.02,
-            "min_zmp_margin_m": 0.03, "max_foot_slip_mm": 0.1,
+            "min_zmp_margin_m": 0.03, "max_foot_slip_mm": 0.1, "unchecked_overlap_steps": 0,
             "steps_to_reach": 10}
 
 
