@@ -139,6 +139,27 @@ def test_the_feet_meet_the_floor_at_every_vertex_of_their_sole_polygons(built):
     assert all(m.geom_bodyid[c.geom1 + c.geom2 - idx.floor_geom] in feet for c in floor)
 
 
+def _bits_collide(m, g1: int, g2: int) -> bool:
+    """MuJoCo's contype/conaffinity rule for a geom pair."""
+    return bool(m.geom_contype[g1] & m.geom_conaffinity[g2]
+                or m.geom_contype[g2] & m.geom_conaffinity[g1])
+
+
+def test_contact_bits_let_the_floor_meet_the_body_and_the_sole_points_only(built):
+    """No two robot geoms collide by their bits (only the explicit pairs make self-contacts);
+    the floor meets every robot geom but the feet's own, which meet it through their sole
+    points."""
+    scene, _ = built
+    m, idx = scene.model, scene.index
+    robot_geoms = [int(g) for g in idx.robot_geoms]
+    feet = set(idx.foot_bodies.tolist())
+    for k, g1 in enumerate(robot_geoms):
+        assert not any(_bits_collide(m, g1, g2) for g2 in robot_geoms[k + 1:])
+        sole_point = m.geom(g1).name.startswith(tuple(f"{f}_sole_" for f in scene.robot.feet))
+        expected = sole_point or m.geom_bodyid[g1] not in feet
+        assert _bits_collide(m, g1, idx.floor_geom) == expected, m.geom(g1).name
+
+
 def test_self_contacts_are_the_checked_pairs_and_clear_at_valid_configurations(built):
     """MuJoCo generates self-contacts for exactly the kinematic model's checked pairs, so a
     configuration the model finds collision-free touches nowhere but the floor (the G1's
