@@ -31,7 +31,8 @@ measures dynamics and not a second collision model.
   the torso by up to 24 mm: its config ignores those pairs, whose boxes overlap in a third to
   a half of all postures), and as contacts they pushed the arms aside at the first period and
   felled a robot standing still. So the scene follows the kinematic model, and
-  `UncheckedOverlaps` reports where such meshes overlap, without acting on the simulation.
+  `UncheckedOverlaps` reports where the meshes of its excluded pairs overlap (those with a
+  link the policy moves), without acting on the simulation.
 
 Actuators: one MuJoCo `position` actuator per movable joint, force-limited to the URDF effort
 limit, with gains by the joint's role (held, shared by both arms, arm; `SceneConfig`):
@@ -446,44 +447,17 @@ def build_model(robot: RobotModel, config: SceneConfig | None = None) -> mujoco.
 
 
 def unchecked_pairs(robot: RobotModel) -> list[tuple[str, str]]:
-    """The link pairs with collision geometry that the kinematic model leaves out (its config's
-    ignored pairs, boxes touching when standing, pairs it finds out of reach) but whose meshes
-    can meet: not neighbours (the nearest ancestor with geometry), not welded together, apart
-    in the standing pose. The scene makes no contacts for them; `UncheckedOverlaps` reports
-    where they overlap."""
-    shaped = sorted(set(robot.collision))
-    parent = {}
-    for name in shaped:
-        p = robot.parent_joint[name].parent if name in robot.parent_joint else None
-        while p is not None and p not in shaped:
-            p = robot.parent_joint[p].parent if p in robot.parent_joint else None
-        parent[name] = p
-    checked = {tuple(sorted(p)) for p in robot.pairs}
-    moving = set(robot.movable)
-    candidates = [(a, b) for a, b in itertools.combinations(shaped, 2)
-                  if (a, b) not in checked and parent[a] != b and parent[b] != a
-                  and _joined_by_movable(robot, a, b, moving)]
+    """The link pairs the kinematic model excludes other than as neighbours (its config's
+    ignored pairs, boxes touching when standing, pairs it finds out of reach:
+    `RobotModel.excluded_pairs`) whose meshes are apart in the standing pose. The scene makes
+    no contacts for them; `UncheckedOverlaps` reports where they overlap."""
+    candidates = sorted(p for p, why in robot.excluded_pairs.items() if why != "adjacent")
     model = build_spec(robot, pairs=candidates).compile()
     data = mujoco.MjData(model)
     set_standing(model, data, robot)
     mujoco.mj_forward(model, data)
     touching = set(_overlapping_pairs(model, data, 0.0))
     return [p for p in candidates if p not in touching]
-
-
-def _joined_by_movable(robot: RobotModel, a: str, b: str, moving: set[str]) -> bool:
-    """Whether a movable joint lies on the tree path between links a and b (else they are
-    welded together and never move relative to each other)."""
-    def up(link: str) -> list[str]:
-        chain = [link]
-        while chain[-1] in robot.parent_joint:
-            chain.append(robot.parent_joint[chain[-1]].parent)
-        return chain
-
-    pa, pb = up(a), up(b)
-    common = next(x for x in pa if x in pb)
-    path = pa[:pa.index(common)] + pb[:pb.index(common)]
-    return any(robot.parent_joint[x].name in moving for x in path)
 
 
 def _overlapping_pairs(model: mujoco.MjModel, data: mujoco.MjData, below: float
@@ -500,7 +474,7 @@ def _overlapping_pairs(model: mujoco.MjModel, data: mujoco.MjData, below: float
 class UncheckedOverlaps:
     """Where the meshes of `unchecked_pairs` overlap, without touching the simulation: a second
     model of the same robot whose only contacts are those pairs, fed the simulation's
-    configuration (collision detection only, a fraction of a millisecond)."""
+    configuration (collision detection only, about a millisecond a call)."""
 
     def __init__(self, robot: RobotModel):
         self.pairs = unchecked_pairs(robot)
