@@ -251,10 +251,10 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
 
     validator, best, validation_rows = None, None, 0
     if cfg.validate_every:
-        from kin_train.validation import Validator
+        from kin_train.validation import ValidationWorker
 
-        validator = Validator(trainer.model.robot, cfg.validate_pairs, cfg.validate_seed,
-                              cfg.device)
+        validator = ValidationWorker(trainer.model.robot, cfg.validate_pairs, cfg.validate_seed,
+                                     cfg.device)
         if resume:
             best, validation_rows = sd.get("best_validation"), sd.get("validation_rows", 0)
         validation_log = CsvLog(run_dir / "validation.csv",
@@ -266,20 +266,32 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
 
     # the update last validated: a resumed run that is already finished must not log it twice
     validated_at = sd.get("validated_at", -1) if resume and validator is not None else -1
+    submitted_s: dict[int, float] = {}  # when each update's weights went to the worker
 
     def validate() -> None:
-        nonlocal best, validation_rows, validated_at
+        """Hand the current weights (the live actor, its average if kept) to the worker; wait
+        only if it is more than one validation behind."""
+        nonlocal validated_at
         if trainer.updates == validated_at:
             return
         validated_at = trainer.updates
-        for weights, actor in trainer.actors().items():  # the live actor, its average if kept
-            result = {"weights": weights, **validator(actor, trainer.updates).row()}
-            result["wall_s"] = round(elapsed(), 2)
+        actors = trainer.actors()
+        collect(keep=len(actors))
+        submitted_s[trainer.updates] = round(elapsed(), 2)
+        for weights in actors:
+            validator.submit(trainer.updates, weights, trainer.policy(weights))
+
+    def collect(keep: int | None = None) -> None:
+        """Log the finished validations in order and keep the best policy (`keep`: wait until
+        at most that many are pending)."""
+        nonlocal best, validation_rows
+        for (updates, weights, payload), res in validator.collect(keep):
+            result = {"weights": weights, **res.row(), "wall_s": submitted_s[updates]}
             validation_log.write([result])
             validation_rows += 1
             if best is None or result["success_1cm"] > best["success_1cm"]:
                 best = result
-                atomic_torch_save(trainer.policy(weights), best_path)
+                atomic_torch_save(payload, best_path)
 
     bar = tqdm(total=cfg.time_budget_s or None, disable=quiet, unit="s", dynamic_ncols=True,
                bar_format="{l_bar}{bar}| {n:.0f}/{total_fmt}s {postfix}", file=sys.stderr)
@@ -307,6 +319,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
         return max(shares)
 
     def save() -> None:
+        if validator is not None:  # the checkpoint holds every validation submitted so far
+            collect(keep=0)
         atomic_torch_save({"trainer": trainer.state_dict(), "config": to_dict(cfg),
                            "elapsed_s": elapsed(), "budget_s": budget_used(),
                            "update_rows": update_rows,
@@ -340,8 +354,10 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
                 updates_log.write([{"updates": trainer.updates, "env_steps": trainer.env_steps,
                                     "wall_s": round(now, 2), **stats}])
                 update_rows += 1
-        if validator is not None and trainer.updates % cfg.validate_every == 0:
-            validate()
+        if validator is not None:
+            if trainer.updates % cfg.validate_every == 0:
+                validate()
+            collect()
         if trainer.updates - last_ckpt >= cfg.checkpoint_every:
             save()
             last_ckpt = trainer.updates
@@ -359,6 +375,8 @@ def train(cfg: TrainConfig, run_dir: Path, resume: bool = False, quiet: bool = F
     if validator is not None:
         validate()
     save()
+    if validator is not None:
+        validator.close()
     last = trainer.policy()
     atomic_torch_save(last, run_dir / "policy_last.pt")
     if validator is not None and best_path.exists():

@@ -5,13 +5,22 @@ and regain it later (see the README's training curves), so the policy a run ship
 one on a fixed validation set, not simply the last. The validation pairs come from their own
 seed, disjoint from the default evaluation set (seed 2026) and from training draws (the
 trainer's generator).
+
+A validation rolls 256 pairs out for 150 steps on the eager model, a few seconds a set of
+weights on one core: done in the training loop it took a quarter of a run's time after the
+compile. `ValidationWorker` runs it in a process of its own (the machine's other core), and
+training goes on meanwhile.
 """
 
 from __future__ import annotations
 
+import queue
+import traceback
+from collections import deque
 from dataclasses import dataclass
 
 import torch
+import torch.multiprocessing as mp
 
 from kin_train.goals import generate_goal_set
 from kin_train.metrics import from_trajectory, success_summary
@@ -53,3 +62,82 @@ class Validator:
         finally:
             actor.train(was_training)
         return ValidationResult(updates=updates, **success_summary(from_trajectory(traj)))
+
+
+#: A validation job: the update it judges, the weights' name ("live", "ema"), and the policy
+#: payload (`kin_train.policy.policy_payload`) of those weights.
+Job = tuple[int, str, dict]
+
+
+def _serve(robot: RobotModel, pairs: int, seed: int, device: str, jobs, results) -> None:
+    """The worker process: validate each job's payload until a None job, answering
+    (index, ValidationResult row) or (index, None, traceback)."""
+    from kin_train.policy import policy_from_payload
+
+    torch.set_num_threads(1)
+    validator = Validator(robot, pairs, seed, device)
+    while (job := jobs.get()) is not None:
+        index, (updates, _, payload) = job
+        try:
+            actor = policy_from_payload(payload, robot=robot).actor
+            results.put((index, validator(actor, updates).row(), None))
+        except Exception:  # reported in the training process, which raises it
+            results.put((index, None, traceback.format_exc()))
+
+
+class ValidationWorker:
+    """`Validator` in a worker process: `submit` hands it a job and returns at once;
+    `collect` gives back the finished jobs in the order they were submitted, each with its
+    `ValidationResult`. The results are those of `Validator(robot, pairs, seed, device)` in
+    this process (tests: equal row for row)."""
+
+    def __init__(self, robot: RobotModel, pairs: int, seed: int, device: str = "cpu"):
+        ctx = mp.get_context("spawn")  # no fork of a process that holds compile workers
+        self._jobs, self._results = ctx.Queue(), ctx.Queue()
+        self._process = ctx.Process(target=_serve, daemon=True, name="validation",
+                                    args=(robot, pairs, seed, str(device), self._jobs,
+                                          self._results))
+        self._process.start()
+        self._pending: deque[Job] = deque()
+        self._done: dict[int, dict] = {}
+        self._submitted = 0
+
+    @property
+    def pending(self) -> int:
+        """Jobs submitted and not yet collected."""
+        return len(self._pending)
+
+    def submit(self, updates: int, weights: str, payload: dict) -> None:
+        self._jobs.put((self._submitted, (updates, weights, payload)))
+        self._pending.append((updates, weights, payload))
+        self._submitted += 1
+
+    def collect(self, keep: int | None = None) -> list[tuple[Job, ValidationResult]]:
+        """The finished jobs, oldest first; with `keep`, wait until at most `keep` jobs are
+        pending (0: all done). Raises RuntimeError if the worker failed or died."""
+        out = []
+        while self._pending:
+            first = self._submitted - len(self._pending)
+            while first not in self._done:
+                wait = keep is not None and len(self._pending) > keep
+                try:
+                    index, row, error = self._results.get(timeout=1.0 if wait else 0.0)
+                except queue.Empty:
+                    if not wait:
+                        return out
+                    if not self._process.is_alive():
+                        raise RuntimeError("the validation worker died (exit code "
+                                           f"{self._process.exitcode})") from None
+                    continue
+                if error is not None:
+                    raise RuntimeError(f"validation failed in the worker:\n{error}")
+                self._done[index] = row
+            out.append((self._pending.popleft(), ValidationResult(**self._done.pop(first))))
+        return out
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            self._jobs.put(None)
+            self._process.join(timeout=10.0)
+        if self._process.is_alive():
+            self._process.terminate()

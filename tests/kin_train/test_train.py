@@ -17,7 +17,7 @@ import robot
 from kin_train.config import from_dict, make_config, to_dict
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, CReLU, PaperActor, PaperCritic
-from kin_train.policy import CheckpointError, load_policy
+from kin_train.policy import CheckpointError, load_policy, policy_from_payload
 from tests.poses import COLLIDE
 
 R27 = robot.load_robot("humanoid27")
@@ -396,15 +396,23 @@ def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
     scores = iter([0.2, 0.1, 0.5, 0.6, 0.4, 0.3, 0.1, 0.0])
     judged = []
 
-    class FakeValidator:
+    class InlineWorker:  # the worker's interface, judged at once in this process
         def __init__(self, *a, **k):
+            self.done = []
+
+        def submit(self, updates, weights, payload):
+            judged.append({k: v.clone() for k, v in payload["actor_state"].items()})
+            self.done.append(((updates, weights, payload), validation.ValidationResult(
+                updates, next(scores), 0.0, 1.0, 0.0)))
+
+        def collect(self, keep=None):
+            out, self.done = self.done, []
+            return out
+
+        def close(self):
             pass
 
-        def __call__(self, actor, updates):
-            judged.append({k: v.clone() for k, v in actor.state_dict().items()})
-            return validation.ValidationResult(updates, next(scores), 0.0, 1.0, 0.0)
-
-    monkeypatch.setattr(validation, "Validator", FakeValidator)
+    monkeypatch.setattr(validation, "ValidationWorker", InlineWorker)
     snapshots = {}
     real_save = train_mod.atomic_torch_save
 
@@ -496,6 +504,38 @@ def test_csv_log_resume_relays_old_rows_by_name(tmp_path):
     rows = list(csv.DictReader(open(path)))
     assert [(r["updates"], r["weights"], r["success_1cm"]) for r in rows] == [
         ("50", "live", "0.25"), ("100", "live", "0.5"), ("150", "ema", "0.75")]
+
+
+def test_validation_worker_gives_the_validators_results_in_order():
+    """The worker process validates policy payloads as `Validator` does here, row for row,
+    hands the jobs back in submission order, and reports a failing job as an error."""
+    from kin_train.apg import APGTrainer
+    from kin_train.validation import ValidationWorker, Validator
+
+    cfg = make_config("default", {"env": {"num_envs": 4, "pool_size": 64},
+                                  "apg": {"horizon": 1, "compile": False, "hidden": (8,)}})
+    trainer = APGTrainer(cfg)
+    payloads = [trainer.policy("live")]
+    with torch.no_grad():  # a second, different set of weights
+        for p in trainer.actor.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    payloads.append(trainer.policy("live"))
+    inline = Validator(R27, 6, 5)
+    expected = [inline(policy_from_payload(p).actor, u).row() for u, p in enumerate(payloads)]
+    worker = ValidationWorker(R27, 6, 5)
+    try:
+        for u, p in enumerate(payloads):
+            worker.submit(u, f"w{u}", p)
+        got = worker.collect(keep=0)
+        assert worker.pending == 0
+        assert [(job[0], job[1]) for job, _ in got] == [(0, "w0"), (1, "w1")]
+        assert [res.row() for _, res in got] == expected
+        assert expected[0] != expected[1]  # the two weights are told apart
+        worker.submit(2, "broken", {"format": "nonsense"})
+        with pytest.raises(RuntimeError, match="not a policy file"):
+            worker.collect(keep=0)
+    finally:
+        worker.close()
 
 
 def test_validator_on_a_standing_still_policy():
