@@ -87,6 +87,8 @@ def _serve(robot: RobotModel, pairs: int, seed: int, device: str, jobs, results)
 
 class ValidationWorker:
     """`Validator` in a worker process: `submit` hands it a job and returns at once;
+    the worker judges the weights as the policy file runs them (`policy_from_payload`: with
+    the actor's collision repulsion, which training leaves off);
     `collect` gives back the finished jobs in the order they were submitted, each with its
     `ValidationResult`. The results are those of `Validator(robot, pairs, seed, device)` in
     this process (tests: equal row for row)."""

@@ -396,7 +396,8 @@ def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
     scores = iter([0.2, 0.1, 0.5, 0.6, 0.4, 0.3, 0.1, 0.0])
     judged = []
 
-    class InlineWorker:  # the worker's interface, judged at once in this process
+    class SlowWorker:  # the worker's interface, judged here; results only handed back when
+        #                  the loop waits for them (as from a worker that lags behind)
         def __init__(self, *a, **k):
             self.done = []
 
@@ -406,13 +407,14 @@ def test_validation_ships_the_best_policy(tmp_path, monkeypatch):
                 updates, next(scores), 0.0, 1.0, 0.0)))
 
         def collect(self, keep=None):
-            out, self.done = self.done, []
+            ready = 0 if keep is None else max(len(self.done) - keep, 0)
+            out, self.done = self.done[:ready], self.done[ready:]
             return out
 
         def close(self):
             pass
 
-    monkeypatch.setattr(validation, "ValidationWorker", InlineWorker)
+    monkeypatch.setattr(validation, "ValidationWorker", SlowWorker)
     snapshots = {}
     real_save = train_mod.atomic_torch_save
 
