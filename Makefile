@@ -13,8 +13,11 @@ ROBOT_DESCRIPTIONS ?= $(abspath ../shared/robots)
 export ROBOT_DESCRIPTIONS
 # per-robot file names: the project's own robot keeps the plain ones
 SUFFIX := $(if $(filter humanoid27,$(ROBOT)),,_$(notdir $(basename $(ROBOT))))
+# the ahead-of-time compiled step of one environment (kin_train.aot; about a minute); without
+# it a single environment steps eagerly
+AOT = $(PY) -m kin_train.aot || echo "kin_train.aot: no package built; one environment steps eagerly"
 
-.PHONY: install test test-all lint bench train eval transfer-test check-robot urdf clean
+.PHONY: install aot test test-all lint bench train eval transfer-test check-robot urdf clean
 
 install: $(STAMP)
 
@@ -23,7 +26,12 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
+	$(AOT)
 	touch $(STAMP)
+
+# (re)build it after a change of the code: a package is kept only for the code it was built from
+aot: install
+	$(AOT)
 
 test: install
 	$(PY) -m pytest -q

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from kin_train.aot import load_transition
 from kin_train.dynamics import MomentumZMP
 from kin_train.fk import float_rows_apply
 from kin_train.model import KinematicModel, KinematicState
@@ -157,10 +158,13 @@ class ReachEnv:
         self._transition = torch.compile(self._transition_tensors, dynamic=False) if compile \
             else self._transition_tensors
         self.device, self.dtype = self.model.device, self.model.dtype
-        self.generator = generator or torch.Generator(self.device).manual_seed(0)
-        n = self.cfg.num_envs
-        self.num_envs = n
+        self.num_envs = self.cfg.num_envs
         self.act_dim = model.n_joints
+        # one environment: its ahead-of-time compiled step when one was built for it
+        # (kin_train.aot), for inputs that need no gradient
+        self._aot = None if compile or self.num_envs != 1 else load_transition(self)
+        self.generator = generator or torch.Generator(self.device).manual_seed(0)
+        n = self.num_envs
         self.obs_dim = obs_dim(self.act_dim)
         self._steps_since_pool = 0
         self._refill_pool()
@@ -311,8 +315,13 @@ class ReachEnv:
         cfg = self.cfg
         mz = self.momentum
         momentum = (mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1) if mz is not None else None
+        action = action.to(self.dtype)
+        transition = self._transition
+        if self._aot is not None and not (torch.is_grad_enabled() and (
+                self.q.requires_grad or action.requires_grad or self.goals.requires_grad)):
+            transition = self._aot
         q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \
-            self._transition(self.q, action.to(self.dtype), self.goals, momentum)
+            transition(self.q, action, self.goals, momentum)
         if mz is not None:
             mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1 = next_momentum
         violation = collided | unstable

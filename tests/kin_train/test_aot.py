@@ -1,0 +1,94 @@
+"""The ahead-of-time compiled step of one environment (kin_train.aot) against the eager step.
+
+The package is built once into the cache (`make install` builds it; here it is built if
+missing, about a minute)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from kin_train import aot
+from kin_train.env import EnvConfig, ReachEnv
+from kin_train.model import KinematicModel
+from tests.poses import COLLIDE
+
+
+@pytest.fixture(scope="module")
+def env27(robot27):
+    env = ReachEnv(EnvConfig(num_envs=1, pool_size=64), torch.Generator().manual_seed(0),
+                   model=KinematicModel(robot27))
+    aot.build_transition(env)  # kept if it exists
+    return ReachEnv(EnvConfig(num_envs=1, pool_size=64), torch.Generator().manual_seed(0),
+                    model=KinematicModel(robot27))
+
+
+def test_the_compiled_step_equals_the_eager_one(env27, robot27):
+    """On random configurations and actions, a colliding pose and one tipped past the support
+    polygon, every output of the package equals the eager transition: the flags exactly, the
+    values to float32 rounding (5e-5 m: the SAT's edge axes divide by |a_i x b_j|, which
+    amplifies it; the float32 model is as close to the float64 one, test_model)."""
+    assert env27._aot is not None
+    g = torch.Generator().manual_seed(3)
+    lo, hi = env27.model.lower, env27.model.upper
+    qs = list(lo + (hi - lo) * torch.rand(24, 1, 13, generator=g))
+    qs.append(torch.as_tensor(COLLIDE, dtype=torch.float32).reshape(1, 13))
+    draws = lo + (hi - lo) * torch.rand(4096, 13, generator=g)
+    tipped = (env27.model(draws).margin < 0.0).nonzero()[0]  # ZMP outside the polygon
+    qs.append(draws[tipped])
+    seen = {"collided": False, "unstable": False, "free": False}
+    for q in qs:
+        action = 2 * torch.rand(1, 13, generator=g) - 1
+        goals = env27.model(q).hands + 0.05 * torch.randn(1, 2, 3, generator=g)
+        with torch.no_grad():
+            ref = env27._transition_tensors(q, action, goals)
+            got = env27._aot(q, action, goals)
+        for r, o in zip(ref[:-1], got[:-1]):
+            if isinstance(r, dict):
+                assert r.keys() == o.keys()
+                r, o = list(r.values()), list(o.values())
+            elif dataclasses.is_dataclass(r):
+                r = [getattr(r, f.name) for f in dataclasses.fields(r)]
+                o = [getattr(o, f.name) for f in dataclasses.fields(o)]
+            else:
+                r, o = [r], [o]
+            for a, b in zip(r, o):
+                assert a.dtype == b.dtype and a.shape == b.shape
+                if a.dtype == torch.bool:
+                    assert torch.equal(a, b)
+                else:
+                    torch.testing.assert_close(b, a, rtol=1e-5, atol=5e-5)
+        seen["collided"] |= bool(ref[3])
+        seen["unstable"] |= bool(ref[4])
+        seen["free"] |= not bool(ref[3] | ref[4])
+    assert all(seen.values()), seen  # every kind of step was compared
+
+
+def test_env_steps_through_the_package_only_where_it_fits(env27, robot27, monkeypatch):
+    """The step takes the package for inputs without gradient; with gradient it stays eager,
+    and an env whose transition differs (another reward weight, two envs) has none."""
+    calls = []
+    real = env27._aot
+    monkeypatch.setattr(env27, "_aot", lambda *a: calls.append(1) or real(*a))
+    with torch.no_grad():
+        env27.step(torch.zeros(1, 13))
+    assert calls == [1]
+    env27.step(torch.zeros(1, 13, requires_grad=True))
+    assert calls == [1]
+    model = env27.model
+    assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, alpha=5.0), model=model)._aot is None
+    assert ReachEnv(EnvConfig(num_envs=2, pool_size=8), model=model)._aot is None
+
+
+def test_a_package_is_keyed_by_everything_its_step_depends_on(env27, monkeypatch):
+    """Another robot, dtype, reward setting, source or torch version gives another file."""
+    base = aot.transition_path(env27)
+    other_cfg = ReachEnv(EnvConfig(num_envs=1, pool_size=8, tolerance=0.02), model=env27.model)
+    assert aot.transition_path(other_cfg) != base
+    monkeypatch.setattr(aot, "source_hash", lambda: "edited")
+    assert aot.transition_path(env27) != base
+    monkeypatch.undo()
+    monkeypatch.setattr(aot.torch, "__version__", "0.0")
+    assert aot.transition_path(env27) != base
