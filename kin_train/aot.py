@@ -33,8 +33,9 @@ import torch
 if TYPE_CHECKING:
     from kin_train.env import ReachEnv
 
-#: The EnvConfig fields the transition depends on (the rest steer episodes, resets, pools).
-TRANSITION_FIELDS = ("alpha", "lam", "beta", "tolerance", "min_margin", "zmp")
+#: The EnvConfig fields a step's pure part depends on (the rest steer resets and pools).
+STEP_FIELDS = ("alpha", "lam", "beta", "tolerance", "min_margin", "zmp", "episode_length",
+               "terminate_on_violation")
 _PACKAGES = ("kin_train", "robot")
 
 
@@ -57,39 +58,43 @@ def source_hash() -> str:
     return h.hexdigest()
 
 
-def transition_key(env: ReachEnv) -> dict:
-    """Everything the compiled transition of `env` depends on."""
-    return {"kind": "transition", "robot_hash": env.model.robot.hash,
+def step_key(env: ReachEnv) -> dict:
+    """Everything the compiled step of `env` depends on."""
+    return {"kind": "step", "robot_hash": env.model.robot.hash,
             "dtype": str(env.dtype).removeprefix("torch."), "num_envs": env.num_envs,
-            "kappa": env.kappa, **{k: getattr(env.cfg, k) for k in TRANSITION_FIELDS},
+            "kappa": env.kappa, **{k: getattr(env.cfg, k) for k in STEP_FIELDS},
             "torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability(),
             "source": source_hash()}
 
 
-def transition_path(env: ReachEnv) -> Path:
-    """The package file of `env`'s transition."""
-    key = json.dumps(transition_key(env), sort_keys=True)
+def step_path(env: ReachEnv) -> Path:
+    """The package file of `env`'s step."""
+    key = json.dumps(step_key(env), sort_keys=True)
     digest = hashlib.sha256(key.encode()).hexdigest()[:20]
     return cache_dir() / f"{_stem(env)}-{digest}.pt2"
 
 
 def _stem(env: ReachEnv) -> str:
-    return f"{env.model.robot.name}-{str(env.dtype).removeprefix('torch.')}-transition"
+    return f"{env.model.robot.name}-{str(env.dtype).removeprefix('torch.')}-step"
 
 
-class _Transition(torch.nn.Module):
-    """`ReachEnv._transition_tensors` without the momentum ZMP, its outputs as a flat tuple
-    (see `_unflatten`)."""
+class _Step(torch.nn.Module):
+    """The pure part of `ReachEnv.step` without the momentum ZMP (`_transition_tensors`, then
+    `_bookkeeping` and the reached hands), its outputs as a flat tuple (see `_unflatten`)."""
 
     def __init__(self, env: ReachEnv):
         super().__init__()
         self.env = env
 
-    def forward(self, q: torch.Tensor, action: torch.Tensor, goals: torch.Tensor):
+    def forward(self, q: torch.Tensor, action: torch.Tensor, goals: torch.Tensor,
+                t: torch.Tensor, episode_return: torch.Tensor):
+        env = self.env
         q, state, dist, collided, unstable, terms, reward, obs, margin, _ = \
-            self.env._transition_tensors(q, action, goals)
+            env._transition_tensors(q, action, goals)
+        rest = env._bookkeeping(t, episode_return, reward, collided, unstable)
         return (q, *(getattr(state, f) for f in _STATE_FIELDS), dist, collided, unstable,
-                *(terms[k] for k in _TERMS), reward, obs, margin)
+                *(terms[k] for k in _TERMS), reward, obs, margin, *rest,
+                dist < env.cfg.tolerance)
 
 
 _STATE_FIELDS = ("hands", "spine_top", "com", "zmp", "margin", "pair_depth")
@@ -97,7 +102,8 @@ _TERMS = ("reach", "violation", "hand_bonus", "success")
 
 
 def _unflatten(flat: list[torch.Tensor]):
-    """The flat outputs of `_Transition` as `_transition_tensors` returns them."""
+    """The flat outputs of `_Step`: the outputs of `_transition_tensors` but the momentum
+    state, then t, the return, terminated, truncated and reached."""
     from kin_train.model import KinematicState
 
     s = len(_STATE_FIELDS)
@@ -105,13 +111,13 @@ def _unflatten(flat: list[torch.Tensor]):
     dist, collided, unstable = flat[1 + s:4 + s]
     terms = dict(zip(_TERMS, flat[4 + s:8 + s]))
     reward, obs, margin = flat[8 + s:11 + s]
-    return q, state, dist, collided, unstable, terms, reward, obs, margin, None
+    return (q, state, dist, collided, unstable, terms, reward, obs, margin, *flat[11 + s:])
 
 
-def build_transition(env: ReachEnv, force: bool = False) -> Path:
-    """Export `env`'s transition and compile it into its package (about a minute for
-    humanoid27); an existing package is kept unless `force`."""
-    path = transition_path(env)
+def build_step(env: ReachEnv, force: bool = False) -> Path:
+    """Export `env`'s step and compile it into its package (about a minute for humanoid27);
+    an existing package is kept unless `force`."""
+    path = step_path(env)
     if path.exists() and not force:
         return path
     if env.momentum is not None or env.device.type != "cpu":
@@ -123,13 +129,14 @@ def build_transition(env: ReachEnv, force: bool = False) -> Path:
 
     n, dtype = env.num_envs, env.dtype
     example = (torch.zeros(n, env.act_dim, dtype=dtype), torch.zeros(n, env.act_dim, dtype=dtype),
-               torch.zeros(n, 2, 3, dtype=dtype))
+               torch.zeros(n, 2, 3, dtype=dtype), torch.zeros(n, dtype=torch.long),
+               torch.zeros(n, dtype=dtype))
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.pt2")
     try:
         with warnings.catch_warnings():  # torch's own deprecations, not ours to fix
             warnings.simplefilter("ignore", FutureWarning)
-            exported = torch.export.export(_Transition(env), example, strict=False)
+            exported = torch.export.export(_Step(env), example, strict=False)
             torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp))
         os.replace(tmp, path)  # atomic: a reader sees the whole package or none
     finally:
@@ -143,23 +150,22 @@ def build_transition(env: ReachEnv, force: bool = False) -> Path:
 _LOADED: dict[Path, object] = {}
 
 
-def load_transition(env: ReachEnv) -> Callable | None:
-    """`env`'s compiled transition `(q, action, goals, momentum=None) -> the outputs of
-    `_transition_tensors`` if its package exists, else None."""
+def load_step(env: ReachEnv) -> Callable | None:
+    """`env`'s compiled step `(q, action, goals, t, episode_return) -> the outputs of
+    `_unflatten`` if its package exists, else None."""
     if env.momentum is not None or env.device.type != "cpu":
         return None
-    path = transition_path(env)
+    path = step_path(env)
     if path not in _LOADED:
         if not path.exists():
             return None
         _LOADED[path] = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1, -1)
     loader = _LOADED[path]
 
-    def transition(q: torch.Tensor, action: torch.Tensor, goals: torch.Tensor,
-                   momentum: tuple | None = None):
-        return _unflatten(loader.run([q.contiguous(), action.contiguous(), goals.contiguous()]))
+    def step(*inputs: torch.Tensor):
+        return _unflatten(loader.run([x.contiguous() for x in inputs]))
 
-    return transition
+    return step
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -178,14 +184,14 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.robot:
         model = KinematicModel(load_robot(name), dtype=getattr(torch, args.dtype))
         env = ReachEnv(EnvConfig(num_envs=1, pool_size=1), model=model)
-        path = transition_path(env)
+        path = step_path(env)
         if path.exists() and not args.force:
             print(f"{model.robot.name}: {path} is up to date")
             continue
         print(f"{model.robot.name}: compiling one environment's step (about a minute) ...",
               flush=True)
         start = time.perf_counter()
-        build_transition(env, force=args.force)
+        build_step(env, force=args.force)
         print(f"{model.robot.name}: wrote {path} in {time.perf_counter() - start:.0f} s")
     return 0
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
-from kin_train.aot import load_transition
+from kin_train.aot import load_step
 from kin_train.dynamics import MomentumZMP
 from kin_train.fk import float_rows_apply
 from kin_train.model import KinematicModel, KinematicState
@@ -162,7 +162,7 @@ class ReachEnv:
         self.act_dim = model.n_joints
         # one environment: its ahead-of-time compiled step when one was built for it
         # (kin_train.aot), for inputs that need no gradient
-        self._aot = None if compile or self.num_envs != 1 else load_transition(self)
+        self._aot = None if compile or self.num_envs != 1 else load_step(self)
         self.generator = generator or torch.Generator(self.device).manual_seed(0)
         n = self.num_envs
         self.obs_dim = obs_dim(self.act_dim)
@@ -303,6 +303,17 @@ class ReachEnv:
         obs = build_observation(q, state.hands, goals, collided, unstable, state.spine_top)
         return q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum
 
+    def _bookkeeping(self, t: torch.Tensor, episode_return: torch.Tensor, reward: torch.Tensor,
+                     collided: torch.Tensor, unstable: torch.Tensor):
+        """The rest of a step's pure part: the step counters `t (N,)` and returns after the
+        step, `terminated` and `truncated (N,)`."""
+        cfg = self.cfg
+        t = t + 1
+        terminated = (collided | unstable) if cfg.terminate_on_violation \
+            else torch.zeros_like(collided)
+        truncated = (t >= cfg.episode_length) & ~terminated
+        return t, episode_return + reward, terminated, truncated
+
     def step(self, action: torch.Tensor):
         """Advance all N environments by one control period.
 
@@ -316,21 +327,21 @@ class ReachEnv:
         mz = self.momentum
         momentum = (mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1) if mz is not None else None
         action = action.to(self.dtype)
-        transition = self._transition
         if self._aot is not None and not (torch.is_grad_enabled() and (
                 self.q.requires_grad or action.requires_grad or self.goals.requires_grad)):
-            transition = self._aot
-        q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \
-            transition(self.q, action, self.goals, momentum)
-        if mz is not None:
-            mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1 = next_momentum
-        violation = collided | unstable
-        self.q, self.state = q, state
-        self.t = self.t + 1
-        self.episode_return = self.episode_return + reward
-        terminated = violation if cfg.terminate_on_violation else torch.zeros_like(violation)
-        truncated = (self.t >= cfg.episode_length) & ~terminated
-        info = {**terms, "dist": dist, "reached": dist < cfg.tolerance, "collided": collided,
+            (q, state, dist, collided, unstable, terms, reward, obs, margin, t, ret, terminated,
+             truncated, reached) = self._aot(self.q, action, self.goals, self.t,
+                                             self.episode_return)
+        else:
+            q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \
+                self._transition(self.q, action, self.goals, momentum)
+            if mz is not None:
+                mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1 = next_momentum
+            t, ret, terminated, truncated = self._bookkeeping(
+                self.t, self.episode_return, reward, collided, unstable)
+            reached = dist < cfg.tolerance
+        self.q, self.state, self.t, self.episode_return = q, state, t, ret
+        info = {**terms, "dist": dist, "reached": reached, "collided": collided,
                 "unstable": unstable, "margin": margin}
         self.obs = obs
         if cfg.auto_reset:

@@ -20,14 +20,15 @@ from tests.poses import COLLIDE
 def env27(robot27):
     env = ReachEnv(EnvConfig(num_envs=1, pool_size=64), torch.Generator().manual_seed(0),
                    model=KinematicModel(robot27))
-    aot.build_transition(env)  # kept if it exists
+    aot.build_step(env)  # kept if it exists
     return ReachEnv(EnvConfig(num_envs=1, pool_size=64), torch.Generator().manual_seed(0),
                     model=KinematicModel(robot27))
 
 
 def test_the_compiled_step_equals_the_eager_one(env27, robot27):
     """On random configurations and actions, a colliding pose and one tipped past the support
-    polygon, every output of the package equals the eager transition: the flags exactly, the
+    polygon, every output of the package equals the eager step's (`_transition_tensors`,
+    `_bookkeeping`, the reached hands): counters and flags exactly, the
     values to float32 rounding (5e-5 m: the SAT's edge axes divide by |a_i x b_j|, which
     amplifies it; the float32 model is as close to the float64 one, test_model)."""
     assert env27._aot is not None
@@ -42,10 +43,15 @@ def test_the_compiled_step_equals_the_eager_one(env27, robot27):
     for q in qs:
         action = 2 * torch.rand(1, 13, generator=g) - 1
         goals = env27.model(q).hands + 0.05 * torch.randn(1, 2, 3, generator=g)
+        t = torch.randint(env27.cfg.episode_length, (1,), generator=g)
+        ret = torch.randn(1, generator=g)
         with torch.no_grad():
             ref = env27._transition_tensors(q, action, goals)
-            got = env27._aot(q, action, goals)
-        for r, o in zip(ref[:-1], got[:-1]):
+            ref = (*ref[:-1], *env27._bookkeeping(t, ret, ref[6], ref[3], ref[4]),
+                   ref[2] < env27.cfg.tolerance)
+            got = env27._aot(q, action, goals, t, ret)
+        assert len(got) == len(ref)
+        for r, o in zip(ref, got):
             if isinstance(r, dict):
                 assert r.keys() == o.keys()
                 r, o = list(r.values()), list(o.values())
@@ -56,7 +62,7 @@ def test_the_compiled_step_equals_the_eager_one(env27, robot27):
                 r, o = [r], [o]
             for a, b in zip(r, o):
                 assert a.dtype == b.dtype and a.shape == b.shape
-                if a.dtype == torch.bool:
+                if not a.is_floating_point():
                     assert torch.equal(a, b)
                 else:
                     torch.testing.assert_close(b, a, rtol=1e-5, atol=5e-5)
@@ -68,7 +74,8 @@ def test_the_compiled_step_equals_the_eager_one(env27, robot27):
 
 def test_env_steps_through_the_package_only_where_it_fits(env27, robot27, monkeypatch):
     """The step takes the package for inputs without gradient; with gradient it stays eager,
-    and an env whose transition differs (another reward weight, two envs) has none."""
+    and an env whose step differs (another reward weight or episode length, two envs) has
+    none."""
     calls = []
     real = env27._aot
     monkeypatch.setattr(env27, "_aot", lambda *a: calls.append(1) or real(*a))
@@ -79,16 +86,18 @@ def test_env_steps_through_the_package_only_where_it_fits(env27, robot27, monkey
     assert calls == [1]
     model = env27.model
     assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, alpha=5.0), model=model)._aot is None
+    assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, episode_length=20),
+                    model=model)._aot is None
     assert ReachEnv(EnvConfig(num_envs=2, pool_size=8), model=model)._aot is None
 
 
 def test_a_package_is_keyed_by_everything_its_step_depends_on(env27, monkeypatch):
     """Another robot, dtype, reward setting, source or torch version gives another file."""
-    base = aot.transition_path(env27)
+    base = aot.step_path(env27)
     other_cfg = ReachEnv(EnvConfig(num_envs=1, pool_size=8, tolerance=0.02), model=env27.model)
-    assert aot.transition_path(other_cfg) != base
+    assert aot.step_path(other_cfg) != base
     monkeypatch.setattr(aot, "source_hash", lambda: "edited")
-    assert aot.transition_path(env27) != base
+    assert aot.step_path(env27) != base
     monkeypatch.undo()
     monkeypatch.setattr(aot.torch, "__version__", "0.0")
-    assert aot.transition_path(env27) != base
+    assert aot.step_path(env27) != base
