@@ -34,8 +34,7 @@ if TYPE_CHECKING:
     from kin_train.env import ReachEnv
 
 #: The EnvConfig fields a step's pure part depends on (the rest steer resets and pools).
-STEP_FIELDS = ("alpha", "lam", "beta", "tolerance", "min_margin", "zmp", "episode_length",
-               "terminate_on_violation")
+STEP_FIELDS = ("alpha", "lam", "beta", "tolerance", "min_margin", "zmp")
 _PACKAGES = ("kin_train", "robot")
 
 
@@ -79,8 +78,8 @@ def _stem(env: ReachEnv) -> str:
 
 
 class _Step(torch.nn.Module):
-    """The pure part of `ReachEnv.step` without the momentum ZMP (`_transition_tensors`, then
-    `_bookkeeping` and the reached hands), its outputs as a flat tuple (see `_unflatten`)."""
+    """The pure part of `ReachEnv.step` without the momentum ZMP (`_transition_tensors`, the
+    counters and the reached hands), its outputs as a flat tuple (see `_unflatten`)."""
 
     def __init__(self, env: ReachEnv):
         super().__init__()
@@ -91,9 +90,8 @@ class _Step(torch.nn.Module):
         env = self.env
         q, state, dist, collided, unstable, terms, reward, obs, margin, _ = \
             env._transition_tensors(q, action, goals)
-        rest = env._bookkeeping(t, episode_return, reward, collided, unstable)
         return (q, *(getattr(state, f) for f in _STATE_FIELDS), dist, collided, unstable,
-                *(terms[k] for k in _TERMS), reward, obs, margin, *rest,
+                *(terms[k] for k in _TERMS), reward, obs, margin, t + 1, episode_return + reward,
                 dist < env.cfg.tolerance)
 
 
@@ -103,7 +101,7 @@ _TERMS = ("reach", "violation", "hand_bonus", "success")
 
 def _unflatten(flat: list[torch.Tensor]):
     """The flat outputs of `_Step`: the outputs of `_transition_tensors` but the momentum
-    state, then t, the return, terminated, truncated and reached."""
+    state, then the counters t and return after the step and the reached hands."""
     from kin_train.model import KinematicState
 
     s = len(_STATE_FIELDS)

@@ -303,16 +303,12 @@ class ReachEnv:
         obs = build_observation(q, state.hands, goals, collided, unstable, state.spine_top)
         return q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum
 
-    def _bookkeeping(self, t: torch.Tensor, episode_return: torch.Tensor, reward: torch.Tensor,
-                     collided: torch.Tensor, unstable: torch.Tensor):
-        """The rest of a step's pure part: the step counters `t (N,)` and returns after the
-        step, `terminated` and `truncated (N,)`."""
+    def _ends(self, t: torch.Tensor, collided: torch.Tensor, unstable: torch.Tensor):
+        """`terminated` and `truncated (N,)` after a step, from the counters `t (N,)` after it."""
         cfg = self.cfg
-        t = t + 1
         terminated = (collided | unstable) if cfg.terminate_on_violation \
             else torch.zeros_like(collided)
-        truncated = (t >= cfg.episode_length) & ~terminated
-        return t, episode_return + reward, terminated, truncated
+        return terminated, (t >= cfg.episode_length) & ~terminated
 
     def step(self, action: torch.Tensor):
         """Advance all N environments by one control period.
@@ -329,18 +325,16 @@ class ReachEnv:
         action = action.to(self.dtype)
         if self._aot is not None and not (torch.is_grad_enabled() and (
                 self.q.requires_grad or action.requires_grad or self.goals.requires_grad)):
-            (q, state, dist, collided, unstable, terms, reward, obs, margin, t, ret, terminated,
-             truncated, reached) = self._aot(self.q, action, self.goals, self.t,
-                                             self.episode_return)
+            (q, state, dist, collided, unstable, terms, reward, obs, margin, t, ret,
+             reached) = self._aot(self.q, action, self.goals, self.t, self.episode_return)
         else:
             q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \
                 self._transition(self.q, action, self.goals, momentum)
             if mz is not None:
                 mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1 = next_momentum
-            t, ret, terminated, truncated = self._bookkeeping(
-                self.t, self.episode_return, reward, collided, unstable)
-            reached = dist < cfg.tolerance
+            t, ret, reached = self.t + 1, self.episode_return + reward, dist < cfg.tolerance
         self.q, self.state, self.t, self.episode_return = q, state, t, ret
+        terminated, truncated = self._ends(t, collided, unstable)
         info = {**terms, "dist": dist, "reached": reached, "collided": collided,
                 "unstable": unstable, "margin": margin}
         self.obs = obs

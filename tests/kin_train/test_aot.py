@@ -27,8 +27,8 @@ def env27(robot27):
 
 def test_the_compiled_step_equals_the_eager_one(env27, robot27):
     """On random configurations and actions, a colliding pose and one tipped past the support
-    polygon, every output of the package equals the eager step's (`_transition_tensors`,
-    `_bookkeeping`, the reached hands): counters and flags exactly, the
+    polygon, every output of the package equals the eager step's (`_transition_tensors`, the
+    counters, the reached hands): counters and flags exactly, the
     values to float32 rounding (5e-5 m: the SAT's edge axes divide by |a_i x b_j|, which
     amplifies it; the float32 model is as close to the float64 one, test_model)."""
     assert env27._aot is not None
@@ -47,8 +47,7 @@ def test_the_compiled_step_equals_the_eager_one(env27, robot27):
         ret = torch.randn(1, generator=g)
         with torch.no_grad():
             ref = env27._transition_tensors(q, action, goals)
-            ref = (*ref[:-1], *env27._bookkeeping(t, ret, ref[6], ref[3], ref[4]),
-                   ref[2] < env27.cfg.tolerance)
+            ref = (*ref[:-1], t + 1, ret + ref[6], ref[2] < env27.cfg.tolerance)
             got = env27._aot(q, action, goals, t, ret)
         assert len(got) == len(ref)
         for r, o in zip(ref, got):
@@ -74,8 +73,8 @@ def test_the_compiled_step_equals_the_eager_one(env27, robot27):
 
 def test_env_steps_through_the_package_only_where_it_fits(env27, robot27, monkeypatch):
     """The step takes the package for inputs without gradient; with gradient it stays eager,
-    and an env whose step differs (another reward weight or episode length, two envs) has
-    none."""
+    and an env whose step differs (another reward weight, two envs) has none; one that only
+    ends its episodes otherwise (no termination, as rollouts run) shares it."""
     calls = []
     real = env27._aot
     monkeypatch.setattr(env27, "_aot", lambda *a: calls.append(1) or real(*a))
@@ -86,8 +85,8 @@ def test_env_steps_through_the_package_only_where_it_fits(env27, robot27, monkey
     assert calls == [1]
     model = env27.model
     assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, alpha=5.0), model=model)._aot is None
-    assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, episode_length=20),
-                    model=model)._aot is None
+    assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, terminate_on_violation=False),
+                    model=model)._aot is not None
     assert ReachEnv(EnvConfig(num_envs=2, pool_size=8), model=model)._aot is None
 
 
@@ -101,3 +100,25 @@ def test_a_package_is_keyed_by_everything_its_step_depends_on(env27, monkeypatch
     monkeypatch.undo()
     monkeypatch.setattr(aot.torch, "__version__", "0.0")
     assert aot.step_path(env27) != base
+
+
+def test_episodes_through_the_package_are_the_eager_ones(env27, robot27):
+    """300 steps of random actions with auto-reset, one env through the package and one
+    eager, from the same generator: the same episodes (ends, resets, counters) and the same
+    observations and rewards to float32 rounding."""
+    envs = [ReachEnv(EnvConfig(num_envs=1, pool_size=64), torch.Generator().manual_seed(5),
+                     model=KinematicModel(robot27)) for _ in range(2)]
+    assert envs[0]._aot is not None
+    envs[1]._aot = None
+    g = torch.Generator().manual_seed(6)
+    ends = 0
+    with torch.no_grad():
+        for _ in range(300):
+            action = 2 * torch.rand(1, 13, generator=g) - 1
+            (o0, r0, te0, tr0, i0), (o1, r1, te1, tr1, i1) = (e.step(action) for e in envs)
+            assert torch.equal(te0, te1) and torch.equal(tr0, tr1)
+            assert torch.equal(i0["episode_length"], i1["episode_length"])
+            torch.testing.assert_close(o0, o1, rtol=1e-5, atol=5e-5)
+            torch.testing.assert_close(r0, r1, rtol=1e-5, atol=1e-3)
+            ends += int(te0 | tr0)
+    assert ends >= 3  # episodes ended and were reset on the way
