@@ -27,9 +27,12 @@ from robot import RobotModel, load_robot
 from robot.cli import add_robot_argument
 
 
-def bench_env(robot: RobotModel, n: int, compile: bool, seconds: float) -> float:
+def bench_env(robot: RobotModel, n: int, compile: bool, seconds: float,
+              aot: bool = True) -> float:
     env = ReachEnv(EnvConfig(num_envs=n, pool_size=4096), torch.Generator().manual_seed(0),
                    model=KinematicModel(robot), compile=compile)
+    if not aot:  # the eager step where a compiled package would serve (kin_train.aot)
+        env._aot = None
     g = torch.Generator().manual_seed(1)
     actions = torch.rand(16, n, robot.n, generator=g) * 2 - 1
     with torch.no_grad():
@@ -101,16 +104,20 @@ def main() -> None:
                "date": time.strftime("%Y-%m-%d"), "checked_pairs": model.n_pairs}
     results["mujoco_loop_configs_per_s"] = bench_mujoco(robot, args.seconds)
     results["fcl_configs_per_s"] = bench_fcl(model, args.seconds)
-    eager, compiled = {}, {}
+    eager, compiled, plain = {}, {}, {}
     for n in args.sizes:
         eager[str(n)] = bench_env(robot, n, False, args.seconds)
         compiled[str(n)] = bench_env(robot, n, True, args.seconds)
         print(f"N={n:6d}  eager {eager[str(n)]:12,.0f}  compiled {compiled[str(n)]:12,.0f} "
               "env-steps/s", flush=True)
+        if n == 1:  # "eager" at N = 1 steps through the compiled package where it is built
+            plain[str(n)] = bench_env(robot, n, False, args.seconds, aot=False)
+            print(f"N={n:6d}  eager without the package {plain[str(n)]:12,.0f}", flush=True)
     best = {n: max(eager[n], compiled[n]) for n in eager}
     results["env_steps_per_s"] = best
     results["env_steps_per_s_eager"] = eager
     results["env_steps_per_s_compiled"] = compiled
+    results["env_steps_per_s_eager_without_package"] = plain
     top = str(max(args.sizes))
     results["env_vs_mujoco_ratio"] = best[top] / results["mujoco_loop_configs_per_s"]
     results["env_vs_fcl_ratio"] = best[top] / results["fcl_configs_per_s"]

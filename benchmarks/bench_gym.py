@@ -3,7 +3,8 @@
     python benchmarks/bench_gym.py [--robot NAME] [--threads 1] [--out benchmarks/results_gym.json]
 
 - single: `gym.make("HumanoidMultiIK-v0")` (with Gymnasium's default wrappers), one robot,
-  eager, random actions, reset when an episode ends (resets are timed too);
+  random actions, reset when an episode ends (resets are timed too); with the compiled step
+  of `kin_train.aot` where its package is built, and without it (eager);
 - vector: `gym.make_vec("HumanoidMultiIK-v0", num_envs=16)` (the batched vector env,
   NextStep autoreset), env steps/s = vector steps x 16;
 - sync: `gym.make_vec(..., vectorization_mode="sync")`, 16 single envs one after the other,
@@ -29,8 +30,10 @@ from kin_train.gym_env import ENV_ID
 from robot import DEFAULT_ROBOT
 
 
-def bench_single(robot: str, seconds: float) -> float:
+def bench_single(robot: str, seconds: float, aot: bool = True) -> float:
     env = gym.make(ENV_ID, robot=robot)
+    if not aot:  # the eager step, for comparison (kin_train.aot)
+        env.unwrapped._batch.env._aot = None
     env.reset(seed=0)
     env.action_space.seed(0)
     for _ in range(10):  # warm-up
@@ -79,6 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     result = {
         "single_steps_per_s": bench_single(args.robot, args.seconds),
+        "single_steps_per_s_without_package": bench_single(args.robot, args.seconds, aot=False),
         "vector_env_steps_per_s": bench_vector(args.robot, args.num_envs, args.seconds,
                                                "vector_entry_point"),
         "sync_env_steps_per_s": bench_vector(args.robot, args.num_envs, args.seconds, "sync"),

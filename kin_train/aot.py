@@ -4,15 +4,15 @@ Eagerly, one step of a single environment (N = 1) is some 300 small tensor opera
 0.7 ms of dispatch for microseconds of arithmetic. `torch.compile` removes the dispatch but
 compiles for minutes on the first call. An AOTInductor package is the same compiled step
 built once, ahead of time, into a shared library that loads in milliseconds and runs without
-Python in between (about 50 µs for humanoid27's transition on one AVX2 core).
+Python in between (about 50 µs for humanoid27's step on one AVX2 core).
 
     python -m kin_train.aot                     # build humanoid27's package (make install does)
     python -m kin_train.aot --robot unitree_g1  # another robot's
 
 `ReachEnv` with one environment on the CPU uses the package whose key matches it (robot,
 dtype, the reward's settings, the project's source and torch's version) when its inputs need
-no gradient, else its eager step; nothing else changes (tests: equal to the eager step). The
-packages live in `$HUMANOID_MULTI_IK_AOT_DIR`, default `~/.cache/humanoid_multi_ik/aot`.
+no gradient, else its eager step; nothing else changes (tests: equal to the eager step, whole
+episodes included). The packages live in `$HUMANOID_MULTI_IK_AOT_DIR`, default `~/.cache/humanoid_multi_ik/aot`.
 """
 
 from __future__ import annotations
