@@ -10,9 +10,12 @@ fallback pays); `warm` is the median of further solves of fresh pairs of the sam
 `--repeats` of them, and at least `--min-pairs` pairs in all (100 single-pair queries: one
 pair's time depends on how many steps it takes, so three would be a draw of three).
 `cold_start_s` (first row of each solver) is a new Python process with an empty
-torch.compile cache: imports, loading, one pair solved. The policy solvers run eagerly (no torch.compile: a compile costs minutes once
-per batch size, see docs/evaluation.md). Pairs are drawn from a goal set of the robot with a
-seed the evaluation sets do not use. Figures are ms per query (the whole batch) and per pair.
+torch.compile cache: imports, loading, one pair solved. At N = 1 the rollouts step through the
+single environment's compiled package (kin_train.aot) where it is built; `..._eager_step`
+repeats the warm queries and the cold start without it. The policy solvers run eagerly (no
+torch.compile: a compile costs minutes once per batch size, see docs/evaluation.md). Pairs
+are drawn from a goal set of the robot with a seed the evaluation sets do not use. Figures are
+ms per query (the whole batch) and per pair.
 """
 
 from __future__ import annotations
@@ -37,7 +40,6 @@ from kin_train.solvers import make_solver
 from robot import load_robot
 from robot.cli import add_robot_argument
 
-
 COLD_START = """
 import time
 t0 = time.perf_counter()
@@ -54,12 +56,16 @@ print(time.perf_counter() - t0)
 """
 
 
-def cold_start(name: str, robot: str, q: np.ndarray, g: np.ndarray) -> float:
+def cold_start(name: str, robot: str, q: np.ndarray, g: np.ndarray,
+               package: bool = True) -> float:
     """Seconds from a new process's start to one solved pair: imports, loading, the solve,
-    with an empty TORCHINDUCTOR_CACHE_DIR (a warm compile cache does not count)."""
+    with an empty TORCHINDUCTOR_CACHE_DIR (a warm compile cache does not count); without
+    `package`, also without the single environment's compiled step (kin_train.aot)."""
     with tempfile.TemporaryDirectory() as tmp:
         np.savez(Path(tmp) / "pair.npz", q=q[None], g=g[None])
         env = os.environ | {"TORCHINDUCTOR_CACHE_DIR": str(Path(tmp) / "inductor")}
+        if not package:
+            env["HUMANOID_MULTI_IK_AOT_DIR"] = str(Path(tmp) / "no_packages")
         out = subprocess.run([sys.executable, "-c", COLD_START, name, robot,
                               str(Path(tmp) / "pair.npz")], env=env, check=True,
                              capture_output=True, text=True)
@@ -108,8 +114,22 @@ def main() -> None:
                    "warm_ms_per_query": round(med * 1e3, 2),
                    "warm_ms_per_pair": round(med * 1e3 / n, 3),
                    "first_solve_time_s": round(r.solve_time_s, 3)}
+            if n == 1 and name != "mink":  # the same queries with the step eager
+                with tempfile.TemporaryDirectory() as empty:
+                    os.environ["HUMANOID_MULTI_IK_AOT_DIR"] = empty
+                    try:
+                        eager = []
+                        for k in range(1, queries(n) + 1):
+                            t1 = time.perf_counter()
+                            solver.solve(q_all[k:k + 1], g_all[k:k + 1])
+                            eager.append(time.perf_counter() - t1)
+                    finally:
+                        del os.environ["HUMANOID_MULTI_IK_AOT_DIR"]
+                row["warm_ms_per_query_eager_step"] = round(statistics.median(eager) * 1e3, 2)
             if n == args.sizes[0]:
                 row["cold_start_s"] = cold_start(name, args.robot, q_all[0], g_all[0])
+                row["cold_start_s_eager_step"] = cold_start(name, args.robot, q_all[0],
+                                                            g_all[0], package=False)
             rows.append(row)
             print(json.dumps(row), flush=True)
     out = {"robot": robot.name, "date": time.strftime("%Y-%m-%d"),

@@ -12,7 +12,8 @@ Python in between (about 50 µs for humanoid27's step on one AVX2 core).
 `ReachEnv` with one environment on the CPU uses the package whose key matches it (robot,
 dtype, the reward's settings, the project's source and torch's version) when its inputs need
 no gradient, else its eager step; nothing else changes (tests: equal to the eager step, whole
-episodes included). The packages live in `$HUMANOID_MULTI_IK_AOT_DIR`, default `~/.cache/humanoid_multi_ik/aot`.
+episodes included). The packages live in `$HUMANOID_MULTI_IK_AOT_DIR`, default
+`~/.cache/humanoid_multi_ik/aot`.
 """
 
 from __future__ import annotations

@@ -17,8 +17,7 @@ from pathlib import Path
 import torch
 
 from kin_train.collision import CollisionBoxes
-from kin_train.fk import (FastFK, Pose, Scalar, add, build_chain, float_rows_apply, mul,
-                          reference_link_poses)
+from kin_train.fk import FastFK, Pose, Scalar, add, build_chain, float_rows_apply, mul, reference_link_poses
 from robot import RobotModel, load_robot
 
 

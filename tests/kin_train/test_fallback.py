@@ -7,8 +7,14 @@ import pytest
 import torch
 
 import robot
-from kin_train.deploy.fallback import (ConfigurationPool, connect_via, segment_points,
-                                       segment_steps, segments_valid, with_fallback)
+from kin_train.deploy.fallback import (
+    ConfigurationPool,
+    connect_via,
+    segment_points,
+    segment_steps,
+    segments_valid,
+    with_fallback,
+)
 from kin_train.goals import generate_goal_set
 from kin_train.metrics import evaluate_path
 

@@ -278,7 +278,6 @@ def test_dynamics_only_tables_override_and_stay_out_of_the_hash(tmp_path):
     """[effort_limits] and [servo] reach the MuJoCo servos and leave the robot's hash (and so
     its trained policies) as they are; [velocity_limits] is part of it."""
     from dyn_test.scene import SceneConfig, ServoRole
-
     from robot.config import SERVO_FIELDS
 
     assert set(SERVO_FIELDS) == {f.name for f in dataclasses.fields(ServoRole)}
