@@ -25,6 +25,7 @@ import json
 import os
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -122,8 +123,6 @@ def build_step(env: ReachEnv, force: bool = False) -> Path:
     if env.momentum is not None or env.device.type != "cpu":
         raise ValueError("kin_train.aot: packages are built for the quasi-static ZMP on the "
                          "CPU only")
-    import warnings
-
     import torch._inductor
 
     n, dtype = env.num_envs, env.dtype
@@ -146,7 +145,7 @@ def build_step(env: ReachEnv, force: bool = False) -> Path:
     return path
 
 
-_LOADED: dict[Path, object] = {}
+_LOADED: dict[Path, object | None] = {}  # loaders by file; None: the file failed to load
 
 
 def load_step(env: ReachEnv) -> Callable | None:
@@ -158,8 +157,17 @@ def load_step(env: ReachEnv) -> Callable | None:
     if path not in _LOADED:
         if not path.exists():
             return None
-        _LOADED[path] = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1, -1)
+        try:
+            _LOADED[path] = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1,
+                                                                  -1)
+        except Exception as exc:  # a damaged file: step eagerly, and say so once
+            warnings.warn(f"kin_train.aot: cannot load {path} ({type(exc).__name__}: "
+                          f"{str(exc)[:120]}); stepping eagerly (rebuild: python -m "
+                          "kin_train.aot --force)", RuntimeWarning, stacklevel=2)
+            _LOADED[path] = None
     loader = _LOADED[path]
+    if loader is None:
+        return None
 
     def step(*inputs: torch.Tensor):
         return _unflatten(loader.run([x.contiguous() for x in inputs]))

@@ -122,3 +122,15 @@ def test_episodes_through_the_package_are_the_eager_ones(env27, robot27):
             torch.testing.assert_close(r0, r1, rtol=1e-5, atol=1e-3)
             ends += int(te0 | tr0)
     assert ends >= 3  # episodes ended and were reset on the way
+
+
+def test_a_damaged_package_steps_eagerly_with_a_warning(env27, tmp_path, monkeypatch):
+    """A package file that does not load leaves the env eager, with a warning naming it."""
+    monkeypatch.setenv("HUMANOID_MULTI_IK_AOT_DIR", str(tmp_path))
+    path = aot.step_path(env27)
+    path.write_bytes(b"not a package")
+    with pytest.warns(RuntimeWarning, match="cannot load"):
+        env = ReachEnv(EnvConfig(num_envs=1, pool_size=8), model=env27.model)
+    assert env._aot is None
+    obs, *_ = env.step(torch.zeros(1, 13))
+    assert torch.isfinite(obs).all()
