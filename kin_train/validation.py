@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import queue
 import traceback
+import weakref
 from collections import deque
 from dataclasses import dataclass
 
@@ -100,6 +101,8 @@ class ValidationWorker:
                                     args=(robot, pairs, seed, str(device), self._jobs,
                                           self._results))
         self._process.start()
+        # stops the worker when this object goes (a training run that raised), or on close()
+        self._stop = weakref.finalize(self, _stop, self._process, self._jobs)
         self._pending: deque[Job] = deque()
         self._done: dict[int, dict] = {}
         self._submitted = 0
@@ -138,8 +141,13 @@ class ValidationWorker:
         return out
 
     def close(self) -> None:
-        if self._process.is_alive():
-            self._jobs.put(None)
-            self._process.join(timeout=10.0)
-        if self._process.is_alive():
-            self._process.terminate()
+        self._stop()
+
+
+def _stop(process, jobs) -> None:
+    """End the worker: its None job, then terminate if it does not exit within 10 s."""
+    if process.is_alive():
+        jobs.put(None)
+        process.join(timeout=10.0)
+    if process.is_alive():
+        process.terminate()

@@ -537,7 +537,13 @@ def test_validation_worker_gives_the_validators_results_in_order():
         with pytest.raises(RuntimeError, match="not a policy file"):
             worker.collect(keep=0)
     finally:
-        worker.close()
+        process = worker._process
+        del worker  # the worker process goes with its object, closed or not
+    import gc
+
+    gc.collect()
+    process.join(timeout=15.0)
+    assert not process.is_alive()
 
 
 def test_validator_on_a_standing_still_policy():
