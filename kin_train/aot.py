@@ -114,13 +114,18 @@ def _unflatten(flat: list[torch.Tensor]):
     return (q, state, dist, collided, unstable, terms, reward, obs, margin, *flat[11 + s:])
 
 
+def supported(env: ReachEnv) -> bool:
+    """Whether `env`'s step can have a package: the quasi-static ZMP, on the CPU."""
+    return env.momentum is None and env.device.type == "cpu"
+
+
 def build_step(env: ReachEnv, force: bool = False) -> Path:
     """Export `env`'s step and compile it into its package (about a minute for humanoid27);
     an existing package is kept unless `force`."""
     path = step_path(env)
     if path.exists() and not force:
         return path
-    if env.momentum is not None or env.device.type != "cpu":
+    if not supported(env):
         raise ValueError("kin_train.aot: packages are built for the quasi-static ZMP on the "
                          "CPU only")
     import torch._inductor
@@ -151,7 +156,7 @@ _LOADED: dict[Path, object | None] = {}  # loaders by file; None: the file faile
 def load_step(env: ReachEnv) -> Callable | None:
     """`env`'s compiled step `(q, action, goals, t, episode_return) -> the outputs of
     `_unflatten`` if its package exists, else None."""
-    if env.momentum is not None or env.device.type != "cpu":
+    if not supported(env):
         return None
     path = step_path(env)
     if path not in _LOADED:

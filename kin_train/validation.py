@@ -104,7 +104,6 @@ class ValidationWorker:
         # stops the worker when this object goes (a training run that raised), or on close()
         self._stop = weakref.finalize(self, _stop, self._process, self._jobs)
         self._pending: deque[Job] = deque()
-        self._done: dict[int, dict] = {}
         self._submitted = 0
 
     @property
@@ -119,25 +118,26 @@ class ValidationWorker:
 
     def collect(self, keep: int | None = None) -> list[tuple[Job, ValidationResult]]:
         """The finished jobs, oldest first; with `keep`, wait until at most `keep` jobs are
-        pending (0: all done). Raises RuntimeError if the worker failed or died."""
+        pending (0: all done). Raises RuntimeError if the worker failed or died. The worker
+        answers its jobs one after the other, so answers come in submission order."""
         out = []
         while self._pending:
+            wait = keep is not None and len(self._pending) > keep
+            try:
+                index, row, error = self._results.get(timeout=1.0 if wait else 0.0)
+            except queue.Empty:
+                if not wait:
+                    return out
+                if not self._process.is_alive():
+                    raise RuntimeError("the validation worker died (exit code "
+                                       f"{self._process.exitcode})") from None
+                continue
+            if error is not None:
+                raise RuntimeError(f"validation failed in the worker:\n{error}")
             first = self._submitted - len(self._pending)
-            while first not in self._done:
-                wait = keep is not None and len(self._pending) > keep
-                try:
-                    index, row, error = self._results.get(timeout=1.0 if wait else 0.0)
-                except queue.Empty:
-                    if not wait:
-                        return out
-                    if not self._process.is_alive():
-                        raise RuntimeError("the validation worker died (exit code "
-                                           f"{self._process.exitcode})") from None
-                    continue
-                if error is not None:
-                    raise RuntimeError(f"validation failed in the worker:\n{error}")
-                self._done[index] = row
-            out.append((self._pending.popleft(), ValidationResult(**self._done.pop(first))))
+            if index != first:  # the worker's order is the contract the loop relies on
+                raise RuntimeError(f"validation worker answered job {index}, expected {first}")
+            out.append((self._pending.popleft(), ValidationResult(**row)))
         return out
 
     def close(self) -> None:
