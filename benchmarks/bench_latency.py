@@ -72,6 +72,17 @@ def cold_start(name: str, robot: str, q: np.ndarray, g: np.ndarray,
     return round(float(out.stdout.strip().splitlines()[-1]), 2)
 
 
+def warm_median(solver, q_all: np.ndarray, g_all: np.ndarray, n: int, count: int) -> float:
+    """The median time (s) of `count` warm queries of n pairs: blocks 1 to count of the pairs
+    (block 0 served the cold query)."""
+    times = []
+    for k in range(1, count + 1):
+        t1 = time.perf_counter()
+        solver.solve(q_all[k * n:(k + 1) * n], g_all[k * n:(k + 1) * n])
+        times.append(time.perf_counter() - t1)
+    return statistics.median(times)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[1, 10, 100, 1000])
@@ -103,14 +114,8 @@ def main() -> None:
             if getattr(solver, "pool", None) is not None:
                 solver.pool.sample()
             cold = time.perf_counter() - t0
-            warm = []
-            for k in range(1, queries(n) + 1):
-                q, g = q_all[k * n:(k + 1) * n], g_all[k * n:(k + 1) * n]
-                t1 = time.perf_counter()
-                solver.solve(q, g)
-                warm.append(time.perf_counter() - t1)
-            med = statistics.median(warm)
-            row = {"solver": name, "pairs": n, "queries": len(warm), "cold_s": round(cold, 3),
+            med = warm_median(solver, q_all, g_all, n, queries(n))
+            row = {"solver": name, "pairs": n, "queries": queries(n), "cold_s": round(cold, 3),
                    "warm_ms_per_query": round(med * 1e3, 2),
                    "warm_ms_per_pair": round(med * 1e3 / n, 3),
                    "first_solve_time_s": round(r.solve_time_s, 3)}
@@ -118,14 +123,10 @@ def main() -> None:
                 with tempfile.TemporaryDirectory() as empty:
                     os.environ["HUMANOID_MULTI_IK_AOT_DIR"] = empty
                     try:
-                        eager = []
-                        for k in range(1, queries(n) + 1):
-                            t1 = time.perf_counter()
-                            solver.solve(q_all[k:k + 1], g_all[k:k + 1])
-                            eager.append(time.perf_counter() - t1)
+                        row["warm_ms_per_query_eager_step"] = round(
+                            warm_median(solver, q_all, g_all, n, queries(n)) * 1e3, 2)
                     finally:
                         del os.environ["HUMANOID_MULTI_IK_AOT_DIR"]
-                row["warm_ms_per_query_eager_step"] = round(statistics.median(eager) * 1e3, 2)
             if n == args.sizes[0]:
                 row["cold_start_s"] = cold_start(name, args.robot, q_all[0], g_all[0])
                 row["cold_start_s_eager_step"] = cold_start(name, args.robot, q_all[0],
