@@ -30,18 +30,25 @@ from kin_train.gym_env import ENV_ID
 from robot import DEFAULT_ROBOT
 
 
+def _actions(space: gym.spaces.Box, count: int = 4096) -> np.ndarray:
+    """`count` random actions of `space`, drawn before the clock starts: the rates are the
+    environment's, not those of Gymnasium's sampler (about 15 us a draw)."""
+    space.seed(0)
+    return np.stack([space.sample() for _ in range(count)])
+
+
 def bench_single(robot: str, seconds: float, aot: bool = True) -> float:
     env = gym.make(ENV_ID, robot=robot)
     if not aot:  # the eager step, for comparison (kin_train.aot)
         env.unwrapped._batch.env._aot = None
+    actions = _actions(env.action_space)
     env.reset(seed=0)
-    env.action_space.seed(0)
-    for _ in range(10):  # warm-up
-        env.step(env.action_space.sample())
+    for a in actions[:10]:  # warm-up
+        env.step(a)
     env.reset(seed=1)
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        _, _, term, trunc, _ = env.step(env.action_space.sample())
+        _, _, term, trunc, _ = env.step(actions[steps % len(actions)])
         steps += 1
         if term or trunc:
             env.reset()
@@ -50,13 +57,13 @@ def bench_single(robot: str, seconds: float, aot: bool = True) -> float:
 
 def bench_vector(robot: str, num_envs: int, seconds: float, mode: str) -> float:
     envs = gym.make_vec(ENV_ID, num_envs=num_envs, robot=robot, vectorization_mode=mode)
+    actions = _actions(envs.action_space, 256)
     envs.reset(seed=0)
-    envs.action_space.seed(0)
-    for _ in range(5):
-        envs.step(envs.action_space.sample())
+    for a in actions[:5]:
+        envs.step(a)
     steps, start = 0, time.perf_counter()
     while time.perf_counter() - start < seconds:
-        envs.step(envs.action_space.sample())
+        envs.step(actions[steps % len(actions)])
         steps += 1
     return steps * num_envs / (time.perf_counter() - start)
 

@@ -36,7 +36,8 @@ if TYPE_CHECKING:
     from kin_train.env import ReachEnv
 
 #: The EnvConfig fields a step's pure part depends on (the rest steer resets and pools).
-STEP_FIELDS = ("alpha", "lam", "beta", "tolerance", "min_margin", "zmp")
+STEP_FIELDS = ("alpha", "lam", "beta", "tolerance", "min_margin", "zmp", "episode_length",
+               "terminate_on_violation")
 _PACKAGES = ("kin_train", "robot")
 
 
@@ -81,7 +82,8 @@ def _stem(env: ReachEnv) -> str:
 
 class _Step(torch.nn.Module):
     """The pure part of `ReachEnv.step` without the momentum ZMP (`_transition_tensors`, the
-    counters and the reached hands), its outputs as a flat tuple (see `_unflatten`)."""
+    counters, the reached hands and the episode's ends), its outputs as a flat tuple (see
+    `_unflatten`)."""
 
     def __init__(self, env: ReachEnv):
         super().__init__()
@@ -94,7 +96,7 @@ class _Step(torch.nn.Module):
             env._transition_tensors(q, action, goals)
         return (q, *(getattr(state, f) for f in _STATE_FIELDS), dist, collided, unstable,
                 *(terms[k] for k in _TERMS), reward, obs, margin, t + 1, episode_return + reward,
-                dist < env.cfg.tolerance)
+                dist < env.cfg.tolerance, *env._ends(t + 1, collided, unstable))
 
 
 _STATE_FIELDS = ("hands", "spine_top", "com", "zmp", "margin", "pair_depth")
@@ -103,7 +105,8 @@ _TERMS = ("reach", "violation", "hand_bonus", "success")
 
 def _unflatten(flat: list[torch.Tensor]):
     """The flat outputs of `_Step`: the outputs of `_transition_tensors` but the momentum
-    state, then the counters t and return after the step and the reached hands."""
+    state, then the counters t and return after the step, the reached hands, terminated and
+    truncated."""
     from kin_train.model import KinematicState
 
     s = len(_STATE_FIELDS)

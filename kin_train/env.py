@@ -277,6 +277,21 @@ class ReachEnv:
         self.episode_return = self.episode_return.index_add(0, rows, new_reward - reward[rows])
         return reward.index_copy(0, rows, new_reward)
 
+    @property
+    def has_compiled_step(self) -> bool:
+        """Whether steps without gradient run the ahead-of-time compiled step (kin_train.aot)."""
+        return self._aot is not None
+
+    def model_state(self, q: torch.Tensor) -> KinematicState:
+        """The kinematic model at `q (N, n)` (within the joint limits), without gradient: for
+        one environment through its compiled step when it has one (a zero action from q,
+        tenfold faster than the eager model at one row), else the model's eager path."""
+        with torch.no_grad():
+            if self._aot is None or q.shape[0] != 1:
+                return self.model.eager(q)
+            zero = torch.zeros_like(q)
+            return self._aot(q, zero, self.goals, self.t, self.episode_return)[1]
+
     # --- stepping -------------------------------------------------------------------------
     def integrate(self, q: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """q + v * dt with v = clip(action, -1, 1) * velocity limit, clipped to joint limits."""
@@ -325,16 +340,17 @@ class ReachEnv:
         action = action.to(self.dtype)
         if self._aot is not None and not (torch.is_grad_enabled() and (
                 self.q.requires_grad or action.requires_grad or self.goals.requires_grad)):
-            (q, state, dist, collided, unstable, terms, reward, obs, margin, t, ret,
-             reached) = self._aot(self.q, action, self.goals, self.t, self.episode_return)
+            (q, state, dist, collided, unstable, terms, reward, obs, margin, t, ret, reached,
+             terminated, truncated) = self._aot(self.q, action, self.goals, self.t,
+                                                self.episode_return)
         else:
             q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \
                 self._transition(self.q, action, self.goals, momentum)
             if mz is not None:
                 mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1 = next_momentum
             t, ret, reached = self.t + 1, self.episode_return + reward, dist < cfg.tolerance
+            terminated, truncated = self._ends(t, collided, unstable)
         self.q, self.state, self.t, self.episode_return = q, state, t, ret
-        terminated, truncated = self._ends(t, collided, unstable)
         info = {**terms, "dist": dist, "reached": reached, "collided": collided,
                 "unstable": unstable, "margin": margin}
         self.obs = obs

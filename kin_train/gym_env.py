@@ -48,6 +48,7 @@ ENV_KWARGS = ("episode_length", "alpha", "kappa", "lam", "beta", "tolerance", "m
               "terminate_on_violation")
 #: Candidate configurations drawn per environment and round when sampling a start or goals.
 DRAW_CANDIDATES = 16
+_REWARD_TERMS = ("reach", "violation", "hand_bonus", "success")  # info's reward_* keys
 RENDER_SIZE = (360, 360)  # px, width x height
 _INFO_DTYPES = {"is_success": bool, "collided": bool, "unstable": bool, "margin": float,
                 "dist": np.float64, "reward_reach": float, "reward_violation": float,
@@ -142,32 +143,60 @@ class _Batch:
     def _draw(self, rows: list[int]):
         """A valid start and an independent valid goal pair for each of `rows`, each from its
         own generator: the first valid one of its candidates (rejection sampling)."""
-        K, m = DRAW_CANDIDATES, self.model
+        K = DRAW_CANDIDATES
         start: dict[int, tuple] = {}
         goal: dict[int, torch.Tensor] = {}
         pending = list(rows)
         for _ in range(1000):
             if not pending:
                 break
-            cand = torch.stack([uniform_configurations(m, 2 * K, self.generators[i])
+            cand = torch.stack([uniform_configurations(self.model, 2 * K, self.generators[i])
                                 for i in pending])
-            with torch.no_grad():
-                s = m.eager(cand.reshape(-1, self.n))
-            ok = s.valid(self.cfg.min_margin).reshape(len(pending), 2 * K)
-            hands, spine = s.hands.reshape(len(pending), 2 * K, 2, 3), \
-                s.spine_top.reshape(len(pending), 2 * K, 3)
-            for j, i in enumerate(pending):
-                if i not in start and ok[j, :K].any():
-                    k = int(ok[j, :K].nonzero()[0, 0])
-                    start[i] = (cand[j, k], hands[j, k], spine[j, k])
-                if i not in goal and ok[j, K:].any():
-                    goal[i] = hands[j, K + int(ok[j, K:].nonzero()[0, 0])]
+            halves = [(i not in start, i not in goal) for i in pending]
+            for i, (s, g) in zip(pending, self._first_valid(cand, halves), strict=True):
+                if s is not None:
+                    start[i] = s
+                if g is not None:
+                    goal[i] = g[1]
             pending = [i for i in pending if i not in start or i not in goal]
         else:
             raise RuntimeError("HumanoidMultiIK: could not sample a valid configuration in "
                                f"1000 rounds: is min_margin={self.cfg.min_margin} m too large?")
         return ([start[i][0] for i in rows], [start[i][1] for i in rows],
                 [start[i][2] for i in rows], [goal[i] for i in rows])
+
+    def _first_valid(self, cand: torch.Tensor, halves: list[tuple[bool, bool]]) -> list[tuple]:
+        """For each row of `cand (R, 2K, n)`, the first valid configuration of its first K
+        and of its last K candidates where `halves` asks for them: `(q (n,), hands (2, 3),
+        spine (3,))` or None. One environment with a compiled step (kin_train.aot) judges its
+        candidates one at a time and stops at the first valid one (the same choice, a tenth
+        of the time of one eager call); otherwise all rows are judged as one batch."""
+        R, K2, n = cand.shape
+        K = K2 // 2
+        if R == 1 and self.env.has_compiled_step:
+            out = []
+            for wanted, part in zip(halves[0], (cand[0, :K], cand[0, K:]), strict=True):
+                hit = None
+                for k in range(K if wanted else 0):
+                    s = self.env.model_state(part[k:k + 1])
+                    if bool(s.valid(self.cfg.min_margin)):
+                        hit = (part[k], s.hands[0], s.spine_top[0])
+                        break
+                out.append(hit)
+            return [tuple(out)]
+        with torch.no_grad():
+            s = self.model.eager(cand.reshape(-1, n))
+        ok = s.valid(self.cfg.min_margin).reshape(R, K2)
+        hands, spine = s.hands.reshape(R, K2, 2, 3), s.spine_top.reshape(R, K2, 3)
+        out = []
+        for j, wanted in enumerate(halves):
+            row = []
+            for w, lo in zip(wanted, (0, K), strict=True):
+                hit = ok[j, lo:lo + K].nonzero()
+                k = lo + int(hit[0, 0]) if w and hit.numel() else None
+                row.append(None if k is None else (cand[j, k], hands[j, k], spine[j, k]))
+            out.append(tuple(row))
+        return out
 
     def check_options(self, options: dict | None, rows: int) -> tuple:
         """`q_start (rows, n)` and `goals (rows, 2, 3)` from reset options (either may be
@@ -243,26 +272,29 @@ class _Batch:
         truncated (N,) bool and the per-environment info arrays (`_INFO_DTYPES`)."""
         with torch.no_grad():
             obs, reward, term, trunc, info = self.env.step(torch.from_numpy(actions))
-        violation = (info["collided"] | info["unstable"]).numpy()
-        self.violated |= violation
-        infos = {"is_success": info["reached"].all(-1).numpy() & ~self.violated,
+        # numpy from here: at one environment each torch operation costs more than the
+        # arithmetic it does
+        collided, unstable = info["collided"].numpy(), info["unstable"].numpy()
+        self.violated |= collided | unstable
+        reached = info["reached"].numpy()
+        infos = {"is_success": reached[:, 0] & reached[:, 1] & ~self.violated,
                  "dist": info["dist"].numpy().astype(np.float64),
-                 "collided": info["collided"].numpy(), "unstable": info["unstable"].numpy(),
+                 "collided": collided.copy(), "unstable": unstable.copy(),
                  "margin": info["margin"].numpy().astype(np.float64)}
-        for k in ("reach", "violation", "hand_bonus", "success"):
+        for k in _REWARD_TERMS:
             infos[f"reward_{k}"] = info[k].numpy().astype(np.float64)
         return (obs.numpy().astype(np.float32), reward.numpy().astype(np.float64),
                 term.numpy().copy(), trunc.numpy().copy(), infos)
 
     def check_actions(self, actions, shape: tuple[int, ...]) -> np.ndarray:
         a = np.asarray(actions)
-        if a.dtype == object or not np.issubdtype(a.dtype, np.number):
+        if a.dtype.kind not in "iufc":  # numbers only: no objects, strings or bools
             raise ValueError(f"action must be a numeric array of shape {shape}, got dtype "
                              f"{a.dtype}")
         if a.shape != shape:
             raise ValueError(f"action must have shape {shape} (joint velocities in [-1, 1] "
                              f"for {self.robot.name}'s {self.n} joints), got {a.shape}")
-        if not np.isfinite(a).all():
+        if not np.isfinite(a.sum()) and not np.isfinite(a).all():  # the sum is the fast test
             where = np.argwhere(~np.isfinite(a))[0].tolist()
             raise ValueError(f"action has NaN or inf (first at index {where}): actions are "
                              "joint velocities in [-1, 1]")

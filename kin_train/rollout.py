@@ -155,9 +155,11 @@ def rollout(
     if isinstance(act, Policy):
         act.to(model.device, model.dtype)
     n = q.shape[0]
-    # no resets happen here (set_state puts every env at its start), so the reset pool is minimal
-    cfg = replace(config or EnvConfig(), num_envs=n, auto_reset=False,
-                  terminate_on_violation=False, pool_size=1)
+    # no resets happen here (set_state puts every env at its start), so the reset pool is
+    # minimal; the step's terminated and truncated flags are not read (violations are judged
+    # from the trajectory), so the config keeps them as the Gymnasium env has them and one
+    # compiled step (kin_train.aot) serves both
+    cfg = replace(config or EnvConfig(), num_envs=n, auto_reset=False, pool_size=1)
     steps = cfg.episode_length if steps is None else int(steps)
     env = ReachEnv(cfg, torch.Generator(model.device).manual_seed(0), model=model)
     safety = None

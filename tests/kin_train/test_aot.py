@@ -28,7 +28,7 @@ def env27(robot27):
 def test_the_compiled_step_equals_the_eager_one(env27, robot27):
     """On random configurations and actions, a colliding pose and one tipped past the support
     polygon, every output of the package equals the eager step's (`_transition_tensors`, the
-    counters, the reached hands): counters and flags exactly, the
+    counters, the reached hands, the episode's ends): counters and flags exactly, the
     values to float32 rounding (5e-5 m: the SAT's edge axes divide by |a_i x b_j|, which
     amplifies it; the float32 model is as close to the float64 one, test_model)."""
     assert env27._aot is not None
@@ -39,15 +39,17 @@ def test_the_compiled_step_equals_the_eager_one(env27, robot27):
     draws = lo + (hi - lo) * torch.rand(4096, 13, generator=g)
     tipped = (env27.model(draws).margin < 0.0).nonzero()[0]  # ZMP outside the polygon
     qs.append(draws[tipped])
-    seen = {"collided": False, "unstable": False, "free": False}
+    seen = {"collided": False, "unstable": False, "free": False, "truncated": False}
     for q in qs:
         action = 2 * torch.rand(1, 13, generator=g) - 1
         goals = env27.model(q).hands + 0.05 * torch.randn(1, 2, 3, generator=g)
-        t = torch.randint(env27.cfg.episode_length, (1,), generator=g)
+        t = torch.randint(env27.cfg.episode_length - 3, env27.cfg.episode_length, (1,),
+                          generator=g)  # some steps end the episode by its length
         ret = torch.randn(1, generator=g)
         with torch.no_grad():
             ref = env27._transition_tensors(q, action, goals)
-            ref = (*ref[:-1], t + 1, ret + ref[6], ref[2] < env27.cfg.tolerance)
+            ref = (*ref[:-1], t + 1, ret + ref[6], ref[2] < env27.cfg.tolerance,
+                   *env27._ends(t + 1, ref[3], ref[4]))
             got = env27._aot(q, action, goals, t, ret)
         assert len(got) == len(ref)
         for r, o in zip(ref, got):
@@ -68,13 +70,14 @@ def test_the_compiled_step_equals_the_eager_one(env27, robot27):
         seen["collided"] |= bool(ref[3])
         seen["unstable"] |= bool(ref[4])
         seen["free"] |= not bool(ref[3] | ref[4])
+        seen["truncated"] |= bool(ref[-1])
     assert all(seen.values()), seen  # every kind of step was compared
 
 
 def test_env_steps_through_the_package_only_where_it_fits(env27, robot27, monkeypatch):
     """The step takes the package for inputs without gradient; with gradient it stays eager,
-    and an env whose step differs (another reward weight, two envs) has none; one that only
-    ends its episodes otherwise (no termination, as rollouts run) shares it."""
+    and an env whose step differs (another reward weight, another end of its episodes, two
+    envs) has none."""
     calls = []
     real = env27._aot
     monkeypatch.setattr(env27, "_aot", lambda *a: calls.append(1) or real(*a))
@@ -86,7 +89,9 @@ def test_env_steps_through_the_package_only_where_it_fits(env27, robot27, monkey
     model = env27.model
     assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, alpha=5.0), model=model)._aot is None
     assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, terminate_on_violation=False),
-                    model=model)._aot is not None
+                    model=model)._aot is None
+    assert ReachEnv(EnvConfig(num_envs=1, pool_size=8, episode_length=40), model=model
+                    )._aot is None
     assert ReachEnv(EnvConfig(num_envs=2, pool_size=8), model=model)._aot is None
 
 
@@ -134,3 +139,19 @@ def test_a_damaged_package_steps_eagerly_with_a_warning(env27, tmp_path, monkeyp
     assert env._aot is None
     obs, *_ = env.step(torch.zeros(1, 13))
     assert torch.isfinite(obs).all()
+
+
+def test_a_single_gym_env_draws_through_the_package_what_it_draws_eagerly(env27, robot27):
+    """A single Gymnasium env judges its reset candidates one at a time through the package
+    and stops at the first valid one: the starts and goals of 30 seeded resets are those the
+    eager judgement of the whole batch of candidates picks."""
+    import numpy as np
+
+    from kin_train.gym_env import HumanoidMultiIKEnv
+
+    envs = [HumanoidMultiIKEnv(robot=robot27) for _ in range(2)]
+    assert envs[0]._batch.env.has_compiled_step
+    envs[1]._batch.env._aot = None
+    for seed in range(30):
+        a, b = (e.reset(seed=seed)[0] for e in envs)
+        np.testing.assert_allclose(a, b, atol=1e-5)
