@@ -6,13 +6,17 @@ compiles for minutes on the first call. An AOTInductor package is the same compi
 built once, ahead of time, into a shared library that loads in milliseconds and runs without
 Python in between (about 50 µs for humanoid27's step on one AVX2 core).
 
-    python -m kin_train.aot                     # build humanoid27's package (make install does)
+    python -m kin_train.aot                     # humanoid27's packages (make install builds them)
     python -m kin_train.aot --robot unitree_g1  # another robot's
+    python -m kin_train.aot --policy runs/x/policy.pt  # the actor of a policy of your own
 
 `ReachEnv` with one environment on the CPU uses the package whose key matches it (robot,
 dtype, the reward's settings, the project's source and torch's version) when its inputs need
 no gradient, else its eager step; nothing else changes (tests: equal to the eager step, whole
-episodes included). The packages live in `$HUMANOID_MULTI_IK_AOT_DIR`, default
+episodes included). Likewise a loaded MLP policy (`kin_train.policy`) acting on one
+observation runs its actor's package, keyed by its weights: the network, the DLS hint and the
+collision repulsion's screen (the repulsion itself, needed in about 1 % of the steps, stays
+eager). The packages live in `$HUMANOID_MULTI_IK_AOT_DIR`, default
 `~/.cache/humanoid_multi_ik/aot`.
 """
 
@@ -131,23 +135,29 @@ def build_step(env: ReachEnv, force: bool = False) -> Path:
     if not supported(env):
         raise ValueError("kin_train.aot: packages are built for the quasi-static ZMP on the "
                          "CPU only")
-    import torch._inductor
-
     n, dtype = env.num_envs, env.dtype
     example = (torch.zeros(n, env.act_dim, dtype=dtype), torch.zeros(n, env.act_dim, dtype=dtype),
                torch.zeros(n, 2, 3, dtype=dtype), torch.zeros(n, dtype=torch.long),
                torch.zeros(n, dtype=dtype))
+    return _compile(_Step(env), example, path, _stem(env))
+
+
+def _compile(module: torch.nn.Module, example: tuple, path: Path, stem: str) -> Path:
+    """Export `module` at `example` inputs and compile it into the package `path`; other
+    packages of the same `stem` (other code or settings) are removed."""
+    import torch._inductor
+
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp.pt2")
     try:
-        with warnings.catch_warnings():  # torch's own deprecations, not ours to fix
+        with warnings.catch_warnings(), torch.no_grad():  # torch's own deprecations
             warnings.simplefilter("ignore", FutureWarning)
-            exported = torch.export.export(_Step(env), example, strict=False)
+            exported = torch.export.export(module, example, strict=False)
             torch._inductor.aoti_compile_and_package(exported, package_path=str(tmp))
         os.replace(tmp, path)  # atomic: a reader sees the whole package or none
     finally:
         tmp.unlink(missing_ok=True)
-    for stale in path.parent.glob(f"{_stem(env)}-*.pt2"):  # other code or settings
+    for stale in path.parent.glob(f"{stem}-*.pt2"):
         if stale != path:
             stale.unlink(missing_ok=True)
     return path
@@ -161,19 +171,7 @@ def load_step(env: ReachEnv) -> Callable | None:
     `_unflatten`` if its package exists, else None."""
     if not supported(env):
         return None
-    path = step_path(env)
-    if path not in _LOADED:
-        if not path.exists():
-            return None
-        try:
-            _LOADED[path] = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1,
-                                                                  -1)
-        except Exception as exc:  # a damaged file: step eagerly, and say so once
-            warnings.warn(f"kin_train.aot: cannot load {path} ({type(exc).__name__}: "
-                          f"{str(exc)[:120]}); stepping eagerly (rebuild: python -m "
-                          "kin_train.aot --force)", RuntimeWarning, stacklevel=2)
-            _LOADED[path] = None
-    loader = _LOADED[path]
+    loader = _loader(step_path(env))
     if loader is None:
         return None
 
@@ -183,32 +181,134 @@ def load_step(env: ReachEnv) -> Callable | None:
     return step
 
 
+def _loader(path: Path):
+    """The package's loader (one per file and process), None if it does not exist or fails
+    to load (a warning, once)."""
+    if path not in _LOADED:
+        if not path.exists():
+            return None
+        try:
+            _LOADED[path] = torch._C._aoti.AOTIModelPackageLoader(str(path), "model", False, 1,
+                                                                  -1)
+        except Exception as exc:  # a damaged file: run eagerly, and say so once
+            warnings.warn(f"kin_train.aot: cannot load {path} ({type(exc).__name__}: "
+                          f"{str(exc)[:120]}); running eagerly (rebuild: python -m "
+                          "kin_train.aot --force)", RuntimeWarning, stacklevel=3)
+            _LOADED[path] = None
+    return _LOADED[path]
+
+
+def actor_key(actor: torch.nn.Module) -> dict:
+    """Everything the compiled step of a loaded MLP `actor` depends on: its weights (and so its
+    spec), its robot, the project's source, torch and the CPU."""
+    h = hashlib.sha256()
+    for name, x in actor.state_dict().items():
+        h.update(name.encode())
+        h.update(x.detach().cpu().contiguous().numpy().tobytes())
+    return {"kind": "actor", "robot_hash": actor.robot.hash, "weights": h.hexdigest(),
+            "torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability(),
+            "source": source_hash()}
+
+
+def actor_path(actor: torch.nn.Module) -> Path:
+    """The package file of `actor`'s step: named by its robot and weights, so that packages of
+    several policies live side by side and a code change replaces each one's."""
+    key = actor_key(actor)
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+    return cache_dir() / f"{_actor_stem(actor)}-{digest}.pt2"
+
+
+def _actor_stem(actor: torch.nn.Module) -> str:
+    return f"{actor.robot.name}-actor-{actor_key(actor)['weights'][:12]}"
+
+
+class _ActorStep(torch.nn.Module):
+    """`MLPActor.step_for_export`: the action before the repulsion and the repulsion's screen."""
+
+    def __init__(self, actor: torch.nn.Module):
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, obs: torch.Tensor):
+        return self.actor.step_for_export(obs)
+
+
+def actor_supported(actor: torch.nn.Module) -> bool:
+    """Whether `actor` can have a package: an MLP actor of float32 weights on the CPU."""
+    from kin_train.networks import MLPActor
+
+    if not isinstance(actor, MLPActor):
+        return False
+    w = actor.net[0].weight
+    return w.dtype == torch.float32 and w.device.type == "cpu"
+
+
+def build_actor(actor: torch.nn.Module, force: bool = False) -> Path:
+    """Export a loaded MLP `actor`'s step for one observation and compile it into its package
+    (about 80 s for humanoid27's); an existing package is kept unless `force`."""
+    path = actor_path(actor)
+    if path.exists() and not force:
+        return path
+    if not actor_supported(actor):
+        raise ValueError("kin_train.aot: actor packages are built for MLP actors of float32 "
+                         "weights on the CPU only")
+    from kin_train.observation import obs_dim
+
+    example = (torch.zeros(1, obs_dim(actor.n_joints)),)
+    return _compile(_ActorStep(actor.eval()), example, path, _actor_stem(actor))
+
+
+def attach_actor(actor: torch.nn.Module) -> None:
+    """Give a loaded MLP `actor` its compiled step (`MLPActor.aot`) if its package exists."""
+    if not actor_supported(actor):
+        return
+    loader = _loader(actor_path(actor))
+    if loader is not None:
+        actor.aot = lambda obs: loader.run([obs.contiguous()])
+
+
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Build the AOTInductor package of one "
-                                     "environment's step (N = 1) for each robot given.")
+    parser = argparse.ArgumentParser(description="Build the AOTInductor packages of one "
+                                     "environment's step (N = 1) and of a policy's actor for "
+                                     "one observation, for each robot given.")
     parser.add_argument("--robot", nargs="+", default=["humanoid27"],
                         help="robot names or config paths (default: humanoid27)")
-    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32")
-    parser.add_argument("--force", action="store_true", help="rebuild an existing package")
+    parser.add_argument("--dtype", choices=["float32", "float64"], default="float32",
+                        help="the environment step's dtype (actors: float32)")
+    parser.add_argument("--policy", type=Path, default=None,
+                        help="the policy file whose actor to build (default: each robot's "
+                             "shipped policy, if it has one)")
+    parser.add_argument("--force", action="store_true", help="rebuild existing packages")
     args = parser.parse_args(argv)
     from kin_train.env import EnvConfig, ReachEnv
     from kin_train.model import KinematicModel
+    from kin_train.policy import load_policy, shipped_policy
     from robot import load_robot
 
     torch.set_num_threads(1)
     for name in args.robot:
-        model = KinematicModel(load_robot(name), dtype=getattr(torch, args.dtype))
+        robot = load_robot(name)
+        model = KinematicModel(robot, dtype=getattr(torch, args.dtype))
         env = ReachEnv(EnvConfig(num_envs=1, pool_size=1), model=model)
-        path = step_path(env)
-        if path.exists() and not args.force:
-            print(f"{model.robot.name}: {path} is up to date")
-            continue
-        print(f"{model.robot.name}: compiling one environment's step (about a minute) ...",
-              flush=True)
-        start = time.perf_counter()
-        build_step(env, force=args.force)
-        print(f"{model.robot.name}: wrote {path} in {time.perf_counter() - start:.0f} s")
+        _build(f"{robot.name}: one environment's step", step_path(env),
+               functools.partial(build_step, env, force=args.force), args.force)
+        policy_file = args.policy or shipped_policy(robot.name)
+        if policy_file.is_file():
+            actor = load_policy(policy_file, robot).actor
+            if actor_supported(actor):
+                _build(f"{robot.name}: the actor of {policy_file}", actor_path(actor),
+                       functools.partial(build_actor, actor, force=args.force), args.force)
     return 0
+
+
+def _build(what: str, path: Path, build: Callable[[], Path], force: bool) -> None:
+    if path.exists() and not force:
+        print(f"{what}: {path} is up to date")
+        return
+    print(f"{what}: compiling (a minute or two) ...", flush=True)
+    start = time.perf_counter()
+    build()
+    print(f"{what}: wrote {path} in {time.perf_counter() - start:.0f} s", flush=True)
 
 
 if __name__ == "__main__":

@@ -173,7 +173,10 @@ class DLSFeatures(nn.Module):
         err (N, 6)."""
         A = J @ J.transpose(1, 2) + self.damping**2 * torch.eye(6, dtype=J.dtype,
                                                                  device=J.device)
-        return (J.transpose(1, 2) @ torch.linalg.solve(A, err.unsqueeze(-1))).squeeze(-1), A
+        # an exported graph (kin_train.aot) solves by unrolled Cholesky: AOTInductor has no
+        # compiled kernel for linalg.solve and would call back into Python for it
+        solve = cholesky_solve if torch.compiler.is_exporting() else torch.linalg.solve
+        return (J.transpose(1, 2) @ solve(A, err.unsqueeze(-1))).squeeze(-1), A
 
     def solve(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The hint `(N, n)` (see the class docstring) with the hands' Jacobian J `(N, 6, n)`
@@ -194,6 +197,33 @@ class DLSFeatures(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         return self.solve(obs)[0]
+
+
+def cholesky_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """x `(N, k, 1)` with A x = b for symmetric positive definite `A (N, k, k)`, by a Cholesky
+    factorisation unrolled into elementwise operations on the N rows (for small k: what a
+    compiler fuses into one loop; equal to torch.linalg.solve to rounding, tests)."""
+    k = A.shape[-1]
+    L: list[list[torch.Tensor]] = [[] for _ in range(k)]
+    for i in range(k):
+        for j in range(i + 1):
+            s = A[:, i, j]
+            for m in range(j):
+                s = s - L[i][m] * L[j][m]
+            L[i].append(torch.sqrt(s) if i == j else s / L[j][j])
+    y: list[torch.Tensor] = []
+    for i in range(k):
+        s = b[:, i, 0]
+        for m in range(i):
+            s = s - L[i][m] * y[m]
+        y.append(s / L[i][i])
+    x: list[torch.Tensor | None] = [None] * k
+    for i in reversed(range(k)):
+        s = y[i]
+        for m in range(i + 1, k):
+            s = s - L[m][i] * x[m]
+        x[i] = s / L[i][i]
+    return torch.stack(x, 1).unsqueeze(-1)
 
 
 class MLPActor(nn.Module):
@@ -219,6 +249,7 @@ class MLPActor(nn.Module):
         super().__init__()
         n = robot.n
         self.n_joints = n
+        self.robot = robot
         self.normalizer = ObsNormalizer(obs_dim(n))
         self.features = ReachFeatures() if spec.reach_features else None
         self.dls = DLSFeatures(robot, limits=spec.dls_limits) \
@@ -251,6 +282,9 @@ class MLPActor(nn.Module):
         self.net = nn.Sequential(*layers, last)
         # dtype of the layers' matmuls under autocast (None: the actor's own dtype)
         self.matmul_dtype: torch.dtype | None = None
+        # a loaded policy's ahead-of-time compiled step for one observation (kin_train.aot):
+        # (obs (1, n + 17)) -> (action before the repulsion, the repulsion's screen)
+        self.aot = None
 
     def gate_value(self, obs: torch.Tensor) -> torch.Tensor:
         """The gate g `(N,)` at observations `obs (N, n + 17)` (only with `dls_gate`)."""
@@ -275,10 +309,33 @@ class MLPActor(nn.Module):
         return out, dls
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.aot is not None and self._fits_package(obs):
+            action, deficit = self.aot(obs)
+            if self.repel is None or not self.repel_enabled or not bool(deficit > 0):
+                return action  # the repulsion is exactly zero where the screen finds no deficit
+            return self.repel(obs[:, :self.n_joints], action)
         action = self._policy_action(obs)
         if self.repel is None or not self.repel_enabled:
             return action
         return self.repel(obs[:, :self.n_joints], action)
+
+    def _fits_package(self, obs: torch.Tensor) -> bool:
+        """Whether `obs` is what the compiled step was built for: one float32 row on the
+        CPU, no gradient, no autocast, outside torch.compile."""
+        return (obs.shape[0] == 1 and obs.dtype == torch.float32 and obs.device.type == "cpu"
+                and self.matmul_dtype is None and not torch.is_grad_enabled()
+                and not torch.compiler.is_compiling()
+                and self.net[0].weight.dtype == torch.float32)
+
+    def step_for_export(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """What the compiled step computes for `obs (1, n + 17)`: the action before the
+        repulsion `(1, n)` and the repulsion's clearance deficit at the configuration it
+        reaches `(1,)` (zeros without a repulsion)."""
+        action = self._policy_action(obs)
+        if self.repel is None:
+            return action, obs.new_zeros(obs.shape[0])
+        q = obs[:, :self.n_joints]
+        return action, self.repel.screen(self.repel._clamped(q, action))
 
     def _policy_action(self, obs: torch.Tensor) -> torch.Tensor:
         """The network's (gated) action `(N, n)`, before the collision repulsion."""

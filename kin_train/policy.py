@@ -223,6 +223,9 @@ def policy_from_payload(payload: dict, path: Path | None = None,
     except Exception as exc:
         raise CheckpointError(f"{where}: actor weights do not fit its spec "
                               f"({type(exc).__name__}: {_first_line(exc)})") from exc
+    from kin_train import aot
+
+    aot.attach_actor(actor)  # its compiled step for one observation, if one was built
     return Policy(actor, spec, payload.get("config", {}), path, robot)
 
 

@@ -155,3 +155,105 @@ def test_a_single_gym_env_draws_through_the_package_what_it_draws_eagerly(env27,
     for seed in range(30):
         a, b = (e.reset(seed=seed)[0] for e in envs)
         np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def policy27(robot27):
+    """The shipped humanoid27 policy with its actor's package (built if missing, ~90 s)."""
+    from kin_train.policy import load_policy, shipped_policy
+
+    aot.build_actor(load_policy(shipped_policy("humanoid27"), robot27).actor)
+    policy = load_policy(shipped_policy("humanoid27"), robot27)
+    assert policy.actor.aot is not None
+    return policy
+
+
+def test_cholesky_solve_equals_linalg_solve():
+    from kin_train.networks import cholesky_solve
+
+    g = torch.Generator().manual_seed(0)
+    J = torch.randn(64, 6, 13, generator=g, dtype=torch.float64)
+    A = J @ J.transpose(1, 2) + 1e-4 * torch.eye(6, dtype=torch.float64)
+    b = torch.randn(64, 6, 1, generator=g, dtype=torch.float64)
+    torch.testing.assert_close(cholesky_solve(A, b), torch.linalg.solve(A, b), rtol=1e-9,
+                               atol=1e-9)
+
+
+def test_the_actor_package_equals_the_eager_actor(policy27, env27):
+    """On observations of random valid states, of states near a collision (where the screen
+    finds a deficit) and far from their goals, the package's action and screen equal the
+    eager `step_for_export`'s (float32 rounding), and the actor's output with the package
+    equals its eager output, the repulsion included."""
+    actor = policy27.actor
+    g = torch.Generator().manual_seed(8)
+    model = env27.model
+    lo, hi = model.lower, model.upper
+    obs = []
+    for _ in range(200):
+        q = lo + (hi - lo) * torch.rand(1, 13, generator=g)
+        goals = model(q).hands + 0.3 * torch.randn(1, 2, 3, generator=g)
+        obs.append(env27.set_state(q, goals).clone())
+    obs.append(env27.set_state(torch.as_tensor(COLLIDE, dtype=torch.float32).reshape(1, 13),
+                               goals).clone())
+    deficits = 0
+    with torch.no_grad():
+        for o in obs:
+            a_ref, s_ref = actor.step_for_export(o)
+            a_pkg, s_pkg = actor.aot(o)
+            torch.testing.assert_close(a_pkg, a_ref, rtol=1e-4, atol=1e-4)
+            torch.testing.assert_close(s_pkg, s_ref, rtol=1e-4, atol=5e-5)
+            deficits += int(s_ref > 0)
+            package = actor.aot
+            full = actor(o)
+            actor.aot = None
+            eager = actor(o)
+            actor.aot = package
+            torch.testing.assert_close(full, eager, rtol=1e-4, atol=1e-4)
+    assert 5 <= deficits < len(obs)  # the repulsion's rows and the others were both compared
+
+
+def test_policy_rollouts_through_the_actor_package_are_the_eager_ones(policy27, robot27):
+    """Single-pair rollouts (until still) with and without the package: the same final
+    configurations to 1e-4 rad and the same verdicts."""
+    from kin_train.goals import generate_goal_set
+    from kin_train.rollout import rollout
+
+    pairs = generate_goal_set(robot27, 6, 4242)
+    package = policy27.actor.aot
+    for i in range(6):
+        q, goals = pairs["q_start"][i:i + 1], pairs["goals"][i:i + 1]
+        policy27.actor.aot = package
+        a = rollout(policy27, q, goals, until_still=True)
+        policy27.actor.aot = None
+        b = rollout(policy27, q, goals, until_still=True)
+        policy27.actor.aot = package
+        n = min(a.q.shape[0], b.q.shape[0])
+        torch.testing.assert_close(a.q[n - 1], b.q[n - 1], rtol=0, atol=1e-4)
+        assert bool((a.collided | a.unstable).any()) == bool((b.collided | b.unstable).any())
+        assert bool((a.dist[-1] < 0.01).all()) == bool((b.dist[-1] < 0.01).all())
+
+
+def test_the_actor_package_is_used_only_where_it_fits(policy27, monkeypatch):
+    """One float32 observation without gradient; not two rows, a gradient, autocast or a
+    float64 actor; another policy's weights have another package file."""
+    import copy
+
+    actor = policy27.actor
+    calls = []
+    real = actor.aot
+    monkeypatch.setattr(actor, "aot", lambda o: calls.append(1) or real(o))
+    obs = torch.zeros(1, 30)
+    with torch.no_grad():
+        actor(obs)
+        assert calls == [1]
+        actor(torch.zeros(2, 30))
+        actor.matmul_dtype = torch.bfloat16
+        actor(obs)
+        actor.matmul_dtype = None
+    actor(obs.requires_grad_(True))
+    assert calls == [1]
+    other = copy.deepcopy(actor)
+    with torch.no_grad():
+        other.net[0].bias += 1e-3
+    assert aot.actor_path(other) != aot.actor_path(actor)
+    assert aot.actor_path(other).name.startswith("humanoid27-actor-")
