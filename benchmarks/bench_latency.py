@@ -11,8 +11,8 @@ fallback pays); `warm` is the median of further solves of fresh pairs of the sam
 pair's time depends on how many steps it takes, so three would be a draw of three).
 `cold_start_s` (first row of each solver) is a new Python process with an empty
 torch.compile cache: imports, loading, one pair solved. At N = 1 the rollouts step through the
-single environment's compiled package (kin_train.aot) where it is built; `..._eager_step`
-repeats the warm queries and the cold start without it. The policy solvers run eagerly (no
+single environment's compiled package and the policy's actor through its own (kin_train.aot)
+where they are built; `..._eager` repeats the warm queries and the cold start without both. The policy solvers run eagerly (no
 torch.compile: a compile costs minutes once per batch size, see docs/evaluation.md). Pairs
 are drawn from a goal set of the robot with a seed the evaluation sets do not use. Figures are
 ms per query (the whole batch) and per pair.
@@ -60,7 +60,7 @@ def cold_start(name: str, robot: str, q: np.ndarray, g: np.ndarray,
                package: bool = True) -> float:
     """Seconds from a new process's start to one solved pair: imports, loading, the solve,
     with an empty TORCHINDUCTOR_CACHE_DIR (a warm compile cache does not count); without
-    `package`, also without the single environment's compiled step (kin_train.aot)."""
+    `package`, also without the compiled packages (kin_train.aot)."""
     with tempfile.TemporaryDirectory() as tmp:
         np.savez(Path(tmp) / "pair.npz", q=q[None], g=g[None])
         env = os.environ | {"TORCHINDUCTOR_CACHE_DIR": str(Path(tmp) / "inductor")}
@@ -119,17 +119,21 @@ def main() -> None:
                    "warm_ms_per_query": round(med * 1e3, 2),
                    "warm_ms_per_pair": round(med * 1e3 / n, 3),
                    "first_solve_time_s": round(r.solve_time_s, 3)}
-            if n == 1 and name != "mink":  # the same queries with the step eager
+            if n == 1 and name != "mink":  # the same queries without the packages
+                actor = solver.policy.actor
+                package = getattr(actor, "aot", None)
                 with tempfile.TemporaryDirectory() as empty:
-                    os.environ["HUMANOID_MULTI_IK_AOT_DIR"] = empty
+                    os.environ["HUMANOID_MULTI_IK_AOT_DIR"] = empty  # no env step package
+                    actor.aot = None
                     try:
-                        row["warm_ms_per_query_eager_step"] = round(
+                        row["warm_ms_per_query_eager"] = round(
                             warm_median(solver, q_all, g_all, n, queries(n)) * 1e3, 2)
                     finally:
                         del os.environ["HUMANOID_MULTI_IK_AOT_DIR"]
+                        actor.aot = package
             if n == args.sizes[0]:
                 row["cold_start_s"] = cold_start(name, args.robot, q_all[0], g_all[0])
-                row["cold_start_s_eager_step"] = cold_start(name, args.robot, q_all[0],
+                row["cold_start_s_eager"] = cold_start(name, args.robot, q_all[0],
                                                             g_all[0], package=False)
             rows.append(row)
             print(json.dumps(row), flush=True)
