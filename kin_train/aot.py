@@ -199,13 +199,14 @@ def _loader(path: Path):
 
 
 def actor_key(actor: torch.nn.Module) -> dict:
-    """Everything the compiled step of a loaded MLP `actor` depends on: its weights (and so its
-    spec), its robot, the project's source, torch and the CPU."""
+    """Everything the compiled step of a loaded MLP `actor` depends on: its spec and weights,
+    its robot, the project's source, torch and the CPU."""
     h = hashlib.sha256()
     for name, x in actor.state_dict().items():
         h.update(name.encode())
         h.update(x.detach().cpu().contiguous().numpy().tobytes())
-    return {"kind": "actor", "robot_hash": actor.robot.hash, "weights": h.hexdigest(),
+    return {"kind": "actor", "robot_hash": actor.robot.hash, "spec": actor.spec.to_dict(),
+            "weights": h.hexdigest(),
             "torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability(),
             "source": source_hash()}
 

@@ -249,7 +249,7 @@ class MLPActor(nn.Module):
         super().__init__()
         n = robot.n
         self.n_joints = n
-        self.robot = robot
+        self.robot, self.spec = robot, spec
         self.normalizer = ObsNormalizer(obs_dim(n))
         self.features = ReachFeatures() if spec.reach_features else None
         self.dls = DLSFeatures(robot, limits=spec.dls_limits) \

@@ -257,3 +257,6 @@ def test_the_actor_package_is_used_only_where_it_fits(policy27, monkeypatch):
         other.net[0].bias += 1e-3
     assert aot.actor_path(other) != aot.actor_path(actor)
     assert aot.actor_path(other).name.startswith("humanoid27-actor-")
+    other = copy.deepcopy(actor)
+    other.spec = dataclasses.replace(other.spec, dls_gate_gain=0.25)
+    assert aot.actor_path(other) != aot.actor_path(actor)
