@@ -5,6 +5,8 @@
 - single: `gym.make("HumanoidMultiIK-v0")` (with Gymnasium's default wrappers), one robot,
   random actions, reset when an episode ends (resets are timed too); with the compiled step
   of `kin_train.aot` where its package is built, and without it (eager);
+- goal: the same for `gym.make("HumanoidMultiIKGoal-v0")` (Dict observation; each step's
+  reward is `compute_reward` of its observation);
 - vector: `gym.make_vec("HumanoidMultiIK-v0", num_envs=16)` (the batched vector env,
   NextStep autoreset), env steps/s = vector steps x 16;
 - sync: `gym.make_vec(..., vectorization_mode="sync")`, 16 single envs one after the other,
@@ -26,7 +28,7 @@ import numpy as np
 import torch
 
 import kin_train.gym_env  # noqa: F401  (registers the ids)
-from kin_train.gym_env import ENV_ID
+from kin_train.gym_env import ENV_ID, GOAL_ENV_ID
 from robot import DEFAULT_ROBOT
 
 
@@ -37,8 +39,8 @@ def _actions(space: gym.spaces.Box, count: int = 4096) -> np.ndarray:
     return np.stack([space.sample() for _ in range(count)])
 
 
-def bench_single(robot: str, seconds: float, aot: bool = True) -> float:
-    env = gym.make(ENV_ID, robot=robot)
+def bench_single(robot: str, seconds: float, aot: bool = True, env_id: str = ENV_ID) -> float:
+    env = gym.make(env_id, robot=robot)
     if not aot:  # the eager step, for comparison (kin_train.aot)
         env.unwrapped._batch.env._aot = None
     actions = _actions(env.action_space)
@@ -90,6 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     result = {
         "single_steps_per_s": bench_single(args.robot, args.seconds),
         "single_steps_per_s_without_package": bench_single(args.robot, args.seconds, aot=False),
+        "goal_env_steps_per_s": bench_single(args.robot, args.seconds, env_id=GOAL_ENV_ID),
         "vector_env_steps_per_s": bench_vector(args.robot, args.num_envs, args.seconds,
                                                "vector_entry_point"),
         "sync_env_steps_per_s": bench_vector(args.robot, args.num_envs, args.seconds, "sync"),
