@@ -65,6 +65,13 @@ class APGTrainer:
         self.model = KinematicModel(self.robot, device=device, dtype=torch.float32,
                                     compile=a.compile)
         self.env = ReachEnv(cfg.env, self.generator, model=self.model)
+        # The collision hinge's clearance per checked pair `(P,)`: `collision_buffer`, but at
+        # most half the pair's clearance in the standing pose. Boxes of neighbouring links
+        # that stand closer than the buffer (Poppy's hips and abdomen motors, 11.7 mm) would
+        # otherwise pay the hinge in every posture, and its gradient push the torso all along.
+        with torch.no_grad():
+            standing = -self.model(self.model.standing[None]).pair_depth[0]
+        self.collision_buffer = torch.clamp(0.5 * standing, max=a.collision_buffer)
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
                               dls_features=a.dls_features, dls_limits=a.dls_limits,
                               dls_gate=a.dls_gate, dls_gate_gain=a.dls_gate_gain,
@@ -129,7 +136,7 @@ class APGTrainer:
                 reach = reach + a.w_log_reach * torch.log1p(info["dist"] / a.log_reach_scale).mean(-1)
             min_margin = self.cfg.env.min_margin
             stab = torch.relu(a.stability_buffer - (st.margin - min_margin))
-            coll = torch.relu(a.collision_buffer + st.pair_depth).sum(-1)
+            coll = torch.relu(self.collision_buffer + st.pair_depth).sum(-1)
             act = (action**2).mean(-1)
             step_loss = reach + a.w_stability * stab + a.w_collision * coll + a.w_action * act
             accel = torch.zeros_like(reach)

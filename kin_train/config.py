@@ -147,9 +147,10 @@ class APGConfig:
     stability_buffer: float = 0.01
     """Extra ZMP margin (m) the smooth penalty asks for beyond the hard minimum."""
     w_collision: float = 100.0
-    """Weight of the collision hinge relu(depth + collision_buffer) summed over pairs (per m)."""
+    """Weight of the collision hinge relu(depth + buffer) summed over pairs (per m)."""
     collision_buffer: float = 0.015
-    """Clearance (m) the smooth collision penalty asks for between checked boxes."""
+    """Clearance (m) the smooth collision penalty asks for between checked boxes; for a pair
+    that stands closer, half its clearance in the standing pose (kin_train.apg)."""
     w_dynamic: float = 100.0
     """Weight of the dynamic-ZMP hinge relu(min_margin + dynamic_buffer - margin_dyn) (per m;
     0 = off): the ZMP with its momentum terms along the rollout (kin_train.dynamics)."""

@@ -247,6 +247,32 @@ def _one_step_apg(**apg):
     return APGTrainer(cfg)
 
 
+def test_apg_collision_hinge_asks_a_close_standing_pair_for_half_its_clearance():
+    """The hinge's clearance is collision_buffer for every pair of humanoid27 (none stands
+    within twice it), and half the standing clearance for Poppy's hip-abdomen pairs, so that
+    the standing pose pays no collision hinge; the collision term at standing is zero."""
+    from kin_train.apg import APGTrainer
+
+    tr = _one_step_apg()
+    assert torch.all(tr.collision_buffer == tr.cfg.apg.collision_buffer)
+    cfg = make_config("default", {"robot": "poppy_humanoid",
+                                  "env": {"num_envs": 8, "pool_size": 256, "desync_start": False},
+                                  "apg": {"horizon": 1, "compile": False, "hidden": (16,),
+                                          "w_dynamic": 0.0, "w_teacher": 0.0}})
+    poppy = APGTrainer(cfg)
+    m = poppy.model
+    depth = m(m.standing[None]).pair_depth[0]
+    close = [i for i, pair in enumerate(m.pairs) if set(pair) in ({"l_hip", "abs_motors"},
+                                                                  {"r_hip", "abs_motors"})]
+    assert len(close) == 2
+    torch.testing.assert_close(poppy.collision_buffer[close], -0.5 * depth[close])
+    others = torch.ones(len(m.pairs), dtype=torch.bool)
+    others[close] = False
+    assert torch.all(poppy.collision_buffer[others] == cfg.apg.collision_buffer)
+    assert float(torch.relu(poppy.collision_buffer + depth).sum()) == 0.0
+    assert float(torch.relu(cfg.apg.collision_buffer + depth).sum()) > 0.005  # as it was
+
+
 def test_apg_precision_term_adds_its_formula():
     """With w_log_reach the reach term grows by exactly w * mean_i log(1 + d_i / scale) at the
     same first step (same seed: same envs, same initial actor, same action)."""
