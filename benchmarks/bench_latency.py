@@ -12,8 +12,9 @@ pair's time depends on how many steps it takes, so three would be a draw of thre
 `cold_start_s` (first row of each solver) is a new Python process with an empty
 torch.compile cache: imports, loading, one pair solved. At N = 1 the rollouts step through the
 single environment's compiled package and the policy's actor through its own (kin_train.aot)
-where they are built; `..._eager` repeats the warm queries and the cold start without both. The policy solvers run eagerly (no
-torch.compile: a compile costs minutes once per batch size, see docs/evaluation.md). Pairs
+where they are built; `..._eager` repeats the warm queries and the cold start without both.
+The policy solvers run eagerly (no torch.compile: a compile costs minutes once per batch size,
+see docs/evaluation.md). Pairs
 are drawn from a goal set of the robot with a seed the evaluation sets do not use. Figures are
 ms per query (the whole batch) and per pair.
 """
