@@ -123,14 +123,18 @@ def main() -> None:
             if n == 1 and name != "mink":  # the same queries without the packages
                 actor = solver.policy.actor
                 package = getattr(actor, "aot", None)
+                where = os.environ.get("HUMANOID_MULTI_IK_AOT_DIR")
                 with tempfile.TemporaryDirectory() as empty:
                     os.environ["HUMANOID_MULTI_IK_AOT_DIR"] = empty  # no env step package
                     actor.aot = None
                     try:
                         row["warm_ms_per_query_eager"] = round(
                             warm_median(solver, q_all, g_all, n, queries(n)) * 1e3, 2)
-                    finally:
-                        del os.environ["HUMANOID_MULTI_IK_AOT_DIR"]
+                    finally:  # the packages' place as it was, for the solvers after this one
+                        if where is None:
+                            del os.environ["HUMANOID_MULTI_IK_AOT_DIR"]
+                        else:
+                            os.environ["HUMANOID_MULTI_IK_AOT_DIR"] = where
                         actor.aot = package
             if n == args.sizes[0]:
                 row["cold_start_s"] = cold_start(name, args.robot, q_all[0], g_all[0])

@@ -198,29 +198,35 @@ def _loader(path: Path):
     return _LOADED[path]
 
 
-def actor_key(actor: torch.nn.Module) -> dict:
-    """Everything the compiled step of a loaded MLP `actor` depends on: its spec and weights,
-    its robot, the project's source, torch and the CPU."""
+def weights_hash(actor: torch.nn.Module) -> str:
+    """sha256 of `actor`'s state (names and values)."""
     h = hashlib.sha256()
     for name, x in actor.state_dict().items():
         h.update(name.encode())
         h.update(x.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()
+
+
+def actor_key(actor: torch.nn.Module, weights: str | None = None) -> dict:
+    """Everything the compiled step of a loaded MLP `actor` depends on: its spec and weights
+    (`weights`: their `weights_hash`, computed if not given), its robot, the project's source,
+    torch and the CPU."""
     return {"kind": "actor", "robot_hash": actor.robot.hash, "spec": actor.spec.to_dict(),
-            "weights": h.hexdigest(),
+            "weights": weights or weights_hash(actor),
             "torch": torch.__version__, "cpu": torch.backends.cpu.get_cpu_capability(),
             "source": source_hash()}
 
 
-def actor_path(actor: torch.nn.Module) -> Path:
+def actor_path(actor: torch.nn.Module, weights: str | None = None) -> Path:
     """The package file of `actor`'s step: named by its robot and weights, so that packages of
     several policies live side by side and a code change replaces each one's."""
-    key = actor_key(actor)
+    key = actor_key(actor, weights)
     digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
-    return cache_dir() / f"{_actor_stem(actor)}-{digest}.pt2"
+    return cache_dir() / f"{_actor_stem(actor, key['weights'])}-{digest}.pt2"
 
 
-def _actor_stem(actor: torch.nn.Module) -> str:
-    return f"{actor.robot.name}-actor-{actor_key(actor)['weights'][:12]}"
+def _actor_stem(actor: torch.nn.Module, weights: str) -> str:
+    return f"{actor.robot.name}-actor-{weights[:12]}"
 
 
 class _ActorStep(torch.nn.Module):
@@ -247,7 +253,8 @@ def actor_supported(actor: torch.nn.Module) -> bool:
 def build_actor(actor: torch.nn.Module, force: bool = False) -> Path:
     """Export a loaded MLP `actor`'s step for one observation and compile it into its package
     (about 80 s for humanoid27's); an existing package is kept unless `force`."""
-    path = actor_path(actor)
+    weights = weights_hash(actor)
+    path = actor_path(actor, weights)
     if path.exists() and not force:
         return path
     if not actor_supported(actor):
@@ -256,7 +263,7 @@ def build_actor(actor: torch.nn.Module, force: bool = False) -> Path:
     from kin_train.observation import obs_dim
 
     example = (torch.zeros(1, obs_dim(actor.n_joints)),)
-    return _compile(_ActorStep(actor.eval()), example, path, _actor_stem(actor))
+    return _compile(_ActorStep(actor.eval()), example, path, _actor_stem(actor, weights))
 
 
 def attach_actor(actor: torch.nn.Module) -> None:

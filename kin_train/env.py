@@ -59,7 +59,9 @@ class EnvConfig:
     auto_reset: bool = True
     """Reset finished environments inside `step` (the terminal observation goes to info)."""
     pool_size: int = 32768
-    """Valid configurations pre-sampled for resets (starts and goals are drawn independently)."""
+    """Valid configurations pre-sampled for resets (starts and goals are drawn independently).
+    0: no pool, for an environment that is only put in states (`ReachEnv.set_state`) and
+    stepped, as a rollout's is; its `reset` raises."""
     pool_refresh_steps: int = 2000
     """Steps between fresh draws of the reset pool, so that training sees new goals."""
     desync_start: bool = False
@@ -69,7 +71,7 @@ class EnvConfig:
     def __post_init__(self) -> None:
         checks = {
             "num_envs": self.num_envs >= 1, "episode_length": self.episode_length >= 1,
-            "tolerance": self.tolerance > 0, "pool_size": self.pool_size >= 1,
+            "tolerance": self.tolerance > 0, "pool_size": self.pool_size >= 0,
             "alpha": self.alpha >= 0, "kappa": self.kappa is None or self.kappa >= 0,
             "pool_refresh_steps": self.pool_refresh_steps >= 1,
             "zmp": self.zmp in ("static", "momentum"),
@@ -78,6 +80,9 @@ class EnvConfig:
         if bad:
             details = ", ".join(f"{k}={getattr(self, k)!r}" for k in bad)
             raise ValueError(f"EnvConfig: invalid {details}")
+        if self.pool_size == 0 and (self.auto_reset or self.desync_start):
+            raise ValueError("EnvConfig: pool_size=0 (no reset pool) needs auto_reset=False "
+                             "and desync_start=False")
 
 
 def derived_kappa(cfg: EnvConfig, robot: RobotModel) -> float:
@@ -167,7 +172,9 @@ class ReachEnv:
         n = self.num_envs
         self.obs_dim = obs_dim(self.act_dim)
         self._steps_since_pool = 0
-        self._refill_pool()
+        self._pool_q = self._pool_hands = self._pool_spine = None
+        if self.cfg.pool_size:
+            self._refill_pool()
         tensor = dict(dtype=self.dtype, device=self.device)
         self.q = torch.zeros(n, self.act_dim, **tensor)
         self.goals = torch.zeros(n, 2, 3, **tensor)
@@ -175,7 +182,8 @@ class ReachEnv:
         self.episode_return = torch.zeros(n, **tensor)
         self.obs = torch.zeros(n, self.obs_dim, **tensor)
         self.state: KinematicState | None = None
-        self.reset()
+        if self.cfg.pool_size:
+            self.reset()
         if self.cfg.desync_start:
             self.t = torch.randint(self.cfg.episode_length, (n,), generator=self.generator,
                                    device=self.device)
@@ -208,6 +216,9 @@ class ReachEnv:
     def reset(self, mask: torch.Tensor | None = None) -> torch.Tensor:
         """Reset the environments where `mask (N,)` is True (all when None); others are left
         untouched. Returns the observation (N, n + 17)."""
+        if not self.cfg.pool_size:
+            raise ValueError("ReachEnv.reset: this environment has no reset pool "
+                             "(EnvConfig.pool_size=0); put it in a state with set_state")
         if mask is None:
             mask = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
         self._draw(mask.to(self.device))

@@ -160,8 +160,10 @@ class Policy:
         self.dtype = first.dtype if first is not None else torch.float32
 
     def to(self, device: torch.device | str, dtype: torch.dtype = torch.float32) -> Policy:
-        self.actor.to(device=device, dtype=dtype)
-        self.device, self.dtype = torch.device(device), dtype
+        device = torch.device(device)
+        if (device, dtype) != (self.device, self.dtype):  # every rollout calls it
+            self.actor.to(device=device, dtype=dtype)
+            self.device, self.dtype = device, dtype
         return self
 
     def set_matmul_dtype(self, dtype: torch.dtype | None) -> Policy:

@@ -59,6 +59,15 @@ def hand_reach_m(robot: RobotModel) -> float:
     """An upper bound (m) on how far either hand point can be from the world origin: the
     base's distance from it, plus every joint offset from the base to the hand's link, plus
     the hand point's offset (triangle inequality: rotations keep lengths)."""
+    if robot.hash not in _REACH:  # every query checks against it
+        _REACH[robot.hash] = _hand_reach(robot)
+    return _REACH[robot.hash]
+
+
+_REACH: dict[str, float] = {}
+
+
+def _hand_reach(robot: RobotModel) -> float:
     base = float(np.linalg.norm(robot.T_world_base[:3, 3]))
     return base + max(sum(float(np.linalg.norm(robot.joints[j].origin[:3, 3]))
                           for j in robot.joints_above(hand.link))
@@ -155,11 +164,11 @@ def rollout(
     if isinstance(act, Policy):
         act.to(model.device, model.dtype)
     n = q.shape[0]
-    # no resets happen here (set_state puts every env at its start), so the reset pool is
-    # minimal; the step's terminated and truncated flags are not read (violations are judged
+    # no resets happen here (set_state puts every env at its start), so there is no reset
+    # pool; the step's terminated and truncated flags are not read (violations are judged
     # from the trajectory), so the config keeps them as the Gymnasium env has them and one
     # compiled step (kin_train.aot) serves both
-    cfg = replace(config or EnvConfig(), num_envs=n, auto_reset=False, pool_size=1)
+    cfg = replace(config or EnvConfig(), num_envs=n, auto_reset=False, pool_size=0)
     steps = cfg.episode_length if steps is None else int(steps)
     env = ReachEnv(cfg, torch.Generator(model.device).manual_seed(0), model=model)
     safety = None

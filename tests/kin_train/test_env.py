@@ -177,3 +177,22 @@ def test_bad_config_is_rejected():
         EnvConfig(num_envs=0)
 
 
+
+
+def test_env_without_a_pool_steps_from_set_state(model64):
+    """pool_size=0 (a rollout's env): no reset pool is sampled, `set_state` places it, its
+    steps equal those of an env with a pool, and `reset` says why it cannot."""
+    with pytest.raises(ValueError, match="auto_reset=False"):
+        EnvConfig(num_envs=2, pool_size=0)
+    with pytest.raises(ValueError, match="pool_size"):
+        EnvConfig(num_envs=2, pool_size=-1)
+    pooled = ReachEnv(EnvConfig(num_envs=3, pool_size=64, auto_reset=False),
+                      torch.Generator().manual_seed(5), model=model64)
+    bare = ReachEnv(EnvConfig(num_envs=3, pool_size=0, auto_reset=False), model=model64)
+    assert bare._pool_q is None
+    torch.testing.assert_close(bare.set_state(pooled.q, pooled.goals), pooled.obs)
+    action = torch.full((3, 13), 0.3, dtype=torch.float64)
+    for a, b in zip(bare.step(action)[:2], pooled.step(action)[:2]):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    with pytest.raises(ValueError, match="no reset pool"):
+        bare.reset()
