@@ -82,6 +82,17 @@ class CollisionRepulsion(nn.Module):
             x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
             for x in row], "repulsion_boxes_jacobian")
         tensor = dict(dtype=torch.float32)
+        # Each checked pair's clearance `(P,)`: `clearance`, but at most half the pair's own in
+        # the standing pose (as the training's collision hinge, kin_train.apg): boxes of
+        # neighbouring links that stand closer (Poppy's hips and abdomen motors, 11.7 mm)
+        # would otherwise call for a repulsion at small torso motions of any posture.
+        standing = torch.as_tensor(robot.q_standing, dtype=torch.float64)[None]
+        with torch.no_grad():
+            apart = -self.boxes.sat_depth_table(
+                self._box_program.table(standing).reshape(1, -1, 12))[0]
+        # float64 and not a buffer: cast per call, so that a clearance of 1 cm is the same
+        # number in every dtype the actor is moved to
+        self.pair_clearance = torch.clamp(0.5 * apart, max=self.clearance)
         self.register_buffer("step_scale", torch.as_tensor(robot.velocity * robot.control_dt,
                                                            **tensor), persistent=False)
         self.register_buffer("lower", torch.as_tensor(robot.lower, **tensor), persistent=False)
@@ -118,9 +129,9 @@ class CollisionRepulsion(nn.Module):
         return self._deficit(self.boxes.sat_depth_values(table, q))
 
     def _deficit(self, depth: torch.Tensor) -> torch.Tensor:
-        """s `(N,)`: relu(SAT depth + clearance) summed over the pairs, from the depths
-        `(N, P)` (> 0 overlapping)."""
-        return torch.relu(depth + self.clearance).sum(1)
+        """s `(N,)`: relu(SAT depth + each pair's clearance) summed over the pairs, from the
+        depths `(N, P)` (> 0 overlapping)."""
+        return torch.relu(depth + self.pair_clearance.to(depth)).sum(1)
 
     def screen(self, q: torch.Tensor) -> torch.Tensor:
         """The clearance deficit s `(N,)` (m, summed over pairs) at `q (N, n)`."""

@@ -120,8 +120,10 @@ def as_policy(policy: PolicyLike) -> Callable[[torch.Tensor], torch.Tensor]:
     return policy
 
 
-#: A step that moves no joint by more than this (rad) counts as standing still (`until_still`).
-STILL = 1e-6
+#: A step that moves no joint by more than this (rad) counts as standing still (`until_still`):
+#: 0.2 mrad/s at the 0.05-s period. Against 1e-6, one pair's rollout takes a median 38 steps
+#: instead of 47, and the final hand errors of 100 single pairs change by 3 µm at most.
+STILL = 1e-5
 
 
 @torch.no_grad()

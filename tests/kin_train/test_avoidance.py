@@ -134,3 +134,28 @@ def test_actor_spec_carries_the_clearance_and_rejects_a_negative_one():
     assert MLPActor(ActorSpec(kind="mlp", hidden=(16,)), R27).repel is None
     with pytest.raises(ValueError, match="collision_repel"):
         MLPActor(ActorSpec(kind="mlp", hidden=(16,), collision_repel=-0.01), R27)
+
+
+def test_a_close_standing_pair_is_asked_for_half_its_clearance(repel):
+    """Every humanoid27 pair keeps the 1 cm clearance (none stands within 2 cm); Poppy's
+    hip-abdomen pairs, 11.7 mm apart in every posture, are asked for half that, so that the
+    standing pose and small torso motions call for no repulsion."""
+    from kin_train.model import KinematicModel
+
+    assert torch.all(repel.pair_clearance == 0.01)
+    poppy = robot.load_robot("poppy_humanoid")
+    rep = CollisionRepulsion(poppy, clearance=0.01)
+    m = KinematicModel(poppy, dtype=torch.float64)
+    depth = m(m.standing[None]).pair_depth[0]
+    close = [i for i, pair in enumerate(m.pairs) if set(pair) in ({"l_hip", "abs_motors"},
+                                                                  {"r_hip", "abs_motors"})]
+    assert len(close) == 2
+    torch.testing.assert_close(rep.pair_clearance[close], -0.5 * depth[close])
+    others = torch.ones(len(m.pairs), dtype=torch.bool)
+    others[close] = False
+    assert torch.all(rep.pair_clearance[others] == 0.01)
+    assert float(rep.screen(m.standing[None].float())) == 0.0
+    closer = depth.clone()[None]
+    closer[0, close] += 0.003  # the hip pairs 3 mm nearer, as a small torso motion brings them
+    assert float(rep._deficit(closer)) == 0.0
+    assert float(torch.relu(closer + 0.01).sum()) > 0.002  # the uniform clearance's deficit
