@@ -325,7 +325,7 @@ class MLPActor(nn.Module):
         return (obs.shape[0] == 1 and obs.dtype == torch.float32 and obs.device.type == "cpu"
                 and self.matmul_dtype is None and not torch.is_grad_enabled()
                 and not torch.compiler.is_compiling()
-                and self.net[0].weight.dtype == torch.float32)
+                and self.normalizer.mean.dtype == torch.float32)  # moves with the weights
 
     def step_for_export(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """What the compiled step computes for `obs (1, n + 17)`: the action before the

@@ -188,19 +188,21 @@ def rollout(
         action = act(obs)
         if safety is not None:  # a held row's observation is unchanged: it would repeat
             action = action.masked_fill(held[:, None], 0.0)
-        obs, r, _, _, _ = env.step(action)
-        cut = held.clone()
+        obs, r, _, _, info = env.step(action)
+        hit = info["collided"]
+        cut = held  # all False and never changed without a shield
         if safety is not None:
+            cut = held.clone()
             rows, q_safe, state_safe, stayed = safety.correct(q_prev, env.q, env.state)
             if rows.numel():
                 r = env.replace_rows(rows, q_safe, state_safe, r)
-                obs = env.obs
+                obs, hit = env.obs, env.state.collided
                 cut[rows] = True
                 held |= stayed
         qs.append(env.q)
         hands.append(env.state.hands)
         margins.append(env.state.margin)
-        collided.append(env.state.collided)
+        collided.append(hit)
         rewards.append(r)
         shielded.append(cut)
         if until_still:
