@@ -35,3 +35,12 @@ PELVIS_CUT_Q = np.array([-0.383984387, -0.364698291, 0.201783180, 0.052143421, -
 PELVIS_CUT_ACTION = np.array([-0.032520637, -0.023299530, -0.322701663, -0.110052079,
                               -0.003215225, -0.473815888, 0.371646762, 0.351796448, 0.334386498,
                               0.148864061, -0.434588850, -0.418855220, 0.327751786])
+
+
+def poppy_hip_pairs(pairs: list[tuple[str, str]]) -> list[int]:
+    """Indices in `pairs` of Poppy's two hip–abdomen-motor pairs, whose boxes stand 11.7 and
+    12.0 mm apart in every posture (the close standing pairs of the collision clearances)."""
+    close = [i for i, pair in enumerate(pairs) if set(pair) in ({"l_hip", "abs_motors"},
+                                                               {"r_hip", "abs_motors"})]
+    assert len(close) == 2
+    return close

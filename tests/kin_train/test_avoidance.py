@@ -13,7 +13,7 @@ from kin_train.avoidance import CollisionRepulsion
 from kin_train.metrics import evaluate_path
 from kin_train.networks import ActorSpec, MLPActor
 from kin_train.rollout import rollout
-from tests.poses import COLLIDE, GOALS, PELVIS_CUT_ACTION, PELVIS_CUT_Q
+from tests.poses import COLLIDE, GOALS, PELVIS_CUT_ACTION, PELVIS_CUT_Q, poppy_hip_pairs
 
 R27 = robot.load_robot("humanoid27")
 
@@ -147,9 +147,7 @@ def test_a_close_standing_pair_is_asked_for_half_its_clearance(repel):
     rep = CollisionRepulsion(poppy, clearance=0.01)
     m = KinematicModel(poppy, dtype=torch.float64)
     depth = m(m.standing[None]).pair_depth[0]
-    close = [i for i, pair in enumerate(m.pairs) if set(pair) in ({"l_hip", "abs_motors"},
-                                                                  {"r_hip", "abs_motors"})]
-    assert len(close) == 2
+    close = poppy_hip_pairs(m.pairs)
     torch.testing.assert_close(rep.pair_clearance[close], -0.5 * depth[close])
     others = torch.ones(len(m.pairs), dtype=torch.bool)
     others[close] = False

@@ -18,7 +18,7 @@ from kin_train.config import from_dict, make_config, to_dict
 from kin_train.model import KinematicModel
 from kin_train.networks import ActorSpec, CReLU, PaperActor, PaperCritic
 from kin_train.policy import CheckpointError, load_policy, policy_from_payload
-from tests.poses import COLLIDE
+from tests.poses import COLLIDE, poppy_hip_pairs
 
 R27 = robot.load_robot("humanoid27")
 
@@ -262,9 +262,7 @@ def test_apg_collision_hinge_asks_a_close_standing_pair_for_half_its_clearance()
     poppy = APGTrainer(cfg)
     m = poppy.model
     depth = m(m.standing[None]).pair_depth[0]
-    close = [i for i, pair in enumerate(m.pairs) if set(pair) in ({"l_hip", "abs_motors"},
-                                                                  {"r_hip", "abs_motors"})]
-    assert len(close) == 2
+    close = poppy_hip_pairs(m.pairs)
     torch.testing.assert_close(poppy.collision_buffer[close], -0.5 * depth[close])
     others = torch.ones(len(m.pairs), dtype=torch.bool)
     others[close] = False
