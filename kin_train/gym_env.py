@@ -37,7 +37,7 @@ from gymnasium.vector.utils import batch_space
 from kin_train.env import EnvConfig, ReachEnv, reward_terms
 from kin_train.model import KinematicModel
 from kin_train.observation import build_observation, obs_dim, obs_slices
-from kin_train.rollout import hand_reach_m, validate_inputs
+from kin_train.rollout import validate_inputs
 from kin_train.sampling import uniform_configurations
 from robot import DEFAULT_ROBOT, RobotModel, load_robot
 
@@ -58,11 +58,7 @@ _INFO_DTYPES = {"is_success": bool, "collided": bool, "unstable": bool, "margin"
 def position_bound(robot: RobotModel) -> float:
     """Half-width (m) of the observation's position boxes around the world origin: no hand,
     spine point or accepted goal (`kin_train.rollout.validate_inputs`) gets further."""
-    base = float(np.linalg.norm(robot.T_world_base[:3, 3]))
-    spine = base + sum(float(np.linalg.norm(robot.joints[j].origin[:3, 3]))
-                       for j in robot.joints_above(robot.spine.link))
-    spine += float(np.linalg.norm(robot.spine.offset))
-    return 1.05 * max(hand_reach_m(robot), spine) + 0.01
+    return 1.05 * max(robot.hand_reach, robot.origin_reach(robot.spine)) + 0.01
 
 
 def observation_space(robot: RobotModel) -> gym.spaces.Box:

@@ -55,25 +55,6 @@ class InputError(ValueError):
     """Bad user input (shapes, dtypes, non-finite values, joint limits, goals out of reach)."""
 
 
-def hand_reach_m(robot: RobotModel) -> float:
-    """An upper bound (m) on how far either hand point can be from the world origin: the
-    base's distance from it, plus every joint offset from the base to the hand's link, plus
-    the hand point's offset (triangle inequality: rotations keep lengths)."""
-    if robot.hash not in _REACH:  # every query checks against it
-        _REACH[robot.hash] = _hand_reach(robot)
-    return _REACH[robot.hash]
-
-
-_REACH: dict[str, float] = {}
-
-
-def _hand_reach(robot: RobotModel) -> float:
-    base = float(np.linalg.norm(robot.T_world_base[:3, 3]))
-    return base + max(sum(float(np.linalg.norm(robot.joints[j].origin[:3, 3]))
-                          for j in robot.joints_above(hand.link))
-                      + float(np.linalg.norm(hand.offset)) for hand in robot.hands)
-
-
 def validate_inputs(q_start, goals, where: str, robot: RobotModel
                     ) -> tuple[torch.Tensor, torch.Tensor]:
     """Check `q_start (N, n)` and `goals (N, 2, 3)` for `robot`; returns float64 tensors."""
@@ -94,7 +75,7 @@ def validate_inputs(q_start, goals, where: str, robot: RobotModel
         raise InputError(f"{where}: q_start has {q.shape[0]} rows but goals has {g.shape[0]}")
     if q.shape[0] == 0:
         raise InputError(f"{where}: no rows")
-    reach = 1.05 * hand_reach_m(robot) + 0.01  # a generous bound: no hand gets there
+    reach = 1.05 * robot.hand_reach + 0.01  # a generous bound: no hand gets there
     far = g.norm(dim=-1) > reach  # (N, 2)
     if far.any():
         row, hand = (int(v) for v in far.nonzero()[0])

@@ -577,6 +577,21 @@ class RobotModel:
                       + float(np.linalg.norm(self.spine.offset)))
         return out
 
+    def origin_reach(self, point) -> float:
+        """An upper bound (m) on how far `point` (a link and an offset in it: a hand, the spine
+        point) can be from the world origin: the base's distance from it, plus every joint
+        offset from the base to the point's link, plus the point's offset (triangle
+        inequality; rotations keep lengths)."""
+        base = float(np.linalg.norm(self.T_world_base[:3, 3]))
+        return base + sum(float(np.linalg.norm(self.joints[j].origin[:3, 3]))
+                          for j in self.joints_above(point.link)) \
+            + float(np.linalg.norm(point.offset))
+
+    @cached_property
+    def hand_reach(self) -> float:
+        """`origin_reach` of the farther-reaching hand (m): goals beyond it are refused."""
+        return max(self.origin_reach(hand) for hand in self.hands)
+
     @cached_property
     def limit_warnings(self) -> list[str]:
         """Limits that look like a URDF's placeholders (some publish 50000 for unknown ones):
