@@ -37,6 +37,7 @@ import math
 
 import torch
 
+from kin_train.collision import pair_clearances
 from kin_train.config import TrainConfig, to_dict
 from kin_train.deploy.fallback import NEIGHBOURS, ConfigurationPool, connect
 from kin_train.dynamics import MomentumZMP
@@ -65,13 +66,10 @@ class APGTrainer:
         self.model = KinematicModel(self.robot, device=device, dtype=torch.float32,
                                     compile=a.compile)
         self.env = ReachEnv(cfg.env, self.generator, model=self.model)
-        # The collision hinge's clearance per checked pair `(P,)`: `collision_buffer`, but at
-        # most half the pair's clearance in the standing pose. Boxes of neighbouring links
-        # that stand closer than the buffer (Poppy's hips and abdomen motors, 11.7 mm) would
-        # otherwise pay the hinge in every posture, and its gradient push the torso all along.
+        # the collision hinge's clearance per checked pair `(P,)`
         with torch.no_grad():
-            standing = -self.model(self.model.standing[None]).pair_depth[0]
-        self.collision_buffer = torch.clamp(0.5 * standing, max=a.collision_buffer)
+            standing = self.model(self.model.standing[None]).pair_depth[0]
+        self.collision_buffer = pair_clearances(standing, a.collision_buffer)
         self.spec = ActorSpec(kind="mlp", hidden=tuple(a.hidden), reach_features=a.reach_features,
                               dls_features=a.dls_features, dls_limits=a.dls_limits,
                               dls_gate=a.dls_gate, dls_gate_gain=a.dls_gate_gain,

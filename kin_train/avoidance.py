@@ -62,7 +62,7 @@ class CollisionRepulsion(nn.Module):
             raise ValueError(f"CollisionRepulsion: bucket must be >= 1, got {bucket}")
         if iterations < 1:
             raise ValueError(f"CollisionRepulsion: iterations must be >= 1, got {iterations}")
-        from kin_train.collision import CollisionBoxes
+        from kin_train.collision import CollisionBoxes, pair_clearances
         from kin_train.fk import FastFK
 
         self.clearance, self.damping, self.bucket = float(clearance), float(damping), bucket
@@ -82,17 +82,13 @@ class CollisionRepulsion(nn.Module):
             x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
             for x in row], "repulsion_boxes_jacobian")
         tensor = dict(dtype=torch.float32)
-        # Each checked pair's clearance `(P,)`: `clearance`, but at most half the pair's own in
-        # the standing pose (as the training's collision hinge, kin_train.apg): boxes of
-        # neighbouring links that stand closer (Poppy's hips and abdomen motors, 11.7 mm)
-        # would otherwise call for a repulsion at small torso motions of any posture.
+        # each checked pair's clearance `(P,)`, float64 and not a buffer: cast per call, so
+        # that a clearance of 1 cm is the same number in every dtype the actor is moved to
         standing = torch.as_tensor(robot.q_standing, dtype=torch.float64)[None]
         with torch.no_grad():
-            apart = -self.boxes.sat_depth_table(
+            depth = self.boxes.sat_depth_table(
                 self._box_program.table(standing).reshape(1, -1, 12))[0]
-        # float64 and not a buffer: cast per call, so that a clearance of 1 cm is the same
-        # number in every dtype the actor is moved to
-        self.pair_clearance = torch.clamp(0.5 * apart, max=self.clearance)
+        self.pair_clearance = pair_clearances(depth, self.clearance)
         self.register_buffer("step_scale", torch.as_tensor(robot.velocity * robot.control_dt,
                                                            **tensor), persistent=False)
         self.register_buffer("lower", torch.as_tensor(robot.lower, **tensor), persistent=False)

@@ -34,6 +34,16 @@ SAT_EPS = 1e-6
 SMALL_BATCH = 8192
 
 
+def pair_clearances(standing_depth: torch.Tensor, clearance: float) -> torch.Tensor:
+    """The clearance (m) to ask of each checked pair `(P,)`, from their SAT depths in the
+    standing pose `(P,)`: `clearance`, but at most half a pair's standing clearance. Boxes of
+    neighbouring links that stand closer (Poppy's hips and abdomen motors, 11.7 mm) would
+    otherwise fall short of it in every posture: the training's collision hinge
+    (kin_train.apg) would pay for them at every step, and the actor's repulsion
+    (kin_train.avoidance) would act at small torso motions."""
+    return torch.clamp(-0.5 * standing_depth, max=clearance)
+
+
 class CollisionBoxes:
     """The robot's link boxes and checked pairs (`robot.boxes`), as the batched SAT and the
     python-fcl reference use them."""
