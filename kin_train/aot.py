@@ -267,12 +267,119 @@ def build_actor(actor: torch.nn.Module, force: bool = False) -> Path:
 
 
 def attach_actor(actor: torch.nn.Module) -> None:
-    """Give a loaded MLP `actor` its compiled step (`MLPActor.aot`) if its package exists."""
+    """Give a loaded MLP `actor` its compiled step (`MLPActor.aot`) if its package exists, and
+    its weights' hash (`aot_weights`, for `load_policy_step`)."""
     if not actor_supported(actor):
         return
-    loader = _loader(actor_path(actor))
+    actor.aot_weights = weights_hash(actor)
+    loader = _loader(actor_path(actor, actor.aot_weights))
     if loader is not None:
         actor.aot = lambda obs: loader.run([obs.contiguous()])
+
+
+# --- a policy's step and the environment's as one call ----------------------------------------
+
+def policy_step_path(actor: torch.nn.Module, env: ReachEnv, weights: str | None = None
+                     ) -> Path:
+    """The package file of the policy step of `actor` in `env` (`_PolicyStep`): keyed by
+    both the actor's and the step's keys."""
+    key = {**step_key(env), **actor_key(actor, weights), "kind": "policy_step"}
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:20]
+    return cache_dir() / f"{_policy_step_stem(actor, key['weights'])}-{digest}.pt2"
+
+
+def _policy_step_stem(actor: torch.nn.Module, weights: str) -> str:
+    return f"{actor.robot.name}-policy-step-{weights[:12]}"
+
+
+class _PolicyStep(torch.nn.Module):
+    """One step of a policy rollout of one environment (`kin_train.rollout`) as one graph:
+    the actor's action before its repulsion (zero for parked rows), the environment's step
+    with it (`_Step`), the repulsion's clearance deficit at the configuration reached, and the
+    rollout's ends. The deficit comes from the step's own SAT depths: the actor's screen
+    computes the same boxes at the same configuration, so the second SAT is saved.
+
+    Inputs: q, obs, goals, t, episode_return, held `(1,)` and arrived `(1,)` (parked rows:
+    sent back by a shield, or within `within` of their goals) and `within` `()` (m; negative:
+    no row arrives). Outputs: `_Step`'s, then the action, the deficit `(1,)` (zeros without a
+    repulsion), arrived after the step and whether the rollout is done (every row still or
+    arrived, `()`)."""
+
+    def __init__(self, actor: torch.nn.Module, env: ReachEnv):
+        super().__init__()
+        from kin_train.rollout import STILL
+
+        self.actor, self.step, self.still = actor, _Step(env), STILL
+        repel = actor.repel
+        clearance = repel.pair_clearance if repel is not None else torch.zeros(0)
+        self.register_buffer("clearance", clearance.to(torch.float32), persistent=False)
+
+    def forward(self, q: torch.Tensor, obs: torch.Tensor, goals: torch.Tensor, t: torch.Tensor,
+                episode_return: torch.Tensor, held: torch.Tensor, arrived: torch.Tensor,
+                within: torch.Tensor):
+        action = self.actor._policy_action(obs).masked_fill((held | arrived)[:, None], 0.0)
+        out = self.step(q, action, goals, t, episode_return)
+        s = len(_STATE_FIELDS)
+        q_next, depth, dist = out[0], out[_STATE_FIELDS.index("pair_depth") + 1], out[1 + s]
+        if self.actor.repel is not None:
+            deficit = torch.relu(depth + self.clearance).sum(1)
+        else:
+            deficit = q.new_zeros(q.shape[0])
+        arrived = arrived | (dist.amax(1) <= within)
+        still = (q_next - q).abs().amax(1) <= self.still
+        return (*out, action, deficit, arrived, (still | arrived).all())
+
+
+def build_policy_step(actor: torch.nn.Module, env: ReachEnv, force: bool = False) -> Path:
+    """Export the policy step of a loaded MLP `actor` in the one-environment `env` and compile
+    it into its package (about a minute and a half for humanoid27's)."""
+    weights = weights_hash(actor)
+    path = policy_step_path(actor, env, weights)
+    if path.exists() and not force:
+        return path
+    if not (actor_supported(actor) and supported(env) and env.num_envs == 1
+            and env.dtype == torch.float32):
+        raise ValueError("kin_train.aot: policy steps are built for MLP actors of float32 "
+                         "weights and one float32 environment of the quasi-static ZMP, on "
+                         "the CPU")
+    n = env.act_dim
+    from kin_train.observation import obs_dim
+
+    # (two distinct flag tensors: one tensor passed twice would be exported as one input)
+    example = (torch.zeros(1, n), torch.zeros(1, obs_dim(n)), torch.zeros(1, 2, 3),
+               torch.zeros(1, dtype=torch.long), torch.zeros(1), torch.zeros(1, dtype=torch.bool),
+               torch.zeros(1, dtype=torch.bool), torch.tensor(-1.0))
+    return _compile(_PolicyStep(actor.eval(), env), example, path,
+                    _policy_step_stem(actor, weights))
+
+
+def load_policy_step(actor: torch.nn.Module, env: ReachEnv) -> Callable | None:
+    """The compiled policy step of `actor` (a loaded policy's, with `aot_weights`) in `env`
+    if its package exists, as `step(obs, held, arrived, within) -> (obs, reward, info,
+    arrived, done)`, which advances `env` (`ReachEnv.advance`), or None where the actor's
+    repulsion must act (a deficit at the configuration reached); then `env` is unchanged and
+    the caller takes the step with the actor's full output."""
+    weights = getattr(actor, "aot_weights", None)
+    if weights is None or not supported(env) or env.num_envs != 1 or \
+            env.dtype != torch.float32 or actor.matmul_dtype is not None or \
+            actor.normalizer.mean.dtype != torch.float32:  # the weights as they were loaded
+        return None
+    loader = _loader(policy_step_path(actor, env, weights))
+    if loader is None:
+        return None
+    repel = actor.repel is not None
+
+    def step(obs: torch.Tensor, held: torch.Tensor, arrived: torch.Tensor,
+             within: torch.Tensor):
+        flat = loader.run([env.q.contiguous(), obs.contiguous(), env.goals.contiguous(),
+                           env.t, env.episode_return, held, arrived, within])
+        *out, _, deficit, arrived, done = flat
+        if repel and actor.repel_enabled and bool(deficit > 0):
+            return None
+        obs, reward, _, _, info = env.advance(_unflatten(out))
+        return obs, reward, info, arrived, done
+
+    return step
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -306,6 +413,11 @@ def main(argv: list[str] | None = None) -> int:
             if actor_supported(actor):
                 _build(f"{robot.name}: the actor of {policy_file}", actor_path(actor),
                        functools.partial(build_actor, actor, force=args.force), args.force)
+                if args.dtype == "float32":
+                    _build(f"{robot.name}: the policy step of {policy_file}",
+                           policy_step_path(actor, env),
+                           functools.partial(build_policy_step, actor, env, force=args.force),
+                           args.force)
     return 0
 
 

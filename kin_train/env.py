@@ -231,7 +231,11 @@ class ReachEnv:
         self.goals = goals.to(self.device, self.dtype).clone()
         self.t.zero_()
         self.episode_return.zero_()
-        self.state = self.model(self.q)
+        # one environment without gradient: through its compiled step (a tenth of the eager
+        # model's time at one row)
+        compiled = self._aot is not None and not (torch.is_grad_enabled() and (
+            self.q.requires_grad or self.goals.requires_grad))
+        self.state = self.model_state(self.q) if compiled else self.model(self.q)
         if self.momentum is not None:  # at rest: the momentum ZMP is the quasi-static one
             self.momentum.restart(self.q)
         unstable = self.state.margin < self.cfg.min_margin
@@ -351,16 +355,24 @@ class ReachEnv:
         action = action.to(self.dtype)
         if self._aot is not None and not (torch.is_grad_enabled() and (
                 self.q.requires_grad or action.requires_grad or self.goals.requires_grad)):
-            (q, state, dist, collided, unstable, terms, reward, obs, margin, t, ret, reached,
-             terminated, truncated) = self._aot(self.q, action, self.goals, self.t,
-                                                self.episode_return)
-        else:
-            q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \
-                self._transition(self.q, action, self.goals, momentum)
-            if mz is not None:
-                mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1 = next_momentum
-            t, ret, reached = self.t + 1, self.episode_return + reward, dist < cfg.tolerance
-            terminated, truncated = self._ends(t, collided, unstable)
+            return self.advance(self._aot(self.q, action, self.goals, self.t,
+                                          self.episode_return))
+        q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \
+            self._transition(self.q, action, self.goals, momentum)
+        if mz is not None:
+            mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1 = next_momentum
+        t, ret, reached = self.t + 1, self.episode_return + reward, dist < cfg.tolerance
+        return self.advance((q, state, dist, collided, unstable, terms, reward, obs, margin, t,
+                             ret, reached, *self._ends(t, collided, unstable)))
+
+    def advance(self, transition: tuple):
+        """Take `transition`, a step computed from the current state, as this step: (q,
+        state, dist, collided, unstable, terms, reward, obs, margin, t, episode_return,
+        reached, terminated, truncated), what `step` computes (or a compiled step of
+        kin_train.aot). Returns what `step` returns."""
+        cfg = self.cfg
+        (q, state, dist, collided, unstable, terms, reward, obs, margin, t, ret, reached,
+         terminated, truncated) = transition
         self.q, self.state, self.t, self.episode_return = q, state, t, ret
         info = {**terms, "dist": dist, "reached": reached, "collided": collided,
                 "unstable": unstable, "margin": margin}

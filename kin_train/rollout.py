@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from kin_train import aot
 from kin_train.deploy.shield import SafetyShield, ShieldConfig
 from kin_train.env import EnvConfig, ReachEnv
 from kin_train.model import KinematicModel
@@ -131,8 +132,9 @@ def rollout(
     than `STILL` rad: a deterministic, memoryless policy that has stopped would only creep on,
     so the path is the full one less its near-motionless tail (T+1 is at most steps + 1).
     `until_within = d` (m) also counts a row whose hands are both within d of their goals
-    as done: the rollout ends once every row is still or there (a refinement takes over
-    from such a row; see kin_train.solvers)."""
+    as done, and parks it there (its later actions are zero, so a row ends where it would
+    end alone, whatever its batch): the rollout ends once every row is still or there (a
+    solver stops at that tolerance; see kin_train.solvers)."""
     if until_within is not None and not until_still:
         raise InputError("rollout: until_within needs until_still=True (it adds a way for a "
                          "row to count as done)")
@@ -164,12 +166,22 @@ def rollout(
     qs, hands, margins, collided = [env.q], [state.hands], [state.margin], [state.collided]
     rewards, shielded = [], []
     held = torch.zeros(n, dtype=torch.bool, device=env.device)  # sent back by the shield
+    arrived = torch.zeros(n, dtype=torch.bool, device=env.device)  # parked at until_within
+    # one pair: the policy's action and the env's step as one compiled call (kin_train.aot),
+    # the same step as the two calls below, which take over where the repulsion acts
+    fused = aot.load_policy_step(act.actor, env) if isinstance(act, Policy) else None
+    within = torch.tensor(-1.0 if until_within is None else float(until_within))
     for _ in range(steps):
         q_prev = env.q
-        action = act(obs)
-        if safety is not None:  # a held row's observation is unchanged: it would repeat
-            action = action.masked_fill(held[:, None], 0.0)
-        obs, r, _, _, info = env.step(action)
+        fast = fused(obs, held, arrived, within) if fused is not None else None
+        if fast is not None:
+            obs, r, info, arrived_after, done_after = fast
+        else:
+            action = act(obs)
+            if safety is not None or until_within is not None:  # rows that stay where they
+                # are (a held row's observation is unchanged: it would repeat what sent it back)
+                action = action.masked_fill((held | arrived)[:, None], 0.0)
+            obs, r, _, _, info = env.step(action)
         hit = info["collided"]
         cut = held  # all False and never changed without a shield
         if safety is not None:
@@ -180,6 +192,7 @@ def rollout(
                 obs, hit = env.obs, env.state.collided
                 cut[rows] = True
                 held |= stayed
+                fast = None  # the ends follow the corrected step
         qs.append(env.q)
         hands.append(env.state.hands)
         margins.append(env.state.margin)
@@ -187,9 +200,13 @@ def rollout(
         rewards.append(r)
         shielded.append(cut)
         if until_still:
-            done = (env.q - q_prev).abs().amax(1) <= STILL
-            if until_within is not None:
-                done |= (env.state.hands - env.goals).norm(dim=-1).amax(1) <= until_within
+            if fast is not None:
+                arrived, done = arrived_after, done_after
+            else:
+                done = (env.q - q_prev).abs().amax(1) <= STILL
+                if until_within is not None:
+                    arrived |= (env.state.hands - env.goals).norm(dim=-1).amax(1) <= until_within
+                    done |= arrived
             if bool(done.all()):
                 break
     hands_t = torch.stack(hands)

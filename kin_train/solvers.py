@@ -33,9 +33,10 @@ from robot import RobotModel, load_robot
 #: Policy steps before refinement in `policy+refine` and `hybrid`: by then the policy has done
 #: most of what it can (docs/evaluation.md), and the fallback solves the rest for less.
 REFINE_AFTER_STEPS = 60
-#: `policy+refine` and `hybrid` hand a rollout over to the refinement once every pair is still
-#: or has both hands within this (m) of its goals: what the policy would add after that, the
-#: refinement does in an iteration or two (an N = 1 query takes 26 steps instead of 45 at the
+#: A policy rollout stops a pair once both its hands are within this (m) of their goals, and
+#: ends once every pair is so or still: an IK answer to a tenth of the success tolerance, and
+#: what the policy would add after it, `policy+refine` and `hybrid` hand to the refinement,
+#: which does it in an iteration or two (an N = 1 query takes 26 steps instead of 45 at the
 #: median of 100 pairs).
 HANDOVER_M = 1e-3
 #: Refinement iterations in `hybrid` (policy+refine: kin_train.deploy.refine's 12): rows a short
@@ -109,10 +110,11 @@ class PolicySolver(Solver):
 
     name = "policy"
     description = ("learned policy, batched kinematic rollout (150 control steps, fewer once "
-                   "no pair moves), as trained")
+                   "every pair is still or has both hands within 1 mm of its goals, where "
+                   "it stops), as trained")
     shield = False
     repel = True
-    handover: float | None = None  # see HANDOVER_M
+    handover = HANDOVER_M
 
     def __init__(self, model64: KinematicModel, checkpoint: Path | str | None = None,
                  steps: int | None = None, compile: bool = False, matmul: str = "auto"):
@@ -125,8 +127,10 @@ class PolicySolver(Solver):
         self.matmul = resolve_matmul(matmul)
         if not isinstance(self.policy.actor, MLPActor):
             self.matmul = "float32"
-        if self.matmul != "float32":
-            self.policy.set_matmul_dtype(MATMUL_DTYPES[self.matmul])
+        # "auto" picks per call: bfloat16 (where native) pays only for batches, and one pair
+        # runs the actor's compiled float32 step (kin_train.aot), which takes no autocast
+        self.matmul_auto = matmul == "auto" and self.matmul != "float32"
+        self._mlp = self.policy.actor if isinstance(self.policy.actor, MLPActor) else None
         self.repulsion = getattr(self.policy.actor, "repel", None) is not None
         if self.repulsion and not self.repel:
             # the refining solvers run the shielded policy, whose every step is valid anyway:
@@ -143,6 +147,9 @@ class PolicySolver(Solver):
         """(path (T+1, N, n) float64, seconds, info) of the (shielded) policy."""
         from kin_train.rollout import rollout
 
+        matmul = "float32" if self.matmul_auto and q0.shape[0] == 1 else self.matmul
+        if self._mlp is not None:  # the actor itself, also under compiled_actor's wrapper
+            self._mlp.matmul_dtype = None if matmul == "float32" else MATMUL_DTYPES[matmul]
         compile_time = 0.0
         if self.compile and q0.shape[0] not in self._warm:  # a one-off compile, timed apart
             import sys
@@ -160,7 +167,7 @@ class PolicySolver(Solver):
         elapsed = time.perf_counter() - t0
         info = {"checkpoint": str(self.path), "steps": int(traj.q.shape[0] - 1),
                 "compiled": self.compile, "compile_time_s": round(compile_time, 2),
-                "policy_matmul": self.matmul, "shield": self.shield,
+                "policy_matmul": matmul, "shield": self.shield,
                 "repulsion": self.repulsion}
         if self.shield:
             info |= {"shielded_steps": int(traj.shielded.sum()),

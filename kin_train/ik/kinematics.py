@@ -17,12 +17,14 @@ Everything stays on the model's device and dtype; there is no Python loop over r
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 
 from kin_train.collision import sat_depth_soa
-from kin_train.fk import Pose, Scalar
+from kin_train.fk import Pose, Program, Scalar
 from kin_train.model import KinematicModel, polygon_margin
 
 
@@ -39,10 +41,6 @@ class Linearization:
 
 def _full(x: Scalar, like: torch.Tensor) -> torch.Tensor:
     return x if isinstance(x, torch.Tensor) else like.new_full(like.shape[:1], x)
-
-
-def _stack3(xs: list[Scalar], like: torch.Tensor) -> torch.Tensor:
-    return torch.stack([_full(x, like) for x in xs], dim=-1)
 
 
 class Linearizer:
@@ -73,6 +71,7 @@ class Linearizer:
             **tensor)  # (2, n)
         self.mass_links = list(model.masses)
         masses = torch.tensor([model.masses[n][0] for n in self.mass_links], **tensor)
+        self.link_masses = masses  # (L,)
         # D[i, l] = mass of link l when it lies below joint i, else 0.
         self.mass_below = torch.stack([
             masses * torch.tensor([1.0 if n in sub else 0.0 for n in self.mass_links], **tensor)
@@ -87,37 +86,49 @@ class Linearizer:
         self.box_half = torch.tensor([boxes.boxes[n].half for n in self.box_names], **tensor)
         if not self.box_names:  # no box at all: an empty (0, 3) table
             self.box_half = torch.zeros(0, 3, **tensor)
+        self._frames = self._frames_program(model)
+
+    #: `_frames_program` per FastFK: generating it takes milliseconds, and a solver builds
+    #: its Linearizer per call
+    _programs: ClassVar[weakref.WeakKeyDictionary] = weakref.WeakKeyDictionary()
+
+    def _frames_program(self, model: KinematicModel) -> Program:
+        """The joints' world axes and origins, the hands and the links' mass centres at q as
+        one generated program (kin_train.fk): on floats for a few rows (a single query's
+        refinement), where the same scalar algebra on (1,) tensors costs a dispatch a term."""
+        fk = model.fast_fk
+        if fk not in self._programs:
+            links = self.mass_links
+
+            def frames(poses: dict[str, Pose]) -> list[Scalar]:
+                out = [x for axis, origin in fk.joint_axes(poses) for x in (*axis, *origin)]
+                out += [x for h in model.robot.hands for x in fk.point(poses, h)]
+                return out + [x for name in links for x in poses[name].apply(
+                    model.masses[name][1])]
+
+            self._programs[fk] = fk.program(frames, "ik_frames")
+        return self._programs[fk]
 
     # --- hands and CoM ------------------------------------------------------------------
-    def joint_frames(self, poses: dict[str, Pose], like: torch.Tensor):
-        """World axes `a (N, n, 3)` and origins `p (N, n, 3)` of the controlled joints."""
-        axes, origins = [], []
-        for axis, origin in self.model.fast_fk.joint_axes(poses):
-            axes.append(_stack3(axis, like))
-            origins.append(_stack3(origin, like))
-        return torch.stack(axes, dim=1), torch.stack(origins, dim=1)
-
     def hands_and_jacobians(self, q: torch.Tensor):
         """Hands `(N, 2, 3)`, hand Jacobian `(N, 6, n)`, CoM `(N, 3)`, CoM Jacobian
         `(N, 3, n)` at `q (N, n)` (no autograd)."""
         with torch.no_grad():
-            poses = self.model.fast_fk(q)
-            a, p = self.joint_frames(poses, q)
-            hands = torch.stack([_stack3(self.model.fast_fk.point(poses, h), q)
-                                 for h in self.model.robot.hands], dim=1)
+            N, n = q.shape
+            table = self._frames.table(q)  # (N, 6 n + 6 + 3 L)
+            ap = table[:, :6 * n].reshape(N, n, 2, 3)
+            a, p = ap[:, :, 0], ap[:, :, 1]
+            hands = table[:, 6 * n:6 * n + 6].reshape(N, 2, 3)
+            centres = table[:, 6 * n + 6:].reshape(N, len(self.mass_links), 3)
             lever = hands[:, :, None, :] - p[:, None, :, :]  # (N, 2, 13, 3)
             Jh = torch.linalg.cross(a[:, None].expand_as(lever), lever, dim=-1)
             Jh = Jh * self.hand_mask[None, :, :, None]
             J_hands = Jh.permute(0, 1, 3, 2).reshape(q.shape[0], 6, q.shape[1])
-            centres = torch.stack([_stack3(poses[n].apply(self.model.masses[n][1]), q)
-                                   for n in self.mass_links], dim=1)  # (N, L, 3)
             moment = torch.einsum("il,nlk->nik", self.mass_below, centres)  # (N, 13, 3)
             m_below = self.mass_below.sum(-1)  # (13,)
             Jc = torch.linalg.cross(a, moment - m_below[None, :, None] * p, dim=-1)
             J_com = (Jc / self.total_mass).transpose(1, 2)  # (N, 3, n)
-            com = (centres * self.mass_below.new_tensor(
-                [self.model.masses[n][0] for n in self.mass_links])[None, :, None]).sum(1) \
-                / self.total_mass
+            com = (centres * self.link_masses[None, :, None]).sum(1) / self.total_mass
         return hands, J_hands, com, J_com
 
     def margin_gradient(self, com: torch.Tensor, J_com: torch.Tensor) -> torch.Tensor:

@@ -212,12 +212,14 @@ def test_the_actor_package_equals_the_eager_actor(policy27, env27):
     assert 5 <= deficits < len(obs)  # the repulsion's rows and the others were both compared
 
 
-def test_policy_rollouts_through_the_actor_package_are_the_eager_ones(policy27, robot27):
+def test_policy_rollouts_through_the_actor_package_are_the_eager_ones(policy27, robot27,
+                                                                      monkeypatch):
     """Single-pair rollouts (until still) with and without the package: the same final
     configurations to 1e-4 rad and the same verdicts."""
     from kin_train.goals import generate_goal_set
     from kin_train.rollout import rollout
 
+    monkeypatch.setattr(aot, "load_policy_step", lambda actor, env: None)  # the actor's alone
     pairs = generate_goal_set(robot27, 6, 4242)
     package = policy27.actor.aot
     for i in range(6):
@@ -260,3 +262,101 @@ def test_the_actor_package_is_used_only_where_it_fits(policy27, monkeypatch):
     other = copy.deepcopy(actor)
     other.spec = dataclasses.replace(other.spec, dls_gate_gain=0.25)
     assert aot.actor_path(other) != aot.actor_path(actor)
+
+
+@pytest.fixture(scope="module")
+def policy_step27(policy27, robot27):
+    """The shipped policy's step in the rollouts' one environment (built if missing, ~90 s)."""
+    env = ReachEnv(EnvConfig(num_envs=1, auto_reset=False, pool_size=0),
+                   model=KinematicModel(robot27))
+    aot.build_policy_step(policy27.actor, env)
+    step = aot.load_policy_step(policy27.actor, env)
+    assert step is not None
+    return env, aot._loader(aot.policy_step_path(policy27.actor, env))
+
+
+def test_the_policy_step_package_is_the_actor_then_the_step(policy27, policy_step27):
+    """On random valid states, states near a collision and the pelvis cut, the package's
+    action is the actor's before its repulsion, its step the env's step with that action, its
+    deficit the actor's screen at the configuration reached (float32 rounding); a parked row
+    takes a zero action; `within` and the stillness bound give arrived and done."""
+    from tests.poses import PELVIS_CUT_Q
+
+    env, loader = policy_step27
+    actor = policy27.actor
+    g = torch.Generator().manual_seed(9)
+    lo, hi = env.model.lower, env.model.upper
+    qs = [lo + (hi - lo) * torch.rand(1, 13, generator=g) for _ in range(60)]
+    qs += [torch.as_tensor(x, dtype=torch.float32).reshape(1, 13) for x in (COLLIDE,
+                                                                            PELVIS_CUT_Q)]
+    no, yes = torch.zeros(1, dtype=torch.bool), torch.ones(1, dtype=torch.bool)
+    deficits = 0
+    with torch.no_grad():
+        for q in qs:
+            goals = env.model(q).hands + 0.3 * torch.randn(1, 2, 3, generator=g)
+            obs = env.set_state(q, goals)
+            flat = loader.run([env.q, obs, env.goals, env.t, env.episode_return, no, no,
+                               torch.tensor(-1.0)])
+            *out, action, deficit, arrived, done = flat
+            a_ref, s_ref = actor.step_for_export(obs)
+            torch.testing.assert_close(action, a_ref, rtol=1e-4, atol=1e-4)
+            torch.testing.assert_close(deficit, s_ref, rtol=1e-4, atol=5e-5)
+            ref = env._transition_tensors(q, action, goals)
+            got = aot._unflatten(out)
+            torch.testing.assert_close(got[0], ref[0], rtol=0, atol=1e-6)  # q
+            for f in ("hands", "margin", "pair_depth"):
+                torch.testing.assert_close(getattr(got[1], f), getattr(ref[1], f), rtol=1e-5,
+                                           atol=5e-5)
+            assert torch.equal(got[3], ref[3]) and torch.equal(got[4], ref[4])  # flags
+            torch.testing.assert_close(got[6], ref[6], rtol=1e-5, atol=1e-3)  # reward
+            assert not bool(arrived) and bool(done) == bool((got[0] - q).abs().max() <= 1e-5)
+            deficits += int(s_ref > 0)
+            parked = loader.run([env.q, obs, env.goals, env.t, env.episode_return, yes, no,
+                                 torch.tensor(10.0)])
+            assert not parked[-4].any() and torch.equal(parked[0], q)  # zero action: stays
+            assert bool(parked[-2]) and bool(parked[-1])  # within 10 m: arrived, done
+    assert 2 <= deficits < len(qs)  # rows where the repulsion acts and others were compared
+
+
+def test_policy_rollouts_through_the_policy_step_are_the_stepwise_ones(policy27, robot27,
+                                                                        policy_step27,
+                                                                        monkeypatch):
+    """Single-pair rollouts as the solvers run them (until still or within 1 mm; with the
+    shield, without the repulsion, as `hybrid`) through the policy step and step by step:
+    the same number of steps, the same final configurations to 1e-4 rad and the same
+    verdicts; the step hands over to the actor's own output where the repulsion acts."""
+    from kin_train.goals import generate_goal_set
+    from kin_train.rollout import rollout
+    from tests.poses import GOALS, PELVIS_CUT_Q
+
+    pairs = generate_goal_set(robot27, 8, 4343)
+    starts = [pairs["q_start"][i:i + 1] for i in range(8)] + [PELVIS_CUT_Q[None]]
+    goals = [pairs["goals"][i:i + 1] for i in range(8)] + [GOALS[None]]
+    real = aot.load_policy_step
+    calls = {"fused": 0, "handed over": 0}
+
+    def counting(actor, env):
+        step = real(actor, env)
+        assert step is not None
+
+        def wrapped(*args):
+            out = step(*args)
+            calls["fused" if out is not None else "handed over"] += 1
+            return out
+        return wrapped
+
+    actor = policy27.actor
+    for shield in (False, True):
+        actor.repel_enabled = not shield
+        for q, g in zip(starts, goals, strict=True):
+            monkeypatch.setattr(aot, "load_policy_step", counting)
+            a = rollout(policy27, q, g, until_still=True, until_within=1e-3, shield=shield)
+            monkeypatch.setattr(aot, "load_policy_step", lambda actor, env: None)
+            b = rollout(policy27, q, g, until_still=True, until_within=1e-3, shield=shield)
+            assert a.q.shape == b.q.shape
+            torch.testing.assert_close(a.q[-1], b.q[-1], rtol=0, atol=1e-4)
+            assert torch.equal(a.collided | a.unstable, b.collided | b.unstable)
+            assert torch.equal(a.shielded, b.shielded)
+            assert bool((a.dist[-1] < 0.01).all()) == bool((b.dist[-1] < 0.01).all())
+    actor.repel_enabled = True
+    assert calls["fused"] > 100 and calls["handed over"] >= 1, calls

@@ -78,7 +78,8 @@ def test_until_still_ends_once_no_row_moves_and_keeps_the_path(model64):
 
 def test_until_within_also_ends_on_rows_at_their_goals(model64):
     """A row that keeps creeping within 1 cm of its goals counts as done with
-    `until_within=0.01`, not without; the rollout then ends when the other row stops."""
+    `until_within=0.01`, not without, and is parked where it first is within (its path then
+    stands still); the rollout ends when the other row stops, whose path is unchanged."""
     q, g = _pairs(2)
     g[0] = model64(torch.as_tensor(q[:1])).hands[0].numpy()  # row 0 starts at its goals
 
@@ -97,7 +98,10 @@ def test_until_within_also_ends_on_rows_at_their_goals(model64):
     within = rollout(policy_factory(), q, g, steps=10, model=model64, until_still=True,
                      until_within=0.01)
     assert full.q.shape[0] == 11 and within.q.shape[0] == 5
-    torch.testing.assert_close(within.q, full.q[:5], rtol=0, atol=0)
+    torch.testing.assert_close(within.q[:, 1], full.q[:5, 1], rtol=0, atol=0)
+    torch.testing.assert_close(within.q[:2, 0], full.q[:2, 0], rtol=0, atol=0)
+    assert (within.q[1:, 0] == within.q[1, 0]).all()  # parked after its first step
+    assert not torch.equal(full.q[2, 0], full.q[1, 0])  # where it would have crept on
     assert (full.dist[:, 0] < 0.01).all()  # row 0 stays within the bound throughout
     tight = rollout(policy_factory(), q, g, steps=10, model=model64, until_still=True,
                     until_within=1e-9)
