@@ -13,8 +13,9 @@ ROBOT_DESCRIPTIONS ?= $(abspath ../shared/robots)
 export ROBOT_DESCRIPTIONS
 # per-robot file names: the project's own robot keeps the plain ones
 SUFFIX := $(if $(filter humanoid27,$(ROBOT)),,_$(notdir $(basename $(ROBOT))))
-# the ahead-of-time compiled steps of one environment and of the shipped policy's actor for
-# one observation (kin_train.aot; about two minutes); without them single queries run eagerly
+# the ahead-of-time compiled steps of one environment, of the shipped policy's actor for one
+# observation and of both as one policy step (kin_train.aot; about three minutes); without them
+# single queries run eagerly
 AOT = $(PY) -m kin_train.aot || echo "kin_train.aot: no package built; single queries run eagerly"
 
 .PHONY: install aot test test-all lint bench train eval transfer-test check-robot urdf clean

@@ -16,8 +16,10 @@ no gradient, else its eager step; nothing else changes (tests: equal to the eage
 episodes included). Likewise a loaded MLP policy (`kin_train.policy`) acting on one
 observation runs its actor's package, keyed by its weights: the network, the DLS hint and the
 collision repulsion's screen (the repulsion itself, needed in about 1 % of the steps, stays
-eager). The packages live in `$HUMANOID_MULTI_IK_AOT_DIR`, default
-`~/.cache/humanoid_multi_ik/aot`.
+eager). A single-pair rollout (`kin_train.rollout`) of such a policy takes each step as one
+call of a third package, the actor's action and the env's step with it (`_PolicyStep`),
+where one was built for that policy and environment. The packages live in
+`$HUMANOID_MULTI_IK_AOT_DIR`, default `~/.cache/humanoid_multi_ik/aot`.
 """
 
 from __future__ import annotations
@@ -360,7 +362,8 @@ def load_policy_step(actor: torch.nn.Module, env: ReachEnv) -> Callable | None:
     repulsion must act (a deficit at the configuration reached); then `env` is unchanged and
     the caller takes the step with the actor's full output."""
     weights = getattr(actor, "aot_weights", None)
-    if weights is None or not supported(env) or env.num_envs != 1 or \
+    # (`actor.aot = None` is the one switch that turns a policy's packages off)
+    if weights is None or getattr(actor, "aot", None) is None or not supported(env) or env.num_envs != 1 or \
             env.dtype != torch.float32 or actor.matmul_dtype is not None or \
             actor.normalizer.mean.dtype != torch.float32:  # the weights as they were loaded
         return None

@@ -28,13 +28,13 @@ configuration near the goal).
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 import torch
 
 from kin_train.env import EnvConfig
 from kin_train.ik.common import SolveResult, clip_to_limits, stack_path
-from kin_train.ik.kinematics import Linearizer
+from kin_train.ik.kinematics import linearizer
 from kin_train.ik.qp import solve_qp
 from kin_train.model import KinematicModel, is_valid
 
@@ -101,7 +101,7 @@ class ConstrainedIK:
         self.cfg = config or ConstrainedConfig()
         self.min_margin = (EnvConfig().min_margin if self.cfg.min_margin is None
                            else self.cfg.min_margin)
-        self.lin = Linearizer(model)
+        self.lin = linearizer(model)
 
     def valid(self, margin: torch.Tensor, depth: torch.Tensor) -> torch.Tensor:
         """(N,) bool: the acceptance test (stricter than the evaluation's by eps)."""
@@ -253,7 +253,8 @@ class ConstrainedIK:
             if record_path:
                 path.append(q.clone())
         elapsed = time.perf_counter() - t0
-        info = {"solver": "constrained", **asdict(cfg), "min_margin": self.min_margin,
+        # (the settings are flat: vars is asdict without its deep copies, a fifth of a ms)
+        info = {"solver": "constrained", **vars(cfg), "min_margin": self.min_margin,
                 "accepted_steps": accepted_total, "rejected_steps": rejected_total,
                 "invalid_start": int((~valid_start).sum())}
         info["line_search"] = list(cfg.line_search)

@@ -16,7 +16,7 @@ from dataclasses import asdict, dataclass
 import torch
 
 from kin_train.ik.common import SolveResult, clip_to_limits, stack_path
-from kin_train.ik.kinematics import Linearizer
+from kin_train.ik.kinematics import linearizer
 from kin_train.model import KinematicModel
 
 
@@ -38,7 +38,7 @@ def solve_dls(q_start: torch.Tensor, goals: torch.Tensor, model: KinematicModel,
               config: DLSConfig | None = None) -> SolveResult:
     """Solve N pairs `q_start (N, n)`, `goals (N, 2, 3)` (model dtype/device) by DLS."""
     cfg = config or DLSConfig()
-    lin = Linearizer(model)
+    lin = linearizer(model)
     q = q_start.to(model.device, model.dtype).clone()
     goals = goals.to(model.device, model.dtype).reshape(-1, 6)
     n = q.shape[0]

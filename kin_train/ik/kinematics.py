@@ -19,12 +19,11 @@ from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
-from typing import ClassVar
 
 import torch
 
 from kin_train.collision import sat_depth_soa
-from kin_train.fk import Pose, Program, Scalar
+from kin_train.fk import Pose, Scalar
 from kin_train.model import KinematicModel, polygon_margin
 
 
@@ -86,28 +85,19 @@ class Linearizer:
         self.box_half = torch.tensor([boxes.boxes[n].half for n in self.box_names], **tensor)
         if not self.box_names:  # no box at all: an empty (0, 3) table
             self.box_half = torch.zeros(0, 3, **tensor)
-        self._frames = self._frames_program(model)
-
-    #: `_frames_program` per FastFK: generating it takes milliseconds, and a solver builds
-    #: its Linearizer per call
-    _programs: ClassVar[weakref.WeakKeyDictionary] = weakref.WeakKeyDictionary()
-
-    def _frames_program(self, model: KinematicModel) -> Program:
-        """The joints' world axes and origins, the hands and the links' mass centres at q as
-        one generated program (kin_train.fk): on floats for a few rows (a single query's
-        refinement), where the same scalar algebra on (1,) tensors costs a dispatch a term."""
         fk = model.fast_fk
-        if fk not in self._programs:
-            links = self.mass_links
+        links = self.mass_links
 
-            def frames(poses: dict[str, Pose]) -> list[Scalar]:
-                out = [x for axis, origin in fk.joint_axes(poses) for x in (*axis, *origin)]
-                out += [x for h in model.robot.hands for x in fk.point(poses, h)]
-                return out + [x for name in links for x in poses[name].apply(
-                    model.masses[name][1])]
+        def frames(poses: dict[str, Pose]) -> list[Scalar]:
+            out = [x for axis, origin in fk.joint_axes(poses) for x in (*axis, *origin)]
+            out += [x for h in model.robot.hands for x in fk.point(poses, h)]
+            return out + [x for name in links
+                          for x in poses[name].apply(model.masses[name][1])]
 
-            self._programs[fk] = fk.program(frames, "ik_frames")
-        return self._programs[fk]
+        # the joints' world axes and origins, the hands and the links' mass centres at q as one
+        # generated program (kin_train.fk): on floats for a few rows (a single query's
+        # refinement), where the same scalar algebra on (1,) tensors costs a dispatch a term
+        self._frames = fk.program(frames, "ik_frames")
 
     # --- hands and CoM ------------------------------------------------------------------
     def hands_and_jacobians(self, q: torch.Tensor):
@@ -190,3 +180,15 @@ class Linearizer:
             depth_k = depth_k.clone()
             depth_k[near] = d_near
         return Linearization(J_hands, margin_grad, index_k, depth_k, grad_k)
+
+
+_LINEARIZERS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def linearizer(model: KinematicModel) -> Linearizer:
+    """`model`'s Linearizer, made once per model: its tables and generated program take a few
+    milliseconds, which a solver built per query (a single pair's refinement) would pay each
+    time."""
+    if model not in _LINEARIZERS:
+        _LINEARIZERS[model] = Linearizer(model)
+    return _LINEARIZERS[model]
