@@ -115,6 +115,10 @@ class PolicySolver(Solver):
     shield = False
     repel = True
     handover = HANDOVER_M
+    #: batches up to this size roll out one pair after the other where one pair runs compiled
+    #: (kin_train.aot): humanoid27's policy 5.0 against 17.1 ms a pair at 64 pairs, eager
+    #: batches (bench_latency's pairs, one AVX-512 core); larger eager batches amortise better
+    one_at_a_time = 64
 
     def __init__(self, model64: KinematicModel, checkpoint: Path | str | None = None,
                  steps: int | None = None, compile: bool = False, matmul: str = "auto"):
@@ -141,10 +145,41 @@ class PolicySolver(Solver):
         if compile:
             self.policy.actor = compiled_actor(self.policy.actor)
         self._warm: set[int] = set()  # batch sizes already compiled
+        # whether one pair runs through the compiled policy step (kin_train.aot)
+        self.one_pair_compiled = self._one_pair_compiled()
+
+    def _one_pair_compiled(self) -> bool:
+        from kin_train import aot
+        from kin_train.env import EnvConfig, ReachEnv
+
+        if self.compile or self._mlp is None or not (self.matmul_auto or
+                                                     self.matmul == "float32"):
+            return False
+        env = ReachEnv(EnvConfig(num_envs=1, auto_reset=False, pool_size=0), model=self.model32)
+        return aot.load_policy_step(self._mlp, env) is not None
 
     def rollout(self, q0: torch.Tensor, g: torch.Tensor, steps: int | None
                 ) -> tuple[torch.Tensor, float, dict]:
-        """(path (T+1, N, n) float64, seconds, info) of the (shielded) policy."""
+        """(path (T+1, N, n) float64, seconds, info) of the (shielded) policy: all pairs as
+        one batch, or up to `one_at_a_time` pairs one after the other where a single pair
+        runs compiled (each path then ends where its pair stops, padded with its last
+        configuration to the longest: what a batch gives a row that has stopped)."""
+        n = q0.shape[0]
+        if not 1 < n <= self.one_at_a_time or not self.one_pair_compiled:
+            traj, elapsed, info = self._rollout(q0, g, steps)
+            return traj.q.detach().cpu().double(), elapsed, info
+        rows = [self._rollout(q0[i:i + 1], g[i:i + 1], steps) for i in range(n)]
+        length = max(traj.q.shape[0] for traj, _, _ in rows)
+        path = torch.cat([torch.cat([traj.q, traj.q[-1:].expand(length - traj.q.shape[0], 1, -1)])
+                          for traj, _, _ in rows], dim=1).detach().cpu().double()
+        info = rows[0][2] | {"steps": length - 1, "one_at_a_time": True}
+        if self.shield:
+            for key in ("shielded_steps", "shielded_pairs", "held_pairs"):
+                info[key] = sum(i[key] for _, _, i in rows)
+        return path, sum(t for _, t, _ in rows), info
+
+    def _rollout(self, q0: torch.Tensor, g: torch.Tensor, steps: int | None):
+        """(Trajectory, seconds, info) of the (shielded) policy on the batch."""
         from kin_train.rollout import rollout
 
         matmul = "float32" if self.matmul_auto and q0.shape[0] == 1 else self.matmul
@@ -173,7 +208,7 @@ class PolicySolver(Solver):
             info |= {"shielded_steps": int(traj.shielded.sum()),
                      "shielded_pairs": int(traj.shielded.any(0).sum()),
                      "held_pairs": int(traj.held.sum())}
-        return traj.q.detach().cpu().double(), elapsed, info
+        return traj, elapsed, info
 
     def solve(self, q_start, goals) -> SolveResult:
         q0, g = self._inputs(q_start, goals)
@@ -201,6 +236,9 @@ class RefinedPolicySolver(PolicySolver):
     repel = False
     handover = HANDOVER_M
     refine_iters: int | None = None
+    # its rollout is 60 steps and its refinement batched: hybrid 7.7 against 8.5 ms a pair at
+    # 32 pairs, 12.3 against 6.4 at 64
+    one_at_a_time = 32
 
     def __init__(self, model64: KinematicModel, steps: int | None = None, **settings):
         super().__init__(model64, steps=REFINE_AFTER_STEPS if steps is None else steps,

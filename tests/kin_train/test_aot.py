@@ -360,3 +360,37 @@ def test_policy_rollouts_through_the_policy_step_are_the_stepwise_ones(policy27,
             assert bool((a.dist[-1] < 0.01).all()) == bool((b.dist[-1] < 0.01).all())
     actor.repel_enabled = True
     assert calls["fused"] > 100 and calls["handed over"] >= 1, calls
+
+
+@pytest.mark.parametrize("name", ["policy", "hybrid"])
+def test_small_batches_one_pair_at_a_time_are_the_batch(name, policy_step27, robot27):
+    """A solver rolls a small batch out one pair after the other through the policy step:
+    the same final configurations (1e-4 rad) and successes as the eager batch, and each
+    pair's path padded with its last configuration to the longest."""
+    from kin_train.goals import generate_goal_set
+    from kin_train.solvers import make_solver
+
+    pairs = generate_goal_set(robot27, 5, 5151)
+    # float32 matmuls in the batch too ("auto" gives batches bfloat16 where it is native)
+    solver = make_solver(name, robot27, matmul="float32")
+    assert solver.one_pair_compiled and solver.one_at_a_time >= 5
+    rows = solver.solve(pairs["q_start"], pairs["goals"])
+    assert rows.info["one_at_a_time"]
+    solver.one_at_a_time = 0
+    batch = solver.solve(pairs["q_start"], pairs["goals"])
+    assert "one_at_a_time" not in batch.info
+    torch.testing.assert_close(rows.q_path[-1], batch.q_path[-1], rtol=0, atol=1e-4)
+    goals = torch.as_tensor(pairs["goals"])
+    for result in (rows, batch):
+        assert torch.isfinite(result.q_path).all()
+    model = solver.model64
+    within = [(model(r.q_path[-1]).hands - goals).norm(dim=-1).amax(-1) < 0.01
+              for r in (rows, batch)]
+    assert torch.equal(*within)
+    if name == "policy":  # a pair that stopped early stands still to the end of the path
+        single = make_solver(name, robot27, matmul="float32").solve(pairs["q_start"][:1],
+                                                                   pairs["goals"][:1])
+        t = single.q_path.shape[0]
+        assert t < rows.q_path.shape[0]
+        torch.testing.assert_close(rows.q_path[:t, 0], single.q_path[:, 0], rtol=0, atol=0)
+        assert (rows.q_path[t:, 0] == single.q_path[-1, 0]).all()
