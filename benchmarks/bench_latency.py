@@ -10,9 +10,10 @@ fallback pays); `warm` is the median of further solves of fresh pairs of the sam
 `--repeats` of them, and at least `--min-pairs` pairs in all (100 single-pair queries: one
 pair's time depends on how many steps it takes, so three would be a draw of three).
 `cold_start_s` (first row of each solver) is a new Python process with an empty
-torch.compile cache: imports, loading, one pair solved. At N = 1 the rollouts step through the
-single environment's compiled package and the policy's actor through its own (kin_train.aot)
-where they are built; `..._eager` repeats the warm queries and the cold start without both.
+torch.compile cache: imports, loading, one pair solved. At N = 1 (and for the small batches
+the policy solvers roll out one pair after the other) each rollout step is one call of the
+policy step package (kin_train.aot: the actor and the env's step) where it is built;
+`..._eager` repeats the warm queries and the cold start without the packages.
 The policy solvers run eagerly (no torch.compile: a compile costs minutes once per batch size,
 see docs/evaluation.md). Pairs
 are drawn from a goal set of the robot with a seed the evaluation sets do not use. Figures are

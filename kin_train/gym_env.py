@@ -170,29 +170,26 @@ class _Batch:
         R, K2, n = cand.shape
         K = K2 // 2
         if R == 1 and self.env.has_compiled_step:
-            out = []
-            for wanted, part in zip(halves[0], (cand[0, :K], cand[0, K:]), strict=True):
-                hit = None
-                for k in range(K if wanted else 0):
-                    s = self.env.model_state(part[k:k + 1])
+            def first(j: int, lo: int) -> tuple | None:
+                for k in range(lo, lo + K):
+                    s = self.env.model_state(cand[j, k:k + 1])
                     if bool(s.valid(self.cfg.min_margin)):
-                        hit = (part[k], s.hands[0], s.spine_top[0])
-                        break
-                out.append(hit)
-            return [tuple(out)]
-        with torch.no_grad():
-            s = self.model.eager(cand.reshape(-1, n))
-        ok = s.valid(self.cfg.min_margin).reshape(R, K2)
-        hands, spine = s.hands.reshape(R, K2, 2, 3), s.spine_top.reshape(R, K2, 3)
-        out = []
-        for j, wanted in enumerate(halves):
-            row = []
-            for w, lo in zip(wanted, (0, K), strict=True):
+                        return cand[j, k], s.hands[0], s.spine_top[0]
+                return None
+        else:
+            with torch.no_grad():
+                s = self.model.eager(cand.reshape(-1, n))
+            ok = s.valid(self.cfg.min_margin).reshape(R, K2)
+            hands, spine = s.hands.reshape(R, K2, 2, 3), s.spine_top.reshape(R, K2, 3)
+
+            def first(j: int, lo: int) -> tuple | None:
                 hit = ok[j, lo:lo + K].nonzero()
-                k = lo + int(hit[0, 0]) if w and hit.numel() else None
-                row.append(None if k is None else (cand[j, k], hands[j, k], spine[j, k]))
-            out.append(tuple(row))
-        return out
+                if not hit.numel():
+                    return None
+                k = lo + int(hit[0, 0])
+                return cand[j, k], hands[j, k], spine[j, k]
+        return [tuple(first(j, lo) if w else None for w, lo in zip(wanted, (0, K), strict=True))
+                for j, wanted in enumerate(halves)]
 
     def check_options(self, options: dict | None, rows: int) -> tuple:
         """`q_start (rows, n)` and `goals (rows, 2, 3)` from reset options (either may be
