@@ -186,8 +186,9 @@ def rollout(
         cut = held  # all False and never changed without a shield
         if safety is not None:
             cut = held.clone()
-            rows, q_safe, state_safe, stayed = safety.correct(q_prev, env.q, env.state)
-            if rows.numel():
+            correction = safety.correct(q_prev, env.q, env.state)
+            if correction is not None:
+                rows, q_safe, state_safe, stayed = correction
                 r = env.replace_rows(rows, q_safe, state_safe, r)
                 obs, hit = env.obs, env.state.collided
                 cut[rows] = True

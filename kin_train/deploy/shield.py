@@ -98,20 +98,21 @@ class SafetyShield:
 
     @torch.no_grad()
     def correct(self, q_prev: torch.Tensor, q_next: torch.Tensor, state_next: KinematicState
-                ) -> tuple[torch.Tensor, torch.Tensor, KinematicState, torch.Tensor]:
+                ) -> tuple[torch.Tensor, torch.Tensor, KinematicState, torch.Tensor] | None:
         """Check the proposed steps `q_prev (N, n) -> q_next (N, n)` (`state_next`: the
         model's state at q_next) and shorten the invalid ones.
 
-        Returns `rows (R,)` (long: the rows shortened), their configurations `q (R, n)` and
-        states (R rows), and `stayed (N,)` bool: the rows sent back to q_prev. A row that stayed
-        sees the same observation again, so a deterministic policy would propose the same
-        invalid step: `rollout` gives such rows a zero action from then on, which needs no
-        check. R is 0 when every step is valid."""
+        Returns None when every step is valid (nothing to shorten: the common case, checked
+        with a few operations, as a single pair's rollout runs it at every step), else `rows
+        (R,)` (long: the rows shortened), their configurations `q (R, n)` and states (R rows),
+        and `stayed (N,)` bool: the rows sent back to q_prev. A row that stayed sees the same
+        observation again, so a deterministic policy would propose the same invalid step:
+        `rollout` gives such rows a zero action from then on, which needs no check."""
         bad = ~self.valid(state_next)
+        if not bool(bad.any()):
+            return None
         stayed = torch.zeros_like(bad)
         rows = bad.nonzero().squeeze(1)
-        if rows.numel() == 0:
-            return rows, q_next[:0], state_next.take(rows), stayed
         fractions = self.cfg.fractions
         q0, dq = q_prev[rows], q_next[rows] - q_prev[rows]
         if self._ik is not None:

@@ -114,6 +114,8 @@ def test_correct_takes_the_largest_valid_fraction(model64):
         torch.testing.assert_close(state.margin[k], model64(q[k:k + 1]).margin[0])
         assert bool(stayed[r]) == (expected == 0.0)
     assert not stayed[~torch.isin(torch.arange(6), bad)].any()
+    valid = ~torch.isin(torch.arange(6), bad)  # steps that stay valid: nothing to shorten
+    assert shield.correct(q_prev[valid], q_next[valid], model64(q_next[valid])) is None
 
 
 def test_replace_rows_matches_a_fresh_state(model64):
