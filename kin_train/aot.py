@@ -309,12 +309,9 @@ class _PolicyStep(torch.nn.Module):
 
     def __init__(self, actor: torch.nn.Module, env: ReachEnv):
         super().__init__()
-        from kin_train.rollout import STILL
+        from kin_train.rollout import rollout_ends  # (kin_train.rollout imports this module)
 
-        self.actor, self.step, self.still = actor, _Step(env), STILL
-        repel = actor.repel
-        clearance = repel.pair_clearance if repel is not None else torch.zeros(0)
-        self.register_buffer("clearance", clearance.to(torch.float32), persistent=False)
+        self.actor, self.step, self.ends = actor, _Step(env), rollout_ends
 
     def forward(self, q: torch.Tensor, obs: torch.Tensor, goals: torch.Tensor, t: torch.Tensor,
                 episode_return: torch.Tensor, held: torch.Tensor, arrived: torch.Tensor,
@@ -323,13 +320,9 @@ class _PolicyStep(torch.nn.Module):
         out = self.step(q, action, goals, t, episode_return)
         s = len(_STATE_FIELDS)
         q_next, depth, dist = out[0], out[_STATE_FIELDS.index("pair_depth") + 1], out[1 + s]
-        if self.actor.repel is not None:
-            deficit = torch.relu(depth + self.clearance).sum(1)
-        else:
-            deficit = q.new_zeros(q.shape[0])
-        arrived = arrived | (dist.amax(1) <= within)
-        still = (q_next - q).abs().amax(1) <= self.still
-        return (*out, action, deficit, arrived, (still | arrived).all())
+        repel = self.actor.repel
+        deficit = repel._deficit(depth) if repel is not None else q.new_zeros(q.shape[0])
+        return (*out, action, deficit, *self.ends(q, q_next, dist, arrived, within))
 
 
 def build_policy_step(actor: torch.nn.Module, env: ReachEnv, force: bool = False) -> Path:
@@ -362,10 +355,12 @@ def load_policy_step(actor: torch.nn.Module, env: ReachEnv) -> Callable | None:
     repulsion must act (a deficit at the configuration reached); then `env` is unchanged and
     the caller takes the step with the actor's full output."""
     weights = getattr(actor, "aot_weights", None)
-    # (`actor.aot = None` is the one switch that turns a policy's packages off)
-    if weights is None or getattr(actor, "aot", None) is None or not supported(env) or env.num_envs != 1 or \
-            env.dtype != torch.float32 or actor.matmul_dtype is not None or \
-            actor.normalizer.mean.dtype != torch.float32:  # the weights as they were loaded
+    fits = (weights is not None
+            and getattr(actor, "aot", None) is not None  # the one switch for a policy's packages
+            and supported(env) and env.num_envs == 1 and env.dtype == torch.float32
+            and actor.matmul_dtype is None
+            and actor.normalizer.mean.dtype == torch.float32)  # the weights as they were loaded
+    if not fits:
         return None
     loader = _loader(policy_step_path(actor, env, weights))
     if loader is None:

@@ -233,9 +233,8 @@ class ReachEnv:
         self.episode_return.zero_()
         # one environment without gradient: through its compiled step (a tenth of the eager
         # model's time at one row)
-        compiled = self._aot is not None and not (torch.is_grad_enabled() and (
-            self.q.requires_grad or self.goals.requires_grad))
-        self.state = self.model_state(self.q) if compiled else self.model(self.q)
+        self.state = self.model_state(self.q) if self._takes_package(self.q, self.goals) \
+            else self.model(self.q)
         if self.momentum is not None:  # at rest: the momentum ZMP is the quasi-static one
             self.momentum.restart(self.q)
         unstable = self.state.margin < self.cfg.min_margin
@@ -291,6 +290,12 @@ class ReachEnv:
         self.obs = self.obs.index_copy(0, rows, obs)
         self.episode_return = self.episode_return.index_add(0, rows, new_reward - reward[rows])
         return reward.index_copy(0, rows, new_reward)
+
+    def _takes_package(self, *inputs: torch.Tensor) -> bool:
+        """Whether a computation from `inputs` runs the compiled step: there is one, and no
+        gradient is wanted through them."""
+        return self._aot is not None and not (
+            torch.is_grad_enabled() and any(x.requires_grad for x in inputs))
 
     @property
     def has_compiled_step(self) -> bool:
@@ -353,8 +358,7 @@ class ReachEnv:
         mz = self.momentum
         momentum = (mz.p1, mz.R1, mz.c1, mz.L1, mz.Pz1) if mz is not None else None
         action = action.to(self.dtype)
-        if self._aot is not None and not (torch.is_grad_enabled() and (
-                self.q.requires_grad or action.requires_grad or self.goals.requires_grad)):
+        if self._takes_package(self.q, action, self.goals):
             return self.advance(self._aot(self.q, action, self.goals, self.t,
                                           self.episode_return))
         q, state, dist, collided, unstable, terms, reward, obs, margin, next_momentum = \

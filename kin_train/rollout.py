@@ -108,6 +108,16 @@ def as_policy(policy: PolicyLike) -> Callable[[torch.Tensor], torch.Tensor]:
 STILL = 1e-5
 
 
+def rollout_ends(q_prev: torch.Tensor, q: torch.Tensor, dist: torch.Tensor,
+                 arrived: torch.Tensor, within: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """After a step `q_prev -> q (N, n)` with per-hand distances `dist (N, 2)` (m): the rows
+    arrived `(N,)` (before, or both hands within `within` `()`; negative: none arrives) and
+    whether the rollout is done `()` (every row still, moving no joint by more than `STILL`,
+    or arrived). The same function runs in the compiled policy step (kin_train.aot)."""
+    arrived = arrived | (dist.amax(1) <= within)
+    return arrived, (((q - q_prev).abs().amax(1) <= STILL) | arrived).all()
+
+
 @torch.no_grad()
 def rollout(
     policy: PolicyLike,
@@ -170,7 +180,8 @@ def rollout(
     # one pair: the policy's action and the env's step as one compiled call (kin_train.aot),
     # the same step as the two calls below, which take over where the repulsion acts
     fused = aot.load_policy_step(act.actor, env) if isinstance(act, Policy) else None
-    within = torch.tensor(-1.0 if until_within is None else float(until_within))
+    within = torch.tensor(-1.0 if until_within is None else float(until_within),
+                          dtype=env.dtype, device=env.device)
     for _ in range(steps):
         q_prev = env.q
         fast = fused(obs, held, arrived, within) if fused is not None else None
@@ -204,11 +215,10 @@ def rollout(
             if fast is not None:
                 arrived, done = arrived_after, done_after
             else:
-                done = (env.q - q_prev).abs().amax(1) <= STILL
-                if until_within is not None:
-                    arrived |= (env.state.hands - env.goals).norm(dim=-1).amax(1) <= until_within
-                    done |= arrived
-            if bool(done.all()):
+                arrived, done = rollout_ends(q_prev, env.q,
+                                             (env.state.hands - env.goals).norm(dim=-1),
+                                             arrived, within)
+            if bool(done):
                 break
     hands_t = torch.stack(hands)
     margin_t = torch.stack(margins)

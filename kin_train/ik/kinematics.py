@@ -113,7 +113,7 @@ class Linearizer:
             lever = hands[:, :, None, :] - p[:, None, :, :]  # (N, 2, 13, 3)
             Jh = torch.linalg.cross(a[:, None].expand_as(lever), lever, dim=-1)
             Jh = Jh * self.hand_mask[None, :, :, None]
-            J_hands = Jh.permute(0, 1, 3, 2).reshape(q.shape[0], 6, q.shape[1])
+            J_hands = Jh.permute(0, 1, 3, 2).reshape(N, 6, n)
             moment = torch.einsum("il,nlk->nik", self.mass_below, centres)  # (N, 13, 3)
             m_below = self.mass_below.sum(-1)  # (13,)
             Jc = torch.linalg.cross(a, moment - m_below[None, :, None] * p, dim=-1)
