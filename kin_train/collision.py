@@ -17,6 +17,7 @@ Two checkers give the same answer:
 from __future__ import annotations
 
 import functools
+import math
 import random
 
 import fcl
@@ -32,6 +33,8 @@ SAT_EPS = 1e-6
 #: Most (configurations x pairs) that the eager SAT runs in its small-batch form: above it the
 #: blocks are faster even uncompiled (both cross near 4,000-8,000 on a 2-core AVX2 CPU).
 SMALL_BATCH = 8192
+#: Rows per pass of `CollisionBoxes.apart`.
+APART_ROWS = 512
 
 
 def pair_clearances(standing_depth: torch.Tensor, clearance: float) -> torch.Tensor:
@@ -152,6 +155,74 @@ class CollisionBoxes:
         p = pa.shape[1]
         return sat_depth_batched(pa[..., :3], pa[..., 3:].reshape(n, p, 3, 3), ha,
                                  pb[..., :3], pb[..., 3:].reshape(n, p, 3, 3), hb, Ha, Hb)
+
+    # --- verdicts ---------------------------------------------------------------------------
+    def world_table(self, values: dict[str, list[Scalar]], like: torch.Tensor) -> torch.Tensor:
+        """The boxes' world values (`box_values` of every box of `order`) as one tensor
+        `(K, 12, N)`; `like` gives N, dtype and device."""
+        n = like.shape[0]
+        flat = [x for name in self.order for x in values[name]]  # K x 12, box by box
+        moving = [i for i, x in enumerate(flat) if isinstance(x, torch.Tensor)]
+        table = like.new_tensor([0.0 if isinstance(x, torch.Tensor) else x for x in flat])
+        table = table[:, None].expand(-1, n)
+        if moving:
+            table = table.index_copy(0, torch.tensor(moving, device=like.device),
+                                     torch.stack([flat[i] for i in moving]).to(like))
+        return table.reshape(len(self.order), 12, n)
+
+    def _screen(self, like: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        key = ("screen", like.dtype, like.device)
+        if key not in self._pair_halves:
+            ia, ib = (i.to(like.device) for i in self._pair_index)
+            half = self._half.to(like)
+            reach = math.sqrt(3.0) * torch.minimum(half[ia].amax(1) + half[ib].norm(dim=1),
+                                                   half[ib].amax(1) + half[ia].norm(dim=1))
+            self._pair_halves[key] = (ia, ib, half, reach)
+        return self._pair_halves[key]
+
+    def may_touch(self, table: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
+        """`(P, N)` bool: False where a checked pair is provably apart by more than `eps` at
+        the boxes' world values `table (K, 12, N)` (`world_table`), so that its SAT depth is
+        below -eps.
+
+        A pair whose centres are D apart is cleared when D > sqrt(3) (max_i ha_i + |hb| + eps),
+        or the same with A and B swapped: the largest component of the centres' offset in A's
+        frame is at least D / sqrt(3), and along that axis A's projected radius is at most
+        max_i ha_i and B's at most |hb|, so that one face axis separates the boxes by more than
+        eps, and the SAT depth (the smallest overlap over its 15 axes) is below -eps."""
+        ia, ib, _, reach = self._screen(table)
+        offset = table[ib, :3] - table[ia, :3]  # (P, 3, N)
+        return ~((offset * offset).sum(1) > ((reach + eps) ** 2)[:, None])  # NaN: may touch
+
+    def apart(self, values: dict[str, list[Scalar]], like: torch.Tensor, eps: float = 0.0
+              ) -> torch.Tensor:
+        """Whether every checked pair is apart by at least `eps`: `(N,)` bool, the verdict of
+        `sat_depth_values(values, like).amax(-1) <= -eps`, with the SAT run only on the pairs
+        that `may_touch` leaves (a tenth of the G1's in valid postures): eager, 2-4x faster
+        for hundreds of configurations."""
+        n = like.shape[0]
+        if not self.pairs:
+            return torch.ones(n, dtype=torch.bool, device=like.device)
+        table = self.world_table(values, like)
+        # a few hundred rows at a time: the (P, rows) temporaries stay in the cache
+        return torch.cat([self._apart_rows(table[:, :, lo:lo + APART_ROWS], eps)
+                          for lo in range(0, n, APART_ROWS)])
+
+    def _apart_rows(self, table: torch.Tensor, eps: float) -> torch.Tensor:
+        """`apart` of the boxes' world values `table (K, 12, N)`."""
+        ia, ib, half, _ = self._screen(table)
+        pair, row = self.may_touch(table, eps).nonzero().unbind(1)
+        ok = torch.ones(table.shape[2], dtype=torch.bool, device=table.device)
+        if pair.numel() == 0:
+            return ok
+        a = table[ia[pair], :, row].t()  # (12, M)
+        b = table[ib[pair], :, row].t()
+        ha, hb = half[ia[pair]].t(), half[ib[pair]].t()  # (3, M)
+        depth = sat_depth_soa(list(a[:3]), [list(a[3:6]), list(a[6:9]), list(a[9:12])],
+                              list(ha), list(b[:3]), [list(b[3:6]), list(b[6:9]),
+                                                      list(b[9:12])], list(hb))
+        # a NaN depth is not apart, as in the full verdict
+        return ok.index_fill(0, row[~(depth <= -eps)], False)
 
     # --- reference --------------------------------------------------------------------------
     def fcl_collisions(self, q: np.ndarray) -> np.ndarray:

@@ -208,18 +208,35 @@ class KinematicModel:
             hands, spine_top, com = t[:, :6].reshape(-1, 2, 3), t[:, 6:9], t[:, 9:12]
             depth = self.boxes.sat_depth_table(t[:, 12:].reshape(q.shape[0], -1, 12))
         else:
-            v = self._program(q)
-
-            def stack(xs: list[Scalar]) -> torch.Tensor:
-                return torch.stack([x if isinstance(x, torch.Tensor) else
-                                    q.new_full(q.shape[:1], x) for x in xs], dim=-1)
-
-            hands = torch.stack([stack(v[0:3]), stack(v[3:6])], dim=1)
-            spine_top, com = stack(v[6:9]), stack(v[9:12])
-            values = {name: v[12 + 12 * k:24 + 12 * k] for k, name in enumerate(self._order)}
+            hands, spine_top, com, values = self._tensor_outputs(q)
             depth = self.boxes.sat_depth_values(values, q)
         zmp = com[:, :2]
         return hands, spine_top, com, zmp, polygon_margin(zmp, self.polygon), depth
+
+    def _tensor_outputs(self, q: torch.Tensor):
+        """The program on tensors: hands `(N, 2, 3)`, spine point `(N, 3)`, CoM `(N, 3)` and
+        each box's 12 world values ({box: list of Scalars})."""
+        v = self._program(q)
+
+        def stack(xs: list[Scalar]) -> torch.Tensor:
+            return torch.stack([x if isinstance(x, torch.Tensor) else
+                                q.new_full(q.shape[:1], x) for x in xs], dim=-1)
+
+        hands = torch.stack([stack(v[0:3]), stack(v[3:6])], dim=1)
+        values = {name: v[12 + 12 * k:24 + 12 * k] for k, name in enumerate(self._order)}
+        return hands, stack(v[6:9]), stack(v[9:12]), values
+
+    def valid(self, q: torch.Tensor, min_margin: float, eps: float = 0.0) -> torch.Tensor:
+        """`self(q).valid(min_margin, eps)` `(N,)` bool, without the SAT depths of the box
+        pairs that are provably further apart (`CollisionBoxes.apart`): 2-4x faster for
+        hundreds of configurations and more, where only the verdict is wanted (the fallback's
+        segment checks). Eager, as `eager`; few-row or differentiable calls take its full
+        state."""
+        if float_rows_apply(q) or (q.requires_grad and torch.is_grad_enabled()):
+            return self.eager(q).valid(min_margin, eps)
+        _, _, com, values = self._tensor_outputs(q)
+        stable = polygon_margin(com[:, :2], self.polygon) >= min_margin + eps
+        return stable & self.boxes.apart(values, q, eps)
 
     # --- reference (tests) ------------------------------------------------------------------
     def reference(self, q: torch.Tensor) -> KinematicState:

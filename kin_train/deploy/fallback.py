@@ -162,7 +162,7 @@ def segments_valid(model: KinematicModel, q_from: torch.Tensor, q_to: torch.Tens
         points, seg = segment_points(q_from[rows], q_to[rows], steps[rows], done,
                                      (steps[rows] - done).clamp(max=size))
         with torch.no_grad():
-            ok = model(points).valid(min_margin, eps)
+            ok = model.valid(points, min_margin, eps)
         bad = torch.zeros(rows.numel(), dtype=torch.long, device=steps.device)
         valid[rows] = bad.index_add_(0, seg, (~ok).long()) == 0
         done, size = done + size, 2 * size

@@ -50,7 +50,7 @@ def solve_dls(q_start: torch.Tensor, goals: torch.Tensor, model: KinematicModel,
     with torch.no_grad():
         for _ in range(cfg.max_iters):
             idx = active.nonzero().squeeze(-1)
-            hands, J, _, _ = lin.hands_and_jacobians(q[idx])
+            hands, J = lin.hands_and_jacobian(q[idx])
             e = goals[idx] - hands.reshape(-1, 6)
             err = e.reshape(-1, 2, 3).norm(dim=-1).amax(-1)
             reached = err < cfg.tol

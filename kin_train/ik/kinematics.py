@@ -98,6 +98,9 @@ class Linearizer:
         # generated program (kin_train.fk): on floats for a few rows (a single query's
         # refinement), where the same scalar algebra on (1,) tensors costs a dispatch a term
         self._frames = fk.program(frames, "ik_frames")
+        # the same without the mass centres, for the hands alone (about half the terms)
+        self._hand_frames = fk.program(lambda poses: frames(poses)[:6 * model.n_joints + 6],
+                                       "ik_hand_frames")
 
     # --- hands and CoM ------------------------------------------------------------------
     def hands_and_jacobians(self, q: torch.Tensor):
@@ -106,20 +109,33 @@ class Linearizer:
         with torch.no_grad():
             N, n = q.shape
             table = self._frames.table(q)  # (N, 6 n + 6 + 3 L)
-            ap = table[:, :6 * n].reshape(N, n, 2, 3)
-            a, p = ap[:, :, 0], ap[:, :, 1]
-            hands = table[:, 6 * n:6 * n + 6].reshape(N, 2, 3)
+            a, p, hands, J_hands = self._hand_jacobian(table)
             centres = table[:, 6 * n + 6:].reshape(N, len(self.mass_links), 3)
-            lever = hands[:, :, None, :] - p[:, None, :, :]  # (N, 2, 13, 3)
-            Jh = torch.linalg.cross(a[:, None].expand_as(lever), lever, dim=-1)
-            Jh = Jh * self.hand_mask[None, :, :, None]
-            J_hands = Jh.permute(0, 1, 3, 2).reshape(N, 6, n)
             moment = torch.einsum("il,nlk->nik", self.mass_below, centres)  # (N, 13, 3)
             m_below = self.mass_below.sum(-1)  # (13,)
             Jc = torch.linalg.cross(a, moment - m_below[None, :, None] * p, dim=-1)
             J_com = (Jc / self.total_mass).transpose(1, 2)  # (N, 3, n)
             com = (centres * self.link_masses[None, :, None]).sum(1) / self.total_mass
         return hands, J_hands, com, J_com
+
+    def hands_and_jacobian(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Hands `(N, 2, 3)` and hand Jacobian `(N, 6, n)` at `q (N, n)` (no autograd): those of
+        `hands_and_jacobians`, from a program without the links' mass centres."""
+        with torch.no_grad():
+            _, _, hands, J_hands = self._hand_jacobian(self._hand_frames.table(q))
+        return hands, J_hands
+
+    def _hand_jacobian(self, table: torch.Tensor):
+        """Joint axes and origins `(N, n, 3)`, hands `(N, 2, 3)` and hand Jacobian `(N, 6, n)`
+        from a frames table `(N, 6 n + 6 + ...)` (world frame)."""
+        N, n = table.shape[0], self.model.n_joints
+        ap = table[:, :6 * n].reshape(N, n, 2, 3)
+        a, p = ap[:, :, 0], ap[:, :, 1]
+        hands = table[:, 6 * n:6 * n + 6].reshape(N, 2, 3)
+        lever = hands[:, :, None, :] - p[:, None, :, :]  # (N, 2, n, 3)
+        Jh = torch.linalg.cross(a[:, None].expand_as(lever), lever, dim=-1)
+        Jh = Jh * self.hand_mask[None, :, :, None]
+        return a, p, hands, Jh.permute(0, 1, 3, 2).reshape(N, 6, n)
 
     def margin_gradient(self, com: torch.Tensor, J_com: torch.Tensor) -> torch.Tensor:
         """d margin / dq `(N, n)` from the CoM and its Jacobian."""

@@ -72,12 +72,9 @@ class _Recorder:
     def __init__(self):
         self.seen: list[torch.Tensor] = []
 
-    def __call__(self, q):
+    def valid(self, q, min_margin, eps):
         self.seen.append(q.clone())
-        return self
-
-    def valid(self, min_margin, eps):
-        return torch.ones(self.seen[-1].shape[0], dtype=torch.bool)
+        return torch.ones(q.shape[0], dtype=torch.bool)
 
 
 @pytest.mark.parametrize("rounds_from", [1, 3])

@@ -37,6 +37,11 @@ def test_analytic_jacobians_match_autograd(model64, lin64):
     torch.testing.assert_close(com, s.com, atol=1e-12, rtol=0)
     torch.testing.assert_close(J_hands, J[:, :6], atol=1e-12, rtol=0)
     torch.testing.assert_close(J_com, J[:, 6:9], atol=1e-12, rtol=0)
+    for rows in (q, q.repeat(20, 1)):  # the float program (few rows) and the tensor one
+        hands_only, J_only = lin64.hands_and_jacobian(rows)
+        torch.testing.assert_close(hands_only, model64(rows).hands, atol=1e-12, rtol=0)
+        torch.testing.assert_close(J_only, J_hands.repeat(len(rows) // 6, 1, 1), atol=1e-12,
+                                   rtol=0)
     lin = lin64.linearize(q, s.pair_depth, k_pairs=4, activation=10.0)
     torch.testing.assert_close(lin.margin_grad, J[:, 9], atol=1e-12, rtol=0)
     J_pairs = J[:, 10:].gather(1, lin.pair_index[..., None].expand(-1, -1, 13))

@@ -267,3 +267,33 @@ def test_float_rows_equal_the_tensor_program(name, robot27):
             torch.testing.assert_close(getattr(one, field)[0], getattr(large, field)[i],
                                        rtol=0, atol=1e-12)
     assert (model(rows).pair_depth > 0).any(dim=1).any()  # colliding rows among them
+
+
+@pytest.mark.parametrize("name", ["humanoid27", "poppy_humanoid", "unitree_g1"])
+def test_screened_verdicts_equal_the_full_ones(name, robot27):
+    """`KinematicModel.valid` (the SAT only on the pairs `may_touch` leaves) gives the verdicts
+    of the full state on valid, uniform and collision-heavy configurations, at the evaluation's
+    eps = 0 and the solvers' 1e-5, NaN rows included; every pair the screen clears has a SAT
+    depth below -eps."""
+    from kin_train.model import KinematicModel
+
+    model = KinematicModel(robot27 if name == "humanoid27" else robot.load_robot(name),
+                           dtype=torch.float64)
+    g = torch.Generator().manual_seed(11)
+    valid, _, _ = sample_valid(model, 300, g, 0.01)
+    q = torch.cat([valid, uniform_configurations(model, 700, g)])
+    if name == "humanoid27":
+        q = torch.cat([q, _collision_heavy_configurations(model, 300, 12)])
+    q[7, 3] = float("nan")
+    state = model(q)
+    assert not state.valid(0.01)[7]
+    for eps in (0.0, 1e-5, 0.01):
+        assert torch.equal(model.valid(q, 0.01, eps), state.valid(0.01, eps))
+        _, _, _, values = model._tensor_outputs(q)
+        touch = model.boxes.may_touch(model.boxes.world_table(values, q), eps).t()
+        cleared = ~touch
+        cleared[7] = False
+        assert (state.pair_depth[cleared] < -eps).all()
+        assert cleared.float().mean() > 0.5  # the screen clears most pairs
+    mixed = state.valid(0.01).float().mean()
+    assert 0.05 < mixed < 0.95, f"{mixed:.0%} valid: the verdicts are not tested both ways"
