@@ -81,6 +81,16 @@ class CollisionRepulsion(nn.Module):
         self._jacobian_program = self.fk.program(lambda poses: boxes(poses) + [
             x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
             for x in row], "repulsion_boxes_jacobian")
+        # ... and the joints' world axes and origins: a few rows' gradient (`_float_rows`)
+        self._frames_program = self.fk.program(lambda poses: boxes(poses) + [
+            x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
+            for x in row] + [x for axis, origin in self.fk.joint_axes(poses)
+                             for x in (*axis, *origin)], "repulsion_frames")
+        # moves[k, j] = 1 where controlled joint j moves the box k of `order`
+        moves = torch.zeros(len(order), robot.n, dtype=torch.float64)
+        for k, name in enumerate(order):
+            moves[k, self.fk.moving_joints(self.boxes.boxes[name].link)] = 1.0
+        self._moves = moves
         tensor = dict(dtype=torch.float32)
         # each checked pair's clearance `(P,)`, float64 and not a buffer: cast per call, so
         # that a clearance of 1 cm is the same number in every dtype the actor is moved to
@@ -145,14 +155,49 @@ class CollisionRepulsion(nn.Module):
                          for x in v[k:]], -1).reshape(-1, 6, self.robot.n)
         return self._deficit_at(v[:k], q), J
 
+    def _float_rows(self, q: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The deficit s `(M,)`, the hands' Jacobian `(M, 6, n)` and g = ds/dq `(M, n)` at a few
+        rows `q (M, n)`, in float64 (cast to q's dtype): the boxes' world values, the Jacobian
+        and the joints' world axes and origins by one float program (`fk.Program.table`), the
+        gradient by autograd through the SAT to the boxes' values only and on to q by each
+        joint's motion of the boxes it moves (centre c: a_j x (c - o_j); rotation R: [a_j]x R),
+        the chain rule that autograd takes through the tensor program (tests: equal). A few
+        hundred operations where autograd through the program on (M,) tensors takes thousands
+        forward and back."""
+        m, n, k = q.shape[0], self.robot.n, len(self._order)
+        table = self._frames_program.table(q.to(torch.float64))
+        values = table[:, :12 * k].reshape(m, k, 12)
+        J = table[:, 12 * k:12 * k + 6 * n].reshape(m, 6, n)
+        frames = table[:, 12 * k + 6 * n:].reshape(m, n, 2, 3)
+        axis, origin = frames[:, :, 0], frames[:, :, 1]  # (M, n, 3)
+        with torch.enable_grad():
+            leaf = values.requires_grad_(True)
+            s = self._deficit(self.boxes.sat_depth_table(leaf))
+            (grad,) = torch.autograd.grad(s.sum(), leaf)  # (M, K, 12)
+        centre, R = values[..., :3], values[..., 3:].reshape(m, k, 3, 3)
+        lever = centre[:, :, None] - origin[:, None]  # (M, K, n, 3)
+        d_centre = torch.linalg.cross(axis[:, None].expand_as(lever), lever, dim=-1)
+        zero = torch.zeros_like(axis[..., 0])
+        skew = torch.stack([zero, -axis[..., 2], axis[..., 1], axis[..., 2], zero, -axis[..., 0],
+                            -axis[..., 1], axis[..., 0], zero], -1).reshape(m, n, 3, 3)
+        d_rotation = skew[:, None] @ R[:, :, None]  # (M, K, n, 3, 3)
+        per_box = (grad[:, :, None, :3] * d_centre).sum(-1) + (
+            grad[:, :, None, 3:].reshape(m, k, 1, 3, 3) * d_rotation).sum((-1, -2))
+        g = (per_box * self._moves).sum(1)  # (M, n)
+        return s.detach().to(q.dtype), J.to(q.dtype), g.to(q.dtype)
+
     def _solve(self, q: torch.Tensor) -> torch.Tensor:
         """The repulsion as an action `(M, n)` in [-1, 1] at next configurations `q (M, n)`:
         the null space's largest share that fits the velocity limits, the rest of the
         deficit in the full joint space (see the module docstring)."""
-        with torch.enable_grad():
-            leaf = q.detach().requires_grad_(True)
-            s, J = self._parts()[1](leaf)
-            (g,) = torch.autograd.grad(s.sum(), leaf)
+        if not self.compiled and float_rows_apply(q):
+            s, J, g = self._float_rows(q)
+        else:
+            with torch.enable_grad():
+                leaf = q.detach().requires_grad_(True)
+                s, J = self._parts()[1](leaf)
+                (g,) = torch.autograd.grad(s.sum(), leaf)
         s, J = s.detach().unsqueeze(1), J.detach()
         damp = self.damping**2
         A = J @ J.transpose(1, 2) + damp * torch.eye(6, dtype=q.dtype, device=q.device)

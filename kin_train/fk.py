@@ -428,6 +428,10 @@ class FastFK:
                                          else torch.full_like(ref, x) for x in row], -1)
                             for row in J], 1)
 
+    def moving_joints(self, link: str) -> list[int]:
+        """The controlled joints (indices) between the root and `link`: those that move it."""
+        return [st.index for st in self._ancestor_steps(link)]
+
     def _ancestor_steps(self, link: str) -> list[_JointStep]:
         out = []
         while link in self._by_child:

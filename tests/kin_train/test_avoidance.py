@@ -54,6 +54,31 @@ def test_gradient_matches_central_differences(repel):
     torch.testing.assert_close(g, fd, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("name", ["humanoid27", "poppy_humanoid", "unitree_g1"])
+def test_a_few_rows_gradient_equals_autograd_through_the_program(name):
+    """`_float_rows` (autograd through the SAT only, then each joint's motion of the boxes)
+    gives the deficit, the hands' Jacobian and the gradient of autograd through the whole
+    tensor program, on rows with a deficit and rows without."""
+    from kin_train.model import KinematicModel
+    from kin_train.sampling import uniform_configurations
+
+    rob = R27 if name == "humanoid27" else robot.load_robot(name)
+    rep = CollisionRepulsion(rob, clearance=0.01).double()
+    q = uniform_configurations(KinematicModel(rob, dtype=torch.float64), 200,
+                               torch.Generator().manual_seed(3))
+    short = rep.screen(q) > 0
+    q = torch.cat([q[short][:40], q[~short][:8]])
+    assert short.sum() >= 40 and (~short).sum() >= 8
+    leaf = q.clone().requires_grad_(True)
+    s, J = rep.deficit(leaf)
+    (g,) = torch.autograd.grad(s.sum(), leaf)
+    s_f, J_f, g_f = rep._float_rows(q)
+    torch.testing.assert_close(s_f, s.detach(), rtol=0, atol=1e-12)
+    torch.testing.assert_close(J_f, J.detach(), rtol=0, atol=1e-12)
+    torch.testing.assert_close(g_f, g, rtol=0, atol=1e-12)
+    assert (g[:40].abs().amax(1) > 1e-3).all() and torch.equal(g[40:], torch.zeros_like(g[40:]))
+
+
 def test_step_removes_most_of_the_deficit_in_the_null_space_first(repel, model64):
     q = _line()
     q = q[repel.screen(q) > 0]
