@@ -39,7 +39,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from kin_train.fk import Scalar, float_rows_apply
+from kin_train.fk import Scalar, box_gradient, float_rows_apply
 from kin_train.model import static_chunks
 from robot import RobotModel
 
@@ -161,8 +161,8 @@ class CollisionRepulsion(nn.Module):
         rows `q (M, n)`, in float64 (cast to q's dtype): the boxes' world values, the Jacobian
         and the joints' world axes and origins by one float program (`fk.Program.table`), the
         gradient by autograd through the SAT to the boxes' values only and on to q by each
-        joint's motion of the boxes it moves (centre c: a_j x (c - o_j); rotation R: [a_j]x R),
-        the chain rule that autograd takes through the tensor program (tests: equal). A few
+        joint's motion of the boxes it moves (`fk.box_gradient`), the chain rule that autograd
+        takes through the tensor program (tests: equal). A few
         hundred operations where autograd through the program on (M,) tensors takes thousands
         forward and back."""
         m, n, k = q.shape[0], self.robot.n, len(self._order)
@@ -175,15 +175,7 @@ class CollisionRepulsion(nn.Module):
             leaf = values.requires_grad_(True)
             s = self._deficit(self.boxes.sat_depth_table(leaf))
             (grad,) = torch.autograd.grad(s.sum(), leaf)  # (M, K, 12)
-        centre, R = values[..., :3], values[..., 3:].reshape(m, k, 3, 3)
-        lever = centre[:, :, None] - origin[:, None]  # (M, K, n, 3)
-        d_centre = torch.linalg.cross(axis[:, None].expand_as(lever), lever, dim=-1)
-        zero = torch.zeros_like(axis[..., 0])
-        skew = torch.stack([zero, -axis[..., 2], axis[..., 1], axis[..., 2], zero, -axis[..., 0],
-                            -axis[..., 1], axis[..., 0], zero], -1).reshape(m, n, 3, 3)
-        d_rotation = skew[:, None] @ R[:, :, None]  # (M, K, n, 3, 3)
-        per_box = (grad[:, :, None, :3] * d_centre).sum(-1) + (
-            grad[:, :, None, 3:].reshape(m, k, 1, 3, 3) * d_rotation).sum((-1, -2))
+        per_box = box_gradient(axis, origin, values.detach(), grad)  # (M, K, n)
         g = (per_box * self._moves).sum(1)  # (M, n)
         return s.detach().to(q.dtype), J.to(q.dtype), g.to(q.dtype)
 

@@ -442,6 +442,26 @@ class FastFK:
         return out
 
 
+def box_gradient(axis: torch.Tensor, origin: torch.Tensor, values: torch.Tensor,
+                 grad: torch.Tensor) -> torch.Tensor:
+    """d f / d q_j `(N, B, n)` of a scalar f through the world values `values (N, B, 12)` of
+    boxes (centre c, then R row-major, axes as columns r_i) moved by every joint j, given
+    d f / d values `grad (N, B, 12)` and the joints' world axes a_j and origins o_j `(N, n, 3)`
+    (mask the joints that do not move a box).
+
+    A joint's rotation moves c by a_j x (c - o_j) and each r_i by a_j x r_i, so with the triple
+    product u . (a x v) = a . (v x u) the derivative is a_j . w - (a_j x o_j) . G_c, where
+    w = sum_i r_i x G_i + c x G_c (G_c, G_i: the gradient's centre part and its columns): two
+    small contractions instead of the (N, B, n, 3, 3) chain rule."""
+    n, b = values.shape[:2]
+    centre, R = values[..., :3], values[..., 3:].reshape(n, b, 3, 3)
+    g_centre, g_R = grad[..., :3], grad[..., 3:].reshape(n, b, 3, 3)
+    w = torch.linalg.cross(R.transpose(-1, -2), g_R.transpose(-1, -2), dim=-1).sum(-2) + \
+        torch.linalg.cross(centre, g_centre, dim=-1)  # (N, B, 3)
+    moment = torch.linalg.cross(axis, origin, dim=-1)  # (N, n, 3)
+    return torch.einsum("njx,nbx->nbj", axis, w) - torch.einsum("njx,nbx->nbj", moment, g_centre)
+
+
 def full_configuration(robot: RobotModel, q: torch.Tensor, names: list[str]) -> torch.Tensor:
     """(N, n) controlled angles -> (N, len(names)) in the joint order `names` (e.g. a
     pytorch-kinematics chain's), the other joints at the standing pose (mimic joints follow

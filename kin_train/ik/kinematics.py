@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import torch
 
 from kin_train.collision import sat_depth_soa
-from kin_train.fk import Pose, Scalar
+from kin_train.fk import Pose, Scalar, box_gradient
 from kin_train.model import KinematicModel, polygon_margin
 
 
@@ -36,10 +36,6 @@ class Linearization:
     pair_index: torch.Tensor  # (N, k) long: the k pairs closest to contact, per row
     pair_depth: torch.Tensor  # (N, k) their signed SAT depth (> 0 overlapping)
     pair_grad: torch.Tensor  # (N, k, n) d depth / dq
-
-
-def _full(x: Scalar, like: torch.Tensor) -> torch.Tensor:
-    return x if isinstance(x, torch.Tensor) else like.new_full(like.shape[:1], x)
 
 
 class Linearizer:
@@ -98,6 +94,15 @@ class Linearizer:
         # generated program (kin_train.fk): on floats for a few rows (a single query's
         # refinement), where the same scalar algebra on (1,) tensors costs a dispatch a term
         self._frames = fk.program(frames, "ik_frames")
+        # the boxes' world values (`box_names` order) and the joints' world axes and origins,
+        # for the pairs' gradients (`pair_gradients`)
+        self._box_frames = fk.program(lambda poses: [
+            x for name in self.box_names for x in boxes.box_values(poses, name)] + [
+            x for axis, origin in fk.joint_axes(poses) for x in (*axis, *origin)], "ik_boxes")
+        # moves[k, j] = 1 where controlled joint j moves box k of `box_names`
+        self.box_moves = torch.zeros(len(self.box_names), model.n_joints, **tensor)
+        for k, name in enumerate(self.box_names):
+            self.box_moves[k, fk.moving_joints(boxes.boxes[name].link)] = 1.0
         # the same without the mass centres, for the hands alone (about half the terms)
         self._hand_frames = fk.program(lambda poses: frames(poses)[:6 * model.n_joints + 6],
                                        "ik_hand_frames")
@@ -145,35 +150,36 @@ class Linearizer:
         return torch.einsum("nk,nkj->nj", g, J_com[:, :2, :])
 
     # --- collision pairs -----------------------------------------------------------------
-    def selected_pair_depth(self, q: torch.Tensor, pair_index: torch.Tensor) -> torch.Tensor:
-        """Signed SAT depth `(N, k)` of the pairs `pair_index (N, k)` (differentiable)."""
-        poses = self.model.fast_fk(q)
-        comps: list[list[torch.Tensor]] = [[] for _ in range(12)]
-        for name in self.box_names:
-            values = self.model.boxes.box_values(poses, name)
-            for k, x in enumerate(values):
-                comps[k].append(_full(x, q))
-        box = [torch.stack(c, dim=-1) for c in comps]  # 12 x (N, K)
-        ia, ib = self.pair_a[pair_index], self.pair_b[pair_index]  # (N, k)
-        a = [c.gather(1, ia) for c in box]
-        b = [c.gather(1, ib) for c in box]
-        ha, hb = self.box_half[ia].unbind(-1), self.box_half[ib].unbind(-1)
-        Ra = [a[3:6], a[6:9], a[9:12]]
-        Rb = [b[3:6], b[6:9], b[9:12]]
-        return sat_depth_soa(a[:3], Ra, ha, b[:3], Rb, hb)
-
     def pair_gradients(self, q: torch.Tensor, pair_index: torch.Tensor):
-        """Depth `(N, k)` and gradient `(N, k, n)` of the pairs `pair_index (N, k)`: one FK
-        of N * k rows, one backward pass."""
+        """Depth `(N, k)` and gradient `(N, k, n)` of the pairs `pair_index (N, k)` at `q (N, n)`:
+        the boxes' world values and the joints' world axes and origins by one generated
+        program, autograd through the SAT of the selected pairs to their boxes' values, and on
+        to q by each joint's motion of the boxes it moves (`fk.box_gradient`): the chain rule
+        that autograd takes through the forward kinematics (tests: equal to autograd through
+        the model)."""
         n, k = pair_index.shape
         if n == 0 or k == 0:
             return q.new_zeros(n, k), q.new_zeros(n, k, q.shape[1])
+        dof, boxes = q.shape[1], len(self.box_names)
+        with torch.no_grad():
+            table = self._box_frames.table(q)
+        values = table[:, :12 * boxes].reshape(n, boxes, 12)
+        frames = table[:, 12 * boxes:].reshape(n, dof, 2, 3)
+        axis, origin = frames[:, :, 0], frames[:, :, 1]  # (N, n, 3)
+        ia, ib = self.pair_a[pair_index], self.pair_b[pair_index]  # (N, k)
+        rows = torch.arange(n, device=q.device)[:, None]
         with torch.enable_grad():
-            rep = q.detach()[:, None, :].expand(n, k, q.shape[1]).reshape(n * k, -1)
-            rep = rep.clone().requires_grad_(True)
-            depth = self.selected_pair_depth(rep, pair_index.reshape(n * k, 1))[:, 0]
-            (g,) = torch.autograd.grad(depth.sum(), rep)
-        return depth.detach().reshape(n, k), g.reshape(n, k, -1)
+            a = values[rows, ia].requires_grad_(True)  # (N, k, 12)
+            b = values[rows, ib].requires_grad_(True)
+            depth = sat_depth_soa(list(a[..., :3].unbind(-1)),
+                                  [list(a[..., 3 + 3 * r:6 + 3 * r].unbind(-1)) for r in range(3)],
+                                  self.box_half[ia].unbind(-1), list(b[..., :3].unbind(-1)),
+                                  [list(b[..., 3 + 3 * r:6 + 3 * r].unbind(-1)) for r in range(3)],
+                                  self.box_half[ib].unbind(-1))
+            grad_a, grad_b = torch.autograd.grad(depth.sum(), (a, b))
+        g = box_gradient(axis, origin, a.detach(), grad_a) * self.box_moves[ia] + \
+            box_gradient(axis, origin, b.detach(), grad_b) * self.box_moves[ib]
+        return depth.detach(), g
 
     def linearize(self, q: torch.Tensor, pair_depth: torch.Tensor, k_pairs: int = 3,
                   activation: float = 0.02) -> Linearization:

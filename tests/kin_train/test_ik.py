@@ -201,3 +201,26 @@ def test_stacked_line_search_equals_a_sequential_one(model64, rows):
     torch.testing.assert_close(m_new[~acc], s.margin[~acc], rtol=0, atol=0)
     # the cases the stacking must get right: later fractions first, and rows with none
     assert {0.5, 0.125}.issubset(set(ref_frac[ref_acc].tolist())) and (~ref_acc).any()
+
+
+@pytest.mark.parametrize("name", ["humanoid27", "poppy_humanoid", "unitree_g1"])
+@pytest.mark.parametrize("rows", [5, 80])  # the float program and the tensor one
+def test_pair_gradients_equal_autograd_through_the_model(name, rows, robot27):
+    """The selected pairs' gradients (autograd through the SAT to the boxes' values, then
+    `fk.box_gradient`) equal autograd through the whole model, pair by pair."""
+    import robot
+
+    from kin_train.ik.kinematics import linearizer
+    from kin_train.model import KinematicModel
+
+    model = KinematicModel(robot27 if name == "humanoid27" else robot.load_robot(name),
+                           dtype=torch.float64)
+    q = uniform_configurations(model, rows, torch.Generator().manual_seed(5))
+    index = model(q).pair_depth.topk(3, dim=1).indices  # (N, 3), colliding pairs among them
+    depth, grad = linearizer(model).pair_gradients(q, index)
+    rep = q[:, None].expand(-1, 3, -1).reshape(3 * rows, -1).clone().requires_grad_(True)
+    ref = model(rep).pair_depth.gather(1, index.reshape(-1, 1))[:, 0]
+    (ref_grad,) = torch.autograd.grad(ref.sum(), rep)
+    torch.testing.assert_close(depth, ref.detach().reshape(rows, 3), rtol=0, atol=1e-12)
+    torch.testing.assert_close(grad, ref_grad.reshape(rows, 3, -1), rtol=0, atol=1e-12)
+    assert (grad.abs().amax(-1) > 1e-3).float().mean() > 0.9
