@@ -209,7 +209,6 @@ def test_pair_gradients_equal_autograd_through_the_model(name, rows, robot27):
     """The selected pairs' gradients (autograd through the SAT to the boxes' values, then
     `fk.box_gradient`) equal autograd through the whole model, pair by pair."""
     import robot
-
     from kin_train.ik.kinematics import linearizer
     from kin_train.model import KinematicModel
 
