@@ -232,11 +232,17 @@ class KinematicModel:
         hundreds of configurations and more, where only the verdict is wanted (the fallback's
         segment checks). Eager, as `eager`; few-row or differentiable calls take its full
         state."""
+        return self.hands_and_valid(q, min_margin, eps)[1]
+
+    def hands_and_valid(self, q: torch.Tensor, min_margin: float, eps: float = 0.0
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The hands `(N, 2, 3)` and `valid(q, min_margin, eps)` of one pass."""
         if float_rows_apply(q) or (q.requires_grad and torch.is_grad_enabled()):
-            return self.eager(q).valid(min_margin, eps)
-        _, _, com, values = self._tensor_outputs(q)
+            state = self.eager(q)
+            return state.hands, state.valid(min_margin, eps)
+        hands, _, com, values = self._tensor_outputs(q)
         stable = polygon_margin(com[:, :2], self.polygon) >= min_margin + eps
-        return stable & self.boxes.apart(values, q, eps)
+        return hands, stable & self.boxes.apart(values, q, eps)
 
     # --- reference (tests) ------------------------------------------------------------------
     def reference(self, q: torch.Tensor) -> KinematicState:

@@ -20,8 +20,10 @@ only part of those: they follow the same greedy descent. This fallback does not 
    policy action can do). It is accepted if every point on it is valid (ZMP margin at least
    `min_margin + eps`, every checked box pair apart by `eps`), the test the evaluation
    applies to every step. Candidates are ranked from the end before from the start, fewest
-   steps first; the first choice of every row is checked in one batched model call, all the
-   other candidates of the rows it leaves in a second (in rounds: most of them fail early).
+   steps first; the first choice of every row is checked in one batched model call, the
+   next two of the rows it leaves in a second, all their other candidates in a third (in
+   rounds: most of them fail early). The checks want verdicts only
+   (`KinematicModel.valid`: no SAT for box pairs too far apart to touch).
 3. **A via point.** A row whose every straight segment crosses an obstacle (an arm wrapped
    close to the torso: the straight line sweeps the wrist through it) gets two: from its
    origin to one of the `VIA_POOL` pool postures nearest it in joint space, and on to one of
@@ -217,8 +219,8 @@ def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
     n = model.n_joints
     q_goal = solve_dls(seeds.reshape(-1, n).to(dev, dt), g, model, GOAL_IK).q_final
     with torch.no_grad():
-        s = model(q_goal.to(dev, dt))
-    reached = ((s.hands - g).norm(dim=-1).amax(-1) < tol) & s.valid(min_margin, eps)
+        hands, ok = model.hands_and_valid(q_goal.to(dev, dt), min_margin, eps)
+    reached = ((hands - g).norm(dim=-1).amax(-1) < tol) & ok
     reached = reached.cpu().reshape(r, k)
     q_goal = q_goal.reshape(r, k, n).to("cpu", torch.float64)
     # candidates (origin, goal configuration): from the end first (if valid), then from the
@@ -230,11 +232,12 @@ def connect(model: KinematicModel, q_end: torch.Tensor, end_ok: torch.Tensor,
     usable = torch.cat([reached & end_ok[:, None], reached], 1)
     key = cand_steps.double() + (torch.arange(2 * k) >= k).double() * 1e6
     order = torch.where(usable, key, math.inf).argsort(1)
-    # the first choice of every row in one model call, then all the other candidates of the
-    # rows it leaves in a second (a few rows with many candidates: one call, not one per rank)
+    # the first choice of every row in one model call, then the next two of the rows it
+    # leaves, then all their other candidates (a few rows with many candidates: a few calls,
+    # not one per rank); the best-ranked valid candidate wins either way
     chosen = torch.full((r,), -1, dtype=torch.long)
     ok_sorted = torch.zeros(r, 2 * k, dtype=torch.bool)
-    for ranks in (slice(0, 1), slice(1, None)):
+    for ranks in (slice(0, 1), slice(1, 3), slice(3, None)):
         rr, jj = (usable.gather(1, order) & (chosen < 0)[:, None])[:, ranks].nonzero().unbind(1)
         if rr.numel() == 0:
             continue
@@ -342,9 +345,10 @@ def with_fallback(
                          f"{neighbours}")
     t0 = time.perf_counter()
     with torch.no_grad():
-        end = model(q_path[-1].to(model.device, model.dtype))
-    end_ok = end.valid(min_margin, eps).cpu()
-    err = (end.hands - goals.to(end.hands)).norm(dim=-1).amax(-1).cpu()
+        hands, end_ok = model.hands_and_valid(q_path[-1].to(model.device, model.dtype),
+                                              min_margin, eps)
+    end_ok = end_ok.cpu()
+    err = (hands - goals.to(hands)).norm(dim=-1).amax(-1).cpu()
     rows = ((err >= tol) | ~end_ok).nonzero().squeeze(1)
     info = {"tol_m": tol, "neighbours": list(neighbours), "rows": int(rows.numel()),
             "replaced": 0, "from_end": 0, "from_start": 0, "goal_configs": 0, "per_stage": [],

@@ -288,7 +288,10 @@ def test_screened_verdicts_equal_the_full_ones(name, robot27):
     state = model(q)
     assert not state.valid(0.01)[7]
     for eps in (0.0, 1e-5, 0.01):
-        assert torch.equal(model.valid(q, 0.01, eps), state.valid(0.01, eps))
+        hands, ok = model.hands_and_valid(q, 0.01, eps)
+        assert torch.equal(ok, state.valid(0.01, eps))
+        assert torch.equal(model.valid(q, 0.01, eps), ok)
+        torch.testing.assert_close(hands, state.hands, rtol=0, atol=0, equal_nan=True)
         _, _, _, values = model._tensor_outputs(q)
         touch = model.boxes.may_touch(model.boxes.world_table(values, q), eps).t()
         cleared = ~touch
