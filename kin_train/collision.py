@@ -17,7 +17,6 @@ Two checkers give the same answer:
 from __future__ import annotations
 
 import functools
-import math
 import random
 
 import fcl
@@ -175,9 +174,7 @@ class CollisionBoxes:
         if key not in self._pair_halves:
             ia, ib = (i.to(like.device) for i in self._pair_index)
             half = self._half.to(like)
-            reach = math.sqrt(3.0) * torch.minimum(half[ia].amax(1) + half[ib].norm(dim=1),
-                                                   half[ib].amax(1) + half[ia].norm(dim=1))
-            self._pair_halves[key] = (ia, ib, half, reach)
+            self._pair_halves[key] = (ia, ib, half, separation_reach(half[ia], half[ib]))
         return self._pair_halves[key]
 
     def may_touch(self, table: torch.Tensor, eps: float = 0.0) -> torch.Tensor:
@@ -185,14 +182,11 @@ class CollisionBoxes:
         the boxes' world values `table (K, 12, N)` (`world_table`), so that its SAT depth is
         below -eps.
 
-        A pair whose centres are D apart is cleared when D > sqrt(3) (max_i ha_i + |hb| + eps),
-        or the same with A and B swapped: the largest component of the centres' offset in A's
-        frame is at least D / sqrt(3), and along that axis A's projected radius is at most
-        max_i ha_i and B's at most |hb|, so that one face axis separates the boxes by more than
-        eps, and the SAT depth (the smallest overlap over its 15 axes) is below -eps."""
+        A pair is cleared when its centres are more than sqrt(3) (`separation_reach` + eps)
+        apart (see there)."""
         ia, ib, _, reach = self._screen(table)
         offset = table[ib, :3] - table[ia, :3]  # (P, 3, N)
-        return ~((offset * offset).sum(1) > ((reach + eps) ** 2)[:, None])  # NaN: may touch
+        return ~provably_apart((offset * offset).sum(1), reach[:, None], eps)  # NaN: may touch
 
     def apart(self, values: dict[str, list[Scalar]], like: torch.Tensor, eps: float = 0.0
               ) -> torch.Tensor:
@@ -297,6 +291,25 @@ def _block_layout(pairs: tuple[tuple[str, str], ...], trials: int = 10, iters: i
         if best is None or cost < len(best[1]):
             best = (order[:], blocks(order))
     return best
+
+
+def separation_reach(ha: torch.Tensor, hb: torch.Tensor) -> torch.Tensor:
+    """`(P,)` for box pairs of half extents `ha, hb (P, 3)`: pairs whose centres are more than
+    sqrt(3) (reach + eps) apart have a SAT depth (`sat_depth_soa`) below -eps.
+
+    The largest component of the centres' offset in A's frame is at least D / sqrt(3), and
+    along that axis A's projected radius is at most max_i ha_i and B's at most |hb| (a row of
+    a rotation is a unit vector; SAT_EPS adds SAT_EPS sum_j hb_j), so that face axis's overlap
+    is below -eps, and the SAT depth, the smallest overlap over the 15 axes, too. The same with
+    A and B swapped; the smaller of the two."""
+    return torch.minimum(ha.amax(-1) + hb.norm(dim=-1) + SAT_EPS * hb.sum(-1),
+                         hb.amax(-1) + ha.norm(dim=-1) + SAT_EPS * ha.sum(-1))
+
+
+def provably_apart(distance2: torch.Tensor, reach: torch.Tensor, eps: float) -> torch.Tensor:
+    """Whether box pairs whose centres are sqrt(`distance2`) apart have a SAT depth below
+    -eps, by their `separation_reach`: distance > sqrt(3) (reach + eps) (False for NaN)."""
+    return distance2 > 3.0 * (reach + eps) ** 2
 
 
 def sat_depth_soa(ca, Ra, ha, cb, Rb, hb) -> torch.Tensor:

@@ -300,3 +300,25 @@ def test_screened_verdicts_equal_the_full_ones(name, robot27):
         assert cleared.float().mean() > 0.5  # the screen clears most pairs
     mixed = state.valid(0.01).float().mean()
     assert 0.05 < mixed < 0.95, f"{mixed:.0%} valid: the verdicts are not tested both ways"
+
+
+def test_the_separation_reach_is_a_bound_where_it_is_tight():
+    """A tiny box on the diagonal of a cube: the SAT depth is 0.5 - d at the offset (d, d, d),
+    and the screen (`provably_apart`) clears it only beyond d = 0.5 + |hb| + eps; a bound
+    without the sqrt(3) on eps would clear offsets whose depth is above -eps."""
+    from kin_train.collision import provably_apart, separation_reach
+
+    eps = 1e-3
+    ha, hb = torch.full((3,), 0.5, dtype=torch.float64), torch.full((3,), 1e-9,
+                                                                      dtype=torch.float64)
+    d = 0.5 + torch.linspace(0.0, 3 * eps, 301, dtype=torch.float64)
+    eye = [[torch.ones_like(d) if i == j else torch.zeros_like(d) for j in range(3)]
+           for i in range(3)]
+    zero = torch.zeros_like(d)
+    depth = sat_depth_soa([zero] * 3, eye, list(ha), [d] * 3, eye, list(hb))
+    reach = separation_reach(ha[None], hb[None])[0]
+    cleared = provably_apart(3.0 * d * d, reach, eps)  # centres sqrt(3) d apart
+    assert cleared.any() and (~cleared).any()
+    assert (depth[cleared] < -eps).all()
+    loose = 3.0 ** 0.5 * d > 3.0 ** 0.5 * reach + eps
+    assert (depth[loose] >= -eps).any()  # the test tells the two bounds apart
