@@ -78,14 +78,16 @@ class CollisionRepulsion(nn.Module):
 
         # the boxes' world values, and with them the hands' Jacobian, as generated programs
         self._box_program = self.fk.program(boxes, "repulsion_boxes")
-        self._jacobian_program = self.fk.program(lambda poses: boxes(poses) + [
-            x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
-            for x in row], "repulsion_boxes_jacobian")
+        def boxes_jacobian(poses) -> list[Scalar]:
+            return boxes(poses) + [x for h in robot.hands
+                                   for row in self.fk.point_jacobian_scalars(poses, h)
+                                   for x in row]
+
+        self._jacobian_program = self.fk.program(boxes_jacobian, "repulsion_boxes_jacobian")
         # ... and the joints' world axes and origins: a few rows' gradient (`_float_rows`)
-        self._frames_program = self.fk.program(lambda poses: boxes(poses) + [
-            x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
-            for x in row] + [x for axis, origin in self.fk.joint_axes(poses)
-                             for x in (*axis, *origin)], "repulsion_frames")
+        self._frames_program = self.fk.program(lambda poses: boxes_jacobian(poses) + [
+            x for axis, origin in self.fk.joint_axes(poses) for x in (*axis, *origin)],
+            "repulsion_frames")
         # moves[k, j] = 1 where controlled joint j moves the box k of `order`
         moves = torch.zeros(len(order), robot.n, dtype=torch.float64)
         for k, name in enumerate(order):
@@ -162,9 +164,8 @@ class CollisionRepulsion(nn.Module):
         and the joints' world axes and origins by one float program (`fk.Program.table`), the
         gradient by autograd through the SAT to the boxes' values only and on to q by each
         joint's motion of the boxes it moves (`fk.box_gradient`), the chain rule that autograd
-        takes through the tensor program (tests: equal). A few
-        hundred operations where autograd through the program on (M,) tensors takes thousands
-        forward and back."""
+        takes through the tensor program (tests: equal). A few hundred operations where
+        autograd through the program on (M,) tensors takes thousands forward and back."""
         m, n, k = q.shape[0], self.robot.n, len(self._order)
         table = self._frames_program.table(q.to(torch.float64))
         values = table[:, :12 * k].reshape(m, k, 12)
