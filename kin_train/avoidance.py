@@ -76,23 +76,14 @@ class CollisionRepulsion(nn.Module):
         def boxes(poses) -> list[Scalar]:
             return [x for name in order for x in self.boxes.box_values(poses, name)]
 
-        # the boxes' world values, and with them the hands' Jacobian, as generated programs
+        # the boxes' world values, and with them the hands' Jacobian and the joints' world
+        # axes and origins (a few rows' gradient, `_float_rows`), as generated programs
         self._box_program = self.fk.program(boxes, "repulsion_boxes")
-        def boxes_jacobian(poses) -> list[Scalar]:
-            return boxes(poses) + [x for h in robot.hands
-                                   for row in self.fk.point_jacobian_scalars(poses, h)
-                                   for x in row]
-
-        self._jacobian_program = self.fk.program(boxes_jacobian, "repulsion_boxes_jacobian")
-        # ... and the joints' world axes and origins: a few rows' gradient (`_float_rows`)
-        self._frames_program = self.fk.program(lambda poses: boxes_jacobian(poses) + [
-            x for axis, origin in self.fk.joint_axes(poses) for x in (*axis, *origin)],
-            "repulsion_frames")
+        self._frames_program = self.fk.program(lambda poses: boxes(poses) + [
+            x for h in robot.hands for row in self.fk.point_jacobian_scalars(poses, h)
+            for x in row] + self.fk.axes_and_origins(poses), "repulsion_frames")
         # moves[k, j] = 1 where controlled joint j moves the box k of `order`
-        moves = torch.zeros(len(order), robot.n, dtype=torch.float64)
-        for k, name in enumerate(order):
-            moves[k, self.fk.moving_joints(self.boxes.boxes[name].link)] = 1.0
-        self._moves = moves
+        self._moves = self.fk.joint_mask([self.boxes.boxes[name].link for name in order])
         tensor = dict(dtype=torch.float32)
         # each checked pair's clearance `(P,)`, float64 and not a buffer: cast per call, so
         # that a clearance of 1 cm is the same number in every dtype the actor is moved to
@@ -151,10 +142,10 @@ class CollisionRepulsion(nn.Module):
     def deficit(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The deficit s `(N,)` at `q (N, n)` and the hands' Jacobian `(N, 6, n)` there
         (differentiable in q)."""
-        v = self._jacobian_program(q)
-        k = 12 * len(self._order)
+        v = self._frames_program(q)
+        k, n = 12 * len(self._order), self.robot.n
         J = torch.stack([x if isinstance(x, torch.Tensor) else q.new_full(q.shape[:1], x)
-                         for x in v[k:]], -1).reshape(-1, 6, self.robot.n)
+                         for x in v[k:k + 6 * n]], -1).reshape(-1, 6, n)
         return self._deficit_at(v[:k], q), J
 
     def _float_rows(self, q: torch.Tensor

@@ -126,15 +126,7 @@ class CollisionBoxes:
         torch.compile to fuse; run eagerly on a few rows they cost some 300 tiny kernels per
         block, so here the boxes' poses become one `(N, K, 12)` tensor (the folded constants
         in one go) for `sat_depth_table`."""
-        n, k = like.shape[0], len(self.order)
-        flat = [x for name in self.order for x in values[name]]  # K x 12, box by box
-        moving = [i for i, x in enumerate(flat) if isinstance(x, torch.Tensor)]
-        poses = like.new_tensor([0.0 if isinstance(x, torch.Tensor) else x for x in flat])
-        poses = poses.expand(n, -1)
-        if moving:  # out of place, so that torch.func (vmap, jacrev) can trace it
-            poses = poses.index_copy(1, torch.tensor(moving, device=like.device),
-                                     torch.stack([flat[i] for i in moving], 1).to(poses))
-        return self.sat_depth_table(poses.reshape(n, k, 12))
+        return self.sat_depth_table(self.world_table(values, like).permute(2, 0, 1))
 
     def sat_depth_table(self, poses: torch.Tensor) -> torch.Tensor:
         """Signed SAT depth `(N, P)` from the boxes' world values as one tensor `poses
@@ -164,7 +156,7 @@ class CollisionBoxes:
         moving = [i for i, x in enumerate(flat) if isinstance(x, torch.Tensor)]
         table = like.new_tensor([0.0 if isinstance(x, torch.Tensor) else x for x in flat])
         table = table[:, None].expand(-1, n)
-        if moving:
+        if moving:  # out of place, so that torch.func (vmap, jacrev) can trace it
             table = table.index_copy(0, torch.tensor(moving, device=like.device),
                                      torch.stack([flat[i] for i in moving]).to(like))
         return table.reshape(len(self.order), 12, n)

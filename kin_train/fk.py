@@ -428,9 +428,17 @@ class FastFK:
                                          else torch.full_like(ref, x) for x in row], -1)
                             for row in J], 1)
 
-    def moving_joints(self, link: str) -> list[int]:
-        """The controlled joints (indices) between the root and `link`: those that move it."""
-        return [st.index for st in self._ancestor_steps(link)]
+    def axes_and_origins(self, poses: dict[str, Pose]) -> list[Scalar]:
+        """`joint_axes` flattened: per controlled joint its axis, then its origin (6 n)."""
+        return [x for axis, origin in self.joint_axes(poses) for x in (*axis, *origin)]
+
+    def joint_mask(self, links: list[str]) -> torch.Tensor:
+        """`(len(links), n)` float64: 1 where controlled joint j moves link k (lies between the
+        root and it), else 0."""
+        mask = torch.zeros(len(links), self.robot.n, dtype=torch.float64)
+        for k, link in enumerate(links):
+            mask[k, [st.index for st in self._ancestor_steps(link)]] = 1.0
+        return mask
 
     def _ancestor_steps(self, link: str) -> list[_JointStep]:
         out = []

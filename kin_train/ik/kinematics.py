@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import torch
 
-from kin_train.collision import sat_depth_soa
+from kin_train.collision import sat_depth_batched
 from kin_train.fk import Pose, Scalar, box_gradient
 from kin_train.model import KinematicModel, polygon_margin
 
@@ -85,7 +85,7 @@ class Linearizer:
         links = self.mass_links
 
         def frames(poses: dict[str, Pose]) -> list[Scalar]:
-            out = [x for axis, origin in fk.joint_axes(poses) for x in (*axis, *origin)]
+            out = fk.axes_and_origins(poses)
             out += [x for h in model.robot.hands for x in fk.point(poses, h)]
             return out + [x for name in links
                           for x in poses[name].apply(model.masses[name][1])]
@@ -97,12 +97,11 @@ class Linearizer:
         # the boxes' world values (`box_names` order) and the joints' world axes and origins,
         # for the pairs' gradients (`pair_gradients`)
         self._box_frames = fk.program(lambda poses: [
-            x for name in self.box_names for x in boxes.box_values(poses, name)] + [
-            x for axis, origin in fk.joint_axes(poses) for x in (*axis, *origin)], "ik_boxes")
+            x for name in self.box_names for x in boxes.box_values(poses, name)]
+            + fk.axes_and_origins(poses), "ik_boxes")
         # moves[k, j] = 1 where controlled joint j moves box k of `box_names`
-        self.box_moves = torch.zeros(len(self.box_names), model.n_joints, **tensor)
-        for k, name in enumerate(self.box_names):
-            self.box_moves[k, fk.moving_joints(boxes.boxes[name].link)] = 1.0
+        self.box_moves = fk.joint_mask([boxes.boxes[name].link for name in self.box_names]
+                                       ).to(**tensor)
         # the same without the mass centres, for the hands alone (about half the terms)
         self._hand_frames = fk.program(lambda poses: frames(poses)[:6 * model.n_joints + 6],
                                        "ik_hand_frames")
@@ -171,11 +170,9 @@ class Linearizer:
         with torch.enable_grad():
             a = values[rows, ia].requires_grad_(True)  # (N, k, 12)
             b = values[rows, ib].requires_grad_(True)
-            depth = sat_depth_soa(list(a[..., :3].unbind(-1)),
-                                  [list(a[..., 3 + 3 * r:6 + 3 * r].unbind(-1)) for r in range(3)],
-                                  self.box_half[ia].unbind(-1), list(b[..., :3].unbind(-1)),
-                                  [list(b[..., 3 + 3 * r:6 + 3 * r].unbind(-1)) for r in range(3)],
-                                  self.box_half[ib].unbind(-1))
+            depth = sat_depth_batched(a[..., :3], a[..., 3:].reshape(n, k, 3, 3),
+                                      self.box_half[ia], b[..., :3],
+                                      b[..., 3:].reshape(n, k, 3, 3), self.box_half[ib])
             grad_a, grad_b = torch.autograd.grad(depth.sum(), (a, b))
         g = box_gradient(axis, origin, a.detach(), grad_a) * self.box_moves[ia] + \
             box_gradient(axis, origin, b.detach(), grad_b) * self.box_moves[ib]
